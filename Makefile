@@ -1,0 +1,52 @@
+# latentbench: `make demo` and `make test` are all a fresh clone needs.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+# A GPU user overrides this, e.g. `make TORCH_SPEC="torch==2.13.0 --index-url ..." install`.
+TORCH_SPEC ?= torch==2.13.0
+EXTRAS ?= dev,dask
+
+.PHONY: install demo test lint format type bench results clean
+
+$(VENV)/bin/activate:
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+
+$(VENV)/.installed: $(VENV)/bin/activate pyproject.toml
+	@$(PY) -c "import torch" 2>/dev/null || $(PIP) install -q $(TORCH_SPEC)
+	$(PIP) install -q -e ".[$(EXTRAS)]"
+	@touch $@
+
+install: $(VENV)/.installed
+
+demo: install
+	$(VENV)/bin/latentbench collect --preset quick --out data/quick.h5 --force
+	$(VENV)/bin/latentbench info data/quick.h5
+	$(VENV)/bin/latentbench compare --data data/quick.h5 --preset quick --out results/quick --force
+
+test: install
+	$(VENV)/bin/pytest
+
+lint: install
+	$(VENV)/bin/ruff check src tests bench
+	$(VENV)/bin/ruff format --check src tests bench
+
+format: install
+	$(VENV)/bin/ruff format src tests bench
+	$(VENV)/bin/ruff check --fix src tests bench
+
+type: install
+	$(VENV)/bin/mypy src/latentbench
+
+bench: install
+	$(PY) bench/render.py
+	$(PY) bench/filter.py
+	$(PY) bench/compare_scale.py
+
+results: install
+	$(VENV)/bin/latentbench collect --preset standard --out data/standard.h5
+	$(VENV)/bin/latentbench compare --data data/standard.h5 --preset standard --methods all --seeds 0,1,2 --jobs 2 --out results/standard --resume
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -1,0 +1,337 @@
+"""The `latentbench` command line: a thin Typer layer over the library.
+
+Errors become one line on stderr and an exit status (2 bad usage or input, 1 a failure during
+work, 130 interrupted); tracebacks only with --debug.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from latentbench.errors import LatentbenchError, UsageError
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Benchmark of state estimators that see CartPole-v1 only through images.",
+)
+train_app = typer.Typer(no_args_is_help=True, help="Train one estimator and save a checkpoint.")
+app.add_typer(train_app, name="train")
+console = Console()
+err_console = Console(stderr=True)
+
+
+@app.callback()
+def _root(
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors.")] = False,
+) -> None:
+    if debug:
+        os.environ["LATENTBENCH_DEBUG"] = "1"
+
+
+def _progress_collect() -> tuple[Any, Any]:
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeRemainingColumn,
+    )
+
+    prog = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=console,
+    )
+    tasks: dict[str, Any] = {}
+
+    def update(what: str, done: int, total: int) -> None:
+        if what not in tasks:
+            tasks[what] = prog.add_task(f"{what:>8}", total=total)
+        prog.update(tasks[what], completed=done)
+
+    return prog, update
+
+
+@app.command()
+def collect(
+    out: Annotated[Path, typer.Option("--out", help="Dataset file to write (HDF5).")],
+    preset: Annotated[str, typer.Option(help="quick or standard; flags override it.")] = "quick",
+    seed: Annotated[int | None, typer.Option(help="Base seed.")] = None,
+    episodes: Annotated[int | None, typer.Option(help="Number of episodes.")] = None,
+    max_steps: Annotated[int | None, typer.Option(help="Truncate episodes after this.")] = None,
+    policy: Annotated[str | None, typer.Option(help="dqn, lqr or random.")] = None,
+    epsilon: Annotated[float | None, typer.Option(help="Random-action probability.")] = None,
+    init_scale: Annotated[float | None, typer.Option(help="Widen the initial range.")] = None,
+    image_size: Annotated[int | None, typer.Option(help="Frame side in pixels.")] = None,
+    channels: Annotated[int | None, typer.Option(help="1 grayscale or 3 RGB.")] = None,
+    renderer: Annotated[str | None, typer.Option(help="raster or gymnasium.")] = None,
+    view: Annotated[str | None, typer.Option(help="crop or full.")] = None,
+    train_frac: Annotated[float | None, typer.Option(help="Train fraction of episodes.")] = None,
+    val_frac: Annotated[float | None, typer.Option(help="Validation fraction.")] = None,
+    test_frac: Annotated[float | None, typer.Option(help="Test fraction.")] = None,
+    dqn_timesteps: Annotated[int | None, typer.Option(help="DQN training budget.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing file.")] = False,
+) -> None:
+    """Roll out CartPole-v1 under a policy, render frames and write a dataset file."""
+    from latentbench.collect import collect as do_collect
+    from latentbench.policies import POLICIES
+    from latentbench.presets import get_preset, with_overrides
+    from latentbench.render import RENDERERS
+
+    cfg = with_overrides(
+        get_preset(preset).collect,
+        seed=seed,
+        episodes=episodes,
+        max_steps=max_steps,
+        policy=policy,
+        epsilon=epsilon,
+        init_scale=init_scale,
+        image_size=image_size,
+        channels=channels,
+        renderer=renderer,
+        view=view,
+        train_frac=train_frac,
+        val_frac=val_frac,
+        test_frac=test_frac,
+        dqn_timesteps=dqn_timesteps,
+    )
+    cfg.validate()
+    if cfg.policy not in POLICIES:
+        raise UsageError(f"unknown policy {cfg.policy!r}; known policies: {', '.join(POLICIES)}")
+    if cfg.renderer not in RENDERERS:
+        raise UsageError(
+            f"unknown renderer {cfg.renderer!r}; known renderers: {', '.join(RENDERERS)}"
+        )
+    if out.exists() and not force:
+        raise UsageError(f"{out} exists; pass --force to replace it")
+    prog, update = _progress_collect()
+    with prog:
+        res = do_collect(cfg, out, progress=update)
+    console.print(
+        f"wrote [bold]{res.path}[/bold]: {res.n_frames} frames, {res.n_episodes} episodes "
+        f"({', '.join(f'{k} {v}' for k, v in res.split_episodes.items())}), policy "
+        f"{res.policy.get('policy')}, checksum {res.checksum[:12]}"
+    )
+
+
+@app.command()
+def info(path: Annotated[Path, typer.Argument(help="Dataset file.")]) -> None:
+    """Describe a dataset: splits, episode lengths, state ranges, image, checksum status."""
+    import numpy as np
+
+    from latentbench.data import SPLITS, load_dataset
+    from latentbench.render import motion_pixels_per_std
+
+    ds = load_dataset(path)
+    a = ds.attrs
+    lengths = ds.episode_lengths()
+    console.print(f"[bold]{path}[/bold]  checksum OK ({ds.checksum[:16]})")
+    console.print(
+        f"frames {len(ds.images)}, episodes {ds.n_episodes} ("
+        + ", ".join(f"{s} {int((ds.episode_split == i).sum())}" for i, s in enumerate(SPLITS))
+        + f"); episode length min {lengths.min()}, mean {lengths.mean():.1f}, max {lengths.max()}"
+    )
+    pol = a.get("policy", {})
+    pol_text = ", ".join(f"{k}={v}" for k, v in pol.items()) if isinstance(pol, dict) else pol
+    view = a.get("view", {})
+    view_name = view.get("name", "?") if isinstance(view, dict) else view
+    console.print(
+        f"image {a['image_size']}x{a['image_size']}x{a['channels']}, renderer "
+        f"{a.get('renderer')}, view {view_name}; policy {pol_text}; env {a.get('env_id')} "
+        f"(gymnasium {a.get('gymnasium_version')}), dt {a.get('dt')} s, seed {a.get('seed')}"
+    )
+    std = ds.states.std(axis=0)
+    px = motion_pixels_per_std(std, image_size=int(a["image_size"]), view=str(view_name))
+    table = Table("state", "min", "max", "std", "image px per std")
+    for i, name in enumerate(("x", "x_dot", "theta", "theta_dot")):
+        col = ds.states[:, i]
+        table.add_row(name, f"{col.min():.4f}", f"{col.max():.4f}", f"{std[i]:.4f}", f"{px[i]:.2f}")
+    console.print(table)
+    del np
+
+
+@app.command(name="list")
+def list_cmd() -> None:
+    """Show the estimators (with parameters and defaults) and the presets."""
+    from latentbench.presets import PRESETS
+    from latentbench.registry import available, get_class
+
+    table = Table("method", "parameters (default)", "description", show_lines=True)
+    for name, path in available().items():
+        try:
+            cls = get_class(name)
+        except UsageError as exc:
+            table.add_row(name, "", f"[red]{exc}[/red]")
+            continue
+        params = "\n".join(f"{k}={s.default!r}  {s.help}" for k, s in cls.params.items())
+        note = " (sees true states: oracle)" if cls.needs_states else ""
+        table.add_row(name, params or "-", (cls.description or path) + note)
+    console.print(table)
+    ptable = Table("preset", "description", "episodes", "max steps", "image", "eval length")
+    for p in PRESETS.values():
+        c = p.collect
+        ptable.add_row(
+            p.name,
+            p.description,
+            str(c.episodes),
+            str(c.max_steps),
+            f"{c.image_size}x{c.image_size}x{c.channels}",
+            str(p.compare.eval_length),
+        )
+    console.print(ptable)
+
+
+def _parse_seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise UsageError(f"--seeds takes comma-separated integers, got {text!r}") from None
+    if not seeds:
+        raise UsageError("--seeds needs at least one seed")
+    return sorted(set(seeds), key=seeds.index)
+
+
+def _parse_checkpoints(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        name, eq, path = item.partition("=")
+        if not eq or not name or not path:
+            raise UsageError(f"--checkpoint takes NAME=PATH, got {item!r}")
+        if not Path(path).is_file():
+            raise UsageError(f"--checkpoint {name}: no such file {path}")
+        out[name] = str(Path(path).resolve())
+    return out
+
+
+def _print_summary(summary: Any) -> None:
+    from latentbench.results import headline_rows
+
+    header, rows = headline_rows(summary)
+    table = Table(*header, title="mean ± std across seeds (test split, probe fitted on train)")
+    for r in rows:
+        table.add_row(*r)
+    console.print(table)
+
+
+@app.command()
+def compare(
+    data: Annotated[Path, typer.Option("--data", help="Dataset file.")],
+    out: Annotated[Path, typer.Option("--out", help="Results folder.")],
+    methods: Annotated[
+        str | None,
+        typer.Option(help="all, or run labels: 'ekf[measure=full],nfpf[particles=100|1000]'."),
+    ] = None,
+    config: Annotated[Path | None, typer.Option("--config", help="TOML grid file.")] = None,
+    seeds: Annotated[str, typer.Option(help="Comma-separated replicate seeds.")] = "0",
+    preset: Annotated[str, typer.Option(help="Preset of compare settings.")] = "quick",
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    jobs: Annotated[int, typer.Option(help="Parallel local jobs.")] = 1,
+    backend: Annotated[str, typer.Option(help="auto, sequential, loky, dask or ray.")] = "auto",
+    address: Annotated[str | None, typer.Option(help="Cluster address for dask/ray.")] = None,
+    checkpoint: Annotated[
+        list[str] | None, typer.Option(help="NAME=PATH: use a trained checkpoint.")
+    ] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Redo only missing runs.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Replace the folder's results.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress display.")] = False,
+) -> None:
+    """Run methods x parameters x seeds on a dataset; write runs.csv, summary and plots."""
+    from latentbench.compare import run_compare
+    from latentbench.presets import get_preset
+    from latentbench.registry import load_grid_toml, parse_methods
+
+    p = get_preset(preset)
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UsageError("--device cuda: no CUDA device is available to torch")
+    elif device != "cpu":
+        raise UsageError(f"--device must be cpu or cuda, got {device!r}")
+    if config is not None and methods is not None:
+        raise UsageError("give either --methods or --config, not both")
+    specs = load_grid_toml(config) if config is not None else parse_methods(methods or "all")
+    res = run_compare(
+        data=data,
+        specs=specs,
+        seeds=_parse_seeds(seeds),
+        out=out,
+        preset=p,
+        device=device,
+        jobs=jobs,
+        backend=backend,
+        address=address,
+        resume=resume,
+        force=force,
+        checkpoints=_parse_checkpoints(checkpoint or []),
+        progress=not quiet,
+    )
+    _print_summary(res.summary)
+    console.print(
+        f"wrote {out}/runs.csv, summary.csv, summary.md, plots/ "
+        f"({res.n_computed} runs computed, {res.n_reused} reused)"
+    )
+    failed = res.runs[res.runs["status"] == "error"]
+    if len(failed):
+        for _, r in failed.iterrows():
+            err_console.print(f"run failed: {r['method_label']} seed {r['seed']}: {r['reason']}")
+        raise typer.Exit(1)
+
+
+@app.command()
+def report(
+    csv: Annotated[Path, typer.Argument(help="A runs.csv written by compare.")],
+    out: Annotated[Path | None, typer.Option(help="Folder for the outputs.")] = None,
+) -> None:
+    """Re-render summary.csv, summary.md and plots from a results CSV."""
+    from latentbench.compare import report as do_report
+
+    _print_summary(do_report(csv, out))
+
+
+def main() -> None:
+    """Console-script entry point: run the app and map errors to exit statuses."""
+    import click
+
+    from latentbench import train_cli  # noqa: F401  (registers `train` subcommands)
+
+    debug = "--debug" in sys.argv[1:] or bool(os.environ.get("LATENTBENCH_DEBUG"))
+    try:
+        app(standalone_mode=False)
+    except LatentbenchError as exc:
+        if debug:
+            raise
+        err_console.print(f"error: {exc}", markup=False, highlight=False)
+        sys.exit(exc.exit_code)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except (KeyboardInterrupt, click.exceptions.Abort):
+        err_console.print("interrupted: finished runs are stored; rerun with --resume to continue")
+        sys.exit(130)
+    except Exception as exc:  # a bug: still one line unless --debug
+        if debug:
+            raise
+        msg = str(exc).splitlines()[0] if str(exc) else ""
+        err_console.print(
+            f"error: {type(exc).__name__}: {msg} (rerun with --debug for details)",
+            markup=False,
+            highlight=False,
+        )
+        sys.exit(1)
+    sys.exit(0)

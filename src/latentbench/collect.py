@@ -1,0 +1,177 @@
+"""`latentbench collect`: roll out CartPole-v1 under a policy, render the frames, write a dataset.
+
+Physics is gymnasium's own `env.step`; the recorded states are its internal float64 state, so
+replaying an episode's actions from its first state reproduces every later state exactly. An
+episode ends when gymnasium terminates it, after `max_steps` steps, or when the next state would
+take the cart or pole out of the rendered view (so every frame shows the whole scene).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from latentbench import __version__
+from latentbench.data import SPLITS, write_dataset
+from latentbench.envs.cartpole import ENV_ID, PARAMS, make_env
+from latentbench.presets import CollectConfig
+
+__all__ = ["CollectResult", "rollout", "assign_splits", "collect"]
+
+ProgressFn = Callable[[str, int, int], None]
+
+
+@dataclass
+class CollectResult:
+    """What `collect` wrote."""
+
+    path: Path
+    checksum: str
+    n_frames: int
+    n_episodes: int
+    split_episodes: dict[str, int]
+    policy: dict[str, str | int | float]
+
+
+def rollout(
+    cfg: CollectConfig, *, cache_dir: Path | None = None, progress: ProgressFn | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, str | int | float]]:
+    """Run the episodes of `cfg` through gymnasium.
+
+    Returns:
+        arrays states (F, 4) float64, actions (F,) int64 (-1 on each episode's last frame),
+        episode (F,) int64, step (F,) int64; and the policy's description.
+    """
+    import gymnasium as gym
+
+    from latentbench.policies import make_policy
+    from latentbench.render import in_view
+
+    policy = make_policy(
+        cfg.policy,
+        epsilon=cfg.epsilon,
+        seed=cfg.seed,
+        cache_dir=cache_dir,
+        dqn_timesteps=cfg.dqn_timesteps,
+        progress=False,
+    )
+    seeds = np.random.SeedSequence(cfg.seed)
+    env_seq, act_seq = seeds.spawn(2)
+    act_rng = np.random.default_rng(act_seq)
+    reset_seeds = env_seq.generate_state(cfg.episodes, dtype=np.uint32)
+    env = make_env()
+    bound = 0.05 * cfg.init_scale
+    states, actions, episode, step = [], [], [], []
+    try:
+        for ep in range(cfg.episodes):
+            env.reset(seed=int(reset_seeds[ep]), options={"low": -bound, "high": bound})
+            s = np.array(env.unwrapped.state, dtype=np.float64)
+            ep_states, ep_actions = [s], []
+            for _ in range(cfg.max_steps):
+                a = int(policy.act(s, act_rng))
+                _, _, terminated, truncated, _ = env.step(a)
+                nxt = np.array(env.unwrapped.state, dtype=np.float64)
+                if not in_view(nxt[None], cfg.view)[0]:
+                    break
+                ep_actions.append(a)
+                ep_states.append(nxt)
+                s = nxt
+                if terminated or truncated:
+                    break
+            ep_actions.append(-1)
+            n = len(ep_states)
+            states.append(np.stack(ep_states))
+            actions.append(np.asarray(ep_actions, dtype=np.int64))
+            episode.append(np.full(n, ep, dtype=np.int64))
+            step.append(np.arange(n, dtype=np.int64))
+            if progress is not None:
+                progress("episodes", ep + 1, cfg.episodes)
+    finally:
+        env.close()
+    del gym
+    arrays = {
+        "states": np.concatenate(states),
+        "actions": np.concatenate(actions),
+        "episode": np.concatenate(episode),
+        "step": np.concatenate(step),
+    }
+    return arrays, policy.describe()
+
+
+def assign_splits(n_episodes: int, cfg: CollectConfig) -> np.ndarray:
+    """Seeded split of episodes into train/val/test: (E,) int8 codes into SPLITS.
+
+    Each split gets at least one episode; the sizes follow the fractions otherwise.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 7]))
+    n_val = max(1, round(cfg.val_frac * n_episodes))
+    n_test = max(1, round(cfg.test_frac * n_episodes))
+    n_train = n_episodes - n_val - n_test
+    if n_train < 1:
+        from latentbench.errors import UsageError
+
+        raise UsageError(f"{n_episodes} episodes are too few for three splits")
+    codes = np.array([0] * n_train + [1] * n_val + [2] * n_test, dtype=np.int8)
+    return codes[rng.permutation(n_episodes)]
+
+
+def collect(cfg: CollectConfig, out: Path, *, progress: ProgressFn | None = None) -> CollectResult:
+    """Collect, render and write the dataset of `cfg` to `out` (atomically)."""
+    import gymnasium
+
+    from latentbench.render import VIEWS, render
+
+    cfg.validate()
+    if cfg.view not in VIEWS:
+        from latentbench.errors import UsageError
+
+        raise UsageError(f"unknown view {cfg.view!r}; known views: {', '.join(VIEWS)}")
+    cache_dir = out.parent / ".latentbench-agents"
+    arrays, policy = rollout(cfg, cache_dir=cache_dir, progress=progress)
+    n = len(arrays["states"])
+    done = 0
+
+    def _tick(k: int) -> None:
+        nonlocal done
+        done += k
+        if progress is not None:
+            progress("frames", done, n)
+
+    arrays["images"] = render(
+        arrays["states"],
+        image_size=cfg.image_size,
+        channels=cfg.channels,
+        view=cfg.view,
+        renderer=cfg.renderer,
+        progress=_tick,
+    )
+    arrays["episode_split"] = assign_splits(int(arrays["episode"][-1]) + 1, cfg)
+    attrs = {
+        "env_id": ENV_ID,
+        "gymnasium_version": gymnasium.__version__,
+        "latentbench_version": __version__,
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "seed": cfg.seed,
+        "policy": policy,
+        "collect_config": asdict(cfg),
+        "image_size": cfg.image_size,
+        "channels": cfg.channels,
+        "renderer": cfg.renderer,
+        "view": asdict(VIEWS[cfg.view]) | {"name": cfg.view},
+        "dt": PARAMS.tau,
+        "state_names": "x,x_dot,theta,theta_dot",
+    }
+    digest = write_dataset(out, arrays, attrs)
+    codes = arrays["episode_split"]
+    return CollectResult(
+        path=out,
+        checksum=digest,
+        n_frames=n,
+        n_episodes=len(codes),
+        split_episodes={s: int((codes == i).sum()) for i, s in enumerate(SPLITS)},
+        policy=policy,
+    )

@@ -1,0 +1,242 @@
+"""`latentbench compare`: build the grid, run what is missing, write CSVs, tables and plots.
+
+The output folder holds one experiment: `experiment.json` (dataset checksum and the grid's run
+ids), `runs/<run_id>.json` per finished run, then `runs.csv`, `summary.csv`, `summary.md` and
+`plots/`. `--resume` redoes only the runs without a stored ok/skipped result (failed runs are
+retried, finished ones never recomputed); a folder holding a different experiment is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from latentbench.backends import run_all, threads_per_job
+from latentbench.errors import UsageError
+from latentbench.io import atomic_write_text
+from latentbench.presets import Preset
+from latentbench.registry import MethodSpec
+from latentbench.results import runs_frame, write_runs_csv, write_summary
+from latentbench.runner import CompareContext, RunSpec, build_grid, load_run, store_run
+
+__all__ = ["CompareOutcome", "run_compare", "report"]
+
+MANIFEST = "experiment.json"
+
+
+@dataclass
+class CompareOutcome:
+    """What a compare produced."""
+
+    runs: pd.DataFrame
+    summary: pd.DataFrame
+    n_computed: int
+    n_reused: int
+
+
+def _manifest(checksum: str, runs: list[RunSpec], preset: Preset) -> dict[str, Any]:
+    return {
+        "dataset_checksum": checksum,
+        "preset": preset.name,
+        "eval_length": preset.compare.eval_length,
+        "burn_in": preset.compare.burn_in,
+        "runs": sorted(r.run_id for r in runs),
+    }
+
+
+def _prepare_out(out: Path, manifest: dict[str, Any], *, resume: bool, force: bool) -> None:
+    """Check the output folder may receive this experiment (UsageError otherwise)."""
+    path = out / MANIFEST
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            raise UsageError(f"{path}: unreadable experiment manifest; use another --out") from None
+        same = {k: old.get(k) for k in manifest} == manifest
+        if force:
+            for name in ("runs", "plots"):
+                shutil.rmtree(out / name, ignore_errors=True)
+            for name in ("runs.csv", "summary.csv", "summary.md"):
+                (out / name).unlink(missing_ok=True)
+        elif not same:
+            what = (
+                "dataset checksum"
+                if old.get("dataset_checksum") != manifest["dataset_checksum"]
+                else "grid or settings"
+            )
+            raise UsageError(
+                f"{out} holds a different experiment ({what} differ); choose another --out "
+                "or pass --force to replace it"
+            )
+        elif not resume:
+            raise UsageError(
+                f"{out} already holds this experiment; pass --resume to finish it or --force to "
+                "recompute everything"
+            )
+    elif out.exists() and any(out.iterdir()) and not force:
+        raise UsageError(
+            f"{out} is not empty and holds no latentbench experiment; use another --out"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+
+
+def run_compare(
+    *,
+    data: Path,
+    specs: list[MethodSpec],
+    seeds: list[int],
+    out: Path,
+    preset: Preset,
+    device: str = "cpu",
+    jobs: int = 1,
+    backend: str = "auto",
+    address: str | None = None,
+    resume: bool = False,
+    force: bool = False,
+    checkpoints: dict[str, str] | None = None,
+    progress: bool = True,
+) -> CompareOutcome:
+    """Run the grid methods x seeds on `data` into `out` (see module docstring)."""
+    from latentbench.data import load_dataset
+
+    if jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {jobs}")
+    if not seeds:
+        raise UsageError("--seeds needs at least one seed")
+    ds = load_dataset(data)
+    runs = build_grid(specs, seeds, ds.checksum, preset.compare.method_params)
+    _prepare_out(out, _manifest(ds.checksum, runs, preset), resume=resume, force=force)
+    stored: dict[str, dict[str, Any]] = {}
+    for r in runs:
+        row = load_run(out / "runs" / f"{r.run_id}.json")
+        if row is not None and row.get("status") in ("ok", "skipped"):
+            stored[r.run_id] = row
+    todo = [r for r in runs if r.run_id not in stored]
+    parallel = backend in ("loky", "dask", "ray") or (backend == "auto" and jobs > 1)
+    ctx = CompareContext(
+        dataset_path=str(Path(data).resolve()),
+        dataset_checksum=ds.checksum,
+        out_dir=str(out),
+        eval_length=preset.compare.eval_length,
+        burn_in=preset.compare.burn_in,
+        probe_segments=preset.compare.probe_segments,
+        device=device,
+        torch_threads=threads_per_job(jobs) if parallel else 0,
+        checkpoints=dict(checkpoints or {}),
+    )
+    del ds
+    with _GridProgress(len(runs), len(stored), enabled=progress) as bar:
+
+        def on_start(spec: RunSpec) -> None:
+            bar.started(spec)
+
+        def on_done(spec: RunSpec, row: dict[str, Any], traj: dict[str, Any]) -> None:
+            store_run(row, traj, out)
+            stored[spec.run_id] = row
+            bar.finished(spec, row)
+
+        run_all(
+            todo,
+            ctx,
+            backend=backend,
+            jobs=jobs,
+            address=address,
+            on_start=on_start,
+            on_done=on_done,
+        )
+    df = runs_frame([stored[r.run_id] for r in runs if r.run_id in stored])
+    summary = write_outputs(df, out)
+    return CompareOutcome(df, summary, n_computed=len(todo), n_reused=len(runs) - len(todo))
+
+
+def write_outputs(df: pd.DataFrame, out: Path) -> pd.DataFrame:
+    """runs.csv, summary.csv, summary.md and plots/ from the per-run frame."""
+    from latentbench.plots import write_plots
+
+    write_runs_csv(df, out / "runs.csv")
+    summary = write_summary(df, out)
+    write_plots(df, summary, out)
+    return summary
+
+
+def report(csv: Path, out: Path | None = None) -> pd.DataFrame:
+    """Re-render summary.csv, summary.md and plots from a runs CSV (into its folder by default)."""
+    from latentbench.plots import write_plots
+    from latentbench.results import read_runs_csv
+
+    df = read_runs_csv(csv)
+    target = out or csv.parent
+    summary = write_summary(df, target)
+    write_plots(df, summary, target if (target / "runs").exists() else csv.parent)
+    return summary
+
+
+class _GridProgress:
+    """A rich progress line across the grid: done, running, failed, time left."""
+
+    def __init__(self, total: int, done: int, *, enabled: bool) -> None:
+        self.total, self.done, self.failed, self.running = total, done, 0, 0
+        self.enabled = enabled
+        self._t0 = time.perf_counter()
+        self._progress: Any = None
+
+    def __enter__(self) -> _GridProgress:
+        if self.enabled:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self._progress = Progress(
+                TextColumn("[bold]runs"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[status]}"),
+                TimeElapsedColumn(),
+                TextColumn("left"),
+                TimeRemainingColumn(),
+                transient=False,
+            )
+            self._progress.__enter__()
+            self._task = self._progress.add_task(
+                "runs", total=self.total, completed=self.done, status=self._status()
+            )
+        return self
+
+    def _status(self) -> str:
+        return f"running {self.running}, failed {self.failed}"
+
+    def started(self, spec: RunSpec) -> None:
+        self.running += 1
+        self._update(f"{spec.label} seed {spec.replicate}")
+
+    def finished(self, spec: RunSpec, row: dict[str, Any]) -> None:
+        self.running = max(0, self.running - 1)
+        self.done += 1
+        if row.get("status") == "error":
+            self.failed += 1
+            if self._progress is not None:
+                self._progress.console.print(
+                    f"[red]run failed[/red] {spec.label} seed {spec.replicate}: {row['reason']}"
+                )
+        self._update("")
+
+    def _update(self, current: str) -> None:
+        if self._progress is not None:
+            status = self._status() + (f" | {current}" if current else "")
+            self._progress.update(self._task, completed=self.done, status=status)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.__exit__(*exc)

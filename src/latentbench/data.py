@@ -1,0 +1,368 @@
+"""The dataset file (DESIGN.md section 3): write, read, validate, and batches for estimators.
+
+One HDF5 file per dataset. Frames of an episode are contiguous and in order; splits are by
+episode. The content checksum (sha256) covers images, states, actions, episode, step and
+episode_split, so a flipped byte anywhere in the data or a changed split is caught on load.
+
+Everything an estimator reads comes through `SplitData`: frames as uint8 tensors (moved to the
+model's device by the estimator), controls u_t in {-1, +1} (0 after an episode's last frame),
+and true states only when the harness allows it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from latentbench.errors import DatasetError
+from latentbench.estimators.base import Observations
+from latentbench.io import atomic_path
+
+__all__ = [
+    "FORMAT_VERSION",
+    "SPLITS",
+    "Dataset",
+    "SplitData",
+    "checksum",
+    "write_dataset",
+    "load_dataset",
+    "actions_to_controls",
+]
+
+FORMAT_VERSION = 1
+SPLITS = ("train", "val", "test")
+_ARRAYS = {
+    "images": np.uint8,
+    "states": np.float64,
+    "actions": np.int64,
+    "episode": np.int64,
+    "step": np.int64,
+    "episode_split": np.int8,
+}
+
+
+def checksum(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 (hex) over the content arrays in a fixed order, dtype and byte order.
+
+    Arguments:
+        arrays: images, states, actions, episode, step, episode_split (any extra keys ignored).
+    """
+    h = hashlib.sha256()
+    for name, dtype in _ARRAYS.items():
+        a = np.ascontiguousarray(arrays[name], dtype=np.dtype(dtype).newbyteorder("<"))
+        h.update(name.encode())
+        h.update(np.asarray(a.shape, dtype="<i8").tobytes())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def actions_to_controls(actions: np.ndarray) -> np.ndarray:
+    """Map actions (F,) in {0, 1, -1 = none} to controls (F, 1) float32 in {-1, +1, 0}."""
+    u = np.where(actions < 0, 0.0, 2.0 * actions - 1.0).astype(np.float32)
+    return u[:, None]
+
+
+def write_dataset(path: str | Path, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> str:
+    """Validate `arrays`, then write them and `attrs` atomically to `path`; return the checksum.
+
+    Arguments:
+        arrays: images (F, H, W, C) uint8, states (F, 4) float64, actions (F,) int64,
+            episode (F,) int64, step (F,) int64, episode_split (E,) int8 codes into SPLITS.
+        attrs: JSON-serializable metadata; dict values are stored as JSON strings.
+    """
+    arrays = {k: np.asarray(arrays[k], dtype=v) for k, v in _ARRAYS.items()}
+    _check_arrays(arrays, Path(path))
+    digest = checksum(arrays)
+    import h5py
+
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w", track_order=True) as f:
+            for name, a in arrays.items():
+                if name == "images":
+                    chunk = (min(len(a), 256), *a.shape[1:]) if len(a) else None
+                    f.create_dataset(
+                        name,
+                        data=a,
+                        chunks=chunk,
+                        compression="gzip",
+                        compression_opts=4,
+                        shuffle=True,
+                    )
+                else:
+                    f.create_dataset(name, data=a)
+            for key, value in attrs.items():
+                f.attrs[key] = json.dumps(value) if isinstance(value, dict | list) else value
+            f.attrs["format_version"] = FORMAT_VERSION
+            f.attrs["split_names"] = ",".join(SPLITS)
+            f.attrs["checksum"] = digest
+    return digest
+
+
+def _check_arrays(a: dict[str, np.ndarray], path: Path) -> None:
+    """Raise DatasetError naming the first inconsistency in the content arrays."""
+    where = f"{path}: "
+    n = len(a["images"])
+    if a["images"].ndim != 4 or a["images"].shape[3] not in (1, 3):
+        raise DatasetError(where + f"images must be (frames, H, W, 1|3), got {a['images'].shape}")
+    if n == 0:
+        raise DatasetError(where + "dataset has no frames")
+    if a["states"].shape != (n, 4):
+        raise DatasetError(where + f"states must be ({n}, 4), got {a['states'].shape}")
+    for name in ("actions", "episode", "step"):
+        if a[name].shape != (n,):
+            raise DatasetError(where + f"{name} must be ({n},), got {a[name].shape}")
+    if not np.isfinite(a["states"]).all():
+        raise DatasetError(where + "states contain NaN or inf")
+    ep, st, act = a["episode"], a["step"], a["actions"]
+    if ep[0] != 0 or np.any(np.diff(ep) < 0) or np.any(np.diff(ep) > 1):
+        raise DatasetError(where + "episode ids must start at 0 and be contiguous and increasing")
+    n_ep = int(ep[-1]) + 1
+    starts = np.r_[0, np.flatnonzero(np.diff(ep)) + 1]
+    lengths = np.diff(np.r_[starts, n])
+    expected_step = np.arange(n) - np.repeat(starts, lengths)
+    if not np.array_equal(st, expected_step):
+        raise DatasetError(where + "step must count 0, 1, ... within each episode")
+    last = np.zeros(n, dtype=bool)
+    last[starts[1:] - 1] = True
+    last[-1] = True
+    if np.any(act[last] != -1) or np.any((act[~last] != 0) & (act[~last] != 1)):
+        raise DatasetError(where + "actions must be 0/1, and -1 on each episode's last frame")
+    sp = a["episode_split"]
+    if sp.shape != (n_ep,):
+        raise DatasetError(where + f"episode_split must have one code per episode ({n_ep})")
+    if np.any((sp < 0) | (sp >= len(SPLITS))):
+        raise DatasetError(where + "episode_split codes must be 0 (train), 1 (val) or 2 (test)")
+
+
+@dataclass
+class SplitData:
+    """The frames of one split, concatenated episode after episode.
+
+    Attributes:
+        images: (F, C, H, W) uint8.
+        controls: (F, 1) float32, u_t applied after frame t (0 after an episode's last frame).
+        lengths: (E,) int64 episode lengths (frames), in file order.
+        states: (F, 4) float64 true states, or None when the harness withholds them.
+    """
+
+    images: Tensor
+    controls: Tensor
+    lengths: Tensor
+    states: Tensor | None = None
+    name: str = ""
+    _starts: Tensor = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._starts = torch.cumsum(self.lengths, 0) - self.lengths
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.lengths.shape[0])
+
+    @property
+    def starts(self) -> Tensor:
+        """(E,) index of each episode's first frame."""
+        return self._starts
+
+    def without_states(self) -> SplitData:
+        """The same split with true states removed."""
+        return SplitData(self.images, self.controls, self.lengths, None, self.name)
+
+    def episode(self, i: int) -> Observations:
+        """Episode i as one trajectory: Observations with N = 1, T = its length."""
+        a, n = int(self._starts[i]), int(self.lengths[i])
+        return self._gather(torch.arange(a, a + n)[None])
+
+    def _gather(self, idx: Tensor) -> Observations:
+        """Observations for frame indices idx (N, T)."""
+        states = None if self.states is None else self.states[idx]
+        return Observations(images=self.images[idx], controls=self.controls[idx], states=states)
+
+    def window_starts(self, length: int, *, generator: torch.Generator | None = None) -> Tensor:
+        """First frames of non-overlapping windows of `length` frames inside episodes.
+
+        With a generator each episode's windows begin at a random offset in [0, length), so
+        successive epochs see different cuts; without one they begin at the episode start.
+        Episodes shorter than `length` give no window.
+
+        Returns:
+            (W,) int64 frame indices, episode order.
+        """
+        if length < 1:
+            raise ValueError("window length must be positive")
+        out = []
+        for a, n in zip(self._starts.tolist(), self.lengths.tolist(), strict=True):
+            if n < length:
+                continue
+            slack = n - length
+            off = 0
+            if generator is not None and slack > 0:
+                off = int(torch.randint(0, min(slack, length - 1) + 1, (1,), generator=generator))
+            out.append(torch.arange(a + off, a + n - length + 1, length))
+        return torch.cat(out) if out else torch.zeros(0, dtype=torch.long)
+
+    def windows(
+        self, length: int, batch_size: int, *, generator: torch.Generator, drop_last: bool = False
+    ) -> Iterator[Observations]:
+        """One epoch of shuffled batches of windows (no window crosses two episodes).
+
+        Yields:
+            Observations with images (B, length, C, H, W) uint8 and controls (B, length, 1).
+        """
+        starts = self.window_starts(length, generator=generator)
+        if len(starts) == 0:
+            raise DatasetError(
+                f"{self.name or 'split'} has no episode of at least {length} frames for windows"
+            )
+        starts = starts[torch.randperm(len(starts), generator=generator)]
+        offsets = torch.arange(length)
+        for i in range(0, len(starts), batch_size):
+            chunk = starts[i : i + batch_size]
+            if drop_last and len(chunk) < batch_size:
+                break
+            yield self._gather(chunk[:, None] + offsets[None])
+
+    def segments(self, length: int) -> Observations:
+        """All non-overlapping windows of `length` frames from each episode's start.
+
+        This is the fixed-length test set: (N, length, ...) with N the number of segments.
+        """
+        starts = self.window_starts(length)
+        if len(starts) == 0:
+            raise DatasetError(f"{self.name or 'split'} has no episode of at least {length} frames")
+        return self._gather(starts[:, None] + torch.arange(length)[None])
+
+
+@dataclass
+class Dataset:
+    """A loaded, validated dataset: numpy arrays plus attributes."""
+
+    path: Path
+    images: np.ndarray  # (F, H, W, C) uint8
+    states: np.ndarray  # (F, 4) float64
+    actions: np.ndarray  # (F,) int64
+    episode: np.ndarray  # (F,) int64
+    step: np.ndarray  # (F,) int64
+    episode_split: np.ndarray  # (E,) int8
+    attrs: dict[str, Any]
+
+    @property
+    def checksum(self) -> str:
+        return str(self.attrs["checksum"])
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.episode_split.shape[0])
+
+    def episode_lengths(self) -> np.ndarray:
+        """(E,) frames per episode."""
+        return np.bincount(self.episode, minlength=self.n_episodes)
+
+    def split(self, name: str) -> SplitData:
+        """Frames of the episodes in split `name` (train, val or test), with true states."""
+        if name not in SPLITS:
+            raise ValueError(f"unknown split {name!r}")
+        code = SPLITS.index(name)
+        eps = np.flatnonzero(self.episode_split == code)
+        mask = np.isin(self.episode, eps)
+        lengths = self.episode_lengths()[eps]
+        images = torch.from_numpy(np.ascontiguousarray(self.images[mask].transpose(0, 3, 1, 2)))
+        return SplitData(
+            images=images,
+            controls=torch.from_numpy(actions_to_controls(self.actions[mask])),
+            lengths=torch.from_numpy(lengths.astype(np.int64)),
+            states=torch.from_numpy(self.states[mask]),
+            name=name,
+        )
+
+
+def load_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
+    """Open, validate and read a dataset file; raise DatasetError saying exactly what is wrong."""
+    p = Path(path)
+    if not p.exists():
+        raise DatasetError(f"{p}: no such dataset file")
+    if not p.is_file():
+        raise DatasetError(f"{p}: not a file")
+    import h5py
+
+    try:
+        f = h5py.File(p, "r")
+    except OSError as exc:
+        raise DatasetError(f"{p}: not a readable HDF5 file ({_short(exc)})") from None
+    try:
+        with f:
+            version = f.attrs.get("format_version")
+            if version is None:
+                raise DatasetError(f"{p}: not a latentbench dataset (no format_version attribute)")
+            if int(version) != FORMAT_VERSION:
+                raise DatasetError(
+                    f"{p}: dataset format version {int(version)}, this latentbench reads "
+                    f"{FORMAT_VERSION}"
+                )
+            missing = [k for k in _ARRAYS if k not in f]
+            if missing:
+                raise DatasetError(f"{p}: missing dataset(s) {', '.join(missing)}")
+            arrays = {}
+            for name, dtype in _ARRAYS.items():
+                ds = f[name]
+                if ds.dtype != np.dtype(dtype):
+                    raise DatasetError(
+                        f"{p}: {name} has dtype {ds.dtype}, expected {np.dtype(dtype)}"
+                    )
+                arrays[name] = ds[()]
+            attrs = {k: _attr(v) for k, v in f.attrs.items()}
+    except DatasetError:
+        raise
+    except (OSError, KeyError, ValueError) as exc:
+        raise DatasetError(f"{p}: corrupt or truncated HDF5 file ({_short(exc)})") from None
+    _check_arrays(arrays, p)
+    stored = attrs.get("checksum")
+    if stored is None:
+        raise DatasetError(f"{p}: no checksum attribute")
+    if verify:
+        actual = checksum(arrays)
+        if actual != stored:
+            raise DatasetError(
+                f"{p}: checksum mismatch (stored {str(stored)[:12]}..., content "
+                f"{actual[:12]}...): the file was modified or is corrupt"
+            )
+    for key in ("image_size", "channels"):
+        if key not in attrs:
+            raise DatasetError(f"{p}: missing attribute {key}")
+    h, w, c = arrays["images"].shape[1:]
+    if (h, w, c) != (int(attrs["image_size"]), int(attrs["image_size"]), int(attrs["channels"])):
+        raise DatasetError(
+            f"{p}: images are {h}x{w}x{c} but attributes say {attrs['image_size']} px, "
+            f"{attrs['channels']} channel(s)"
+        )
+    return Dataset(path=p, attrs=attrs, **arrays)
+
+
+def _attr(v: Any) -> Any:
+    """Decode an HDF5 attribute: bytes to str, numpy scalars to Python, JSON strings to dicts."""
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, str) and v[:1] in "[{":
+        try:
+            return json.loads(v)
+        except json.JSONDecodeError:
+            return v
+    return v
+
+
+def _short(exc: BaseException) -> str:
+    return str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__

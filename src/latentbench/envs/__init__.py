@@ -1,0 +1,1 @@
+"""Environments: CartPole-v1 construction and its physics as array functions."""

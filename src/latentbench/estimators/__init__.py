@@ -1,0 +1,1 @@
+"""Estimators: the interface (`base`) and one module per built-in method."""

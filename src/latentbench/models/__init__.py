@@ -1,0 +1,1 @@
+"""Shared model building blocks: image flows, state-mean decoders, linear dynamics."""

@@ -1,0 +1,117 @@
+"""Figures of a compare: probed trajectories against the truth, and headline bars by method."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from latentbench.io import atomic_path
+
+__all__ = ["plot_trajectory", "plot_bars", "write_plots"]
+
+_DIM_LABELS = ("x [m]", "x_dot [m/s]", "theta [rad]", "theta_dot [rad/s]")
+_DT = 0.02
+
+
+def _savefig(fig: object, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)  # type: ignore[attr-defined]
+
+
+def plot_trajectory(traj: dict[str, np.ndarray], title: str, path: Path) -> None:
+    """Four panels: the probed filtered state (mean, +-2 std band if any) and the true state.
+
+    Arguments:
+        traj: true (T, 4), mean (T, 4) and optionally std (T, 4).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    true, mean = traj["true"], traj["mean"]
+    t = np.arange(len(true)) * _DT
+    fig, axes = plt.subplots(4, 1, figsize=(7, 8), sharex=True)
+    for d, ax in enumerate(axes):
+        ax.plot(t, true[:, d], color="black", lw=1.5, label="true state")
+        ax.plot(t, mean[:, d], color="tab:blue", lw=1.2, label="filtered (probed)")
+        if "std" in traj:
+            s = traj["std"][:, d]
+            ax.fill_between(
+                t,
+                mean[:, d] - 2 * s,
+                mean[:, d] + 2 * s,
+                color="tab:blue",
+                alpha=0.2,
+                lw=0,
+                label="+-2 std",
+            )
+        ax.set_ylabel(_DIM_LABELS[d])
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("time [s] (one test trajectory)")
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def plot_bars(summary: pd.DataFrame, path: Path) -> None:
+    """Bar chart of headline metrics by method label (mean with std error bars)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [
+        ("r2_x", "R2 x"),
+        ("r2_theta", "R2 theta"),
+        ("r2_x_dot", "R2 x_dot"),
+        ("r2_theta_dot", "R2 theta_dot"),
+        ("nrmse", "nRMSE"),
+        ("bpd", "bits/dim"),
+        ("pred_rmse_k10", "10-step pred nRMSE"),
+        ("filter_ms_per_step", "ms / step"),
+    ]
+    panels = [p for p in panels if f"{p[0]}_mean" in summary.columns]
+    labels = summary["method_label"].astype(str).tolist()
+    fig, axes = plt.subplots(2, math.ceil(len(panels) / 2), figsize=(3.2 * len(panels) / 2, 6.5))
+    for ax, (col, title) in zip(np.ravel(axes), panels, strict=False):
+        mean = pd.to_numeric(summary[f"{col}_mean"], errors="coerce").to_numpy(float)
+        std = pd.to_numeric(summary[f"{col}_std"], errors="coerce").to_numpy(float)
+        x = np.arange(len(labels))
+        ax.bar(x, np.nan_to_num(mean), yerr=np.nan_to_num(std), color="tab:blue", capsize=3)
+        for i, m in enumerate(mean):
+            if math.isnan(m):
+                ax.text(i, 0, "n/a", ha="center", va="bottom", fontsize=8)
+        ax.set_xticks(x, labels, rotation=45, ha="right", fontsize=7)
+        ax.set_title(title, fontsize=9)
+    for ax in np.ravel(axes)[len(panels) :]:
+        ax.axis("off")
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def write_plots(df: pd.DataFrame, summary: pd.DataFrame, out_dir: Path) -> list[Path]:
+    """Write plots/<label>.png (first ok run of each label) and plots/metrics.png."""
+    written = []
+    plots = out_dir / "plots"
+    runs = out_dir / "runs"
+    ok = df[df["status"] == "ok"].sort_values(["method_label", "seed"])
+    for label, g in ok.groupby("method_label", sort=True):
+        npz = runs / f"{g.iloc[0]['run_id']}.traj.npz"
+        if not npz.exists():
+            continue
+        with np.load(npz) as f:
+            traj = {k: f[k] for k in f.files}
+        safe = "".join(ch if ch.isalnum() or ch in "-_=." else "_" for ch in str(label))
+        path = plots / f"trajectory_{safe}.png"
+        plot_trajectory(traj, f"{label} (seed {g.iloc[0]['seed']})", path)
+        written.append(path)
+    if len(summary):
+        plot_bars(summary, plots / "metrics.png")
+        written.append(plots / "metrics.png")
+    return written

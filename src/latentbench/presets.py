@@ -1,0 +1,104 @@
+"""Named presets: the dataset a preset collects and the settings `compare` uses on it.
+
+`quick` collects in seconds and trains every method in a few minutes (tests, `make demo`);
+`standard` is what the published results use. Command-line flags override preset values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from latentbench.errors import UsageError
+
+__all__ = ["CollectConfig", "CompareConfig", "Preset", "PRESETS", "get_preset"]
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Settings of `latentbench collect`."""
+
+    seed: int = 0  #: base seed of the environment resets, exploration and split
+    episodes: int = 40  #: number of episodes
+    max_steps: int = 200  #: truncate episodes after this many steps
+    policy: str = "lqr"  #: dqn, lqr or random
+    epsilon: float = 0.3  #: probability of a uniformly random action at each step
+    init_scale: float = 1.0  #: widen gymnasium's initial-state range (+-0.05) by this factor
+    image_size: int = 32  #: frames are image_size x image_size
+    channels: int = 1  #: 1 grayscale or 3 RGB
+    renderer: str = "raster"  #: raster (vectorized, anti-aliased) or gymnasium (env.render)
+    view: str = "crop"  #: which part of the scene the frame shows (see latentbench.render.VIEWS)
+    train_frac: float = 0.7  #: fraction of episodes in the train split
+    val_frac: float = 0.15  #: fraction of episodes in the validation split
+    test_frac: float = 0.15  #: fraction of episodes in the test split
+    dqn_timesteps: int = 50_000  #: training budget of the dqn policy (cached per seed)
+
+    def validate(self) -> None:
+        """Raise UsageError naming the first impossible setting."""
+        for name in ("episodes", "max_steps", "image_size", "dqn_timesteps"):
+            if getattr(self, name) <= 0:
+                raise UsageError(
+                    f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}"
+                )
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise UsageError(f"--epsilon must be in [0, 1], got {self.epsilon}")
+        if self.init_scale <= 0:
+            raise UsageError(f"--init-scale must be positive, got {self.init_scale}")
+        if self.channels not in (1, 3):
+            raise UsageError(f"--channels must be 1 or 3, got {self.channels}")
+        fr = (self.train_frac, self.val_frac, self.test_frac)
+        if min(fr) <= 0 or abs(sum(fr) - 1.0) > 1e-6:
+            raise UsageError(f"split fractions must be positive and sum to 1, got {fr}")
+        if self.episodes < 3:
+            raise UsageError("--episodes must be at least 3 (one per split)")
+
+
+@dataclass(frozen=True)
+class CompareConfig:
+    """Settings of `latentbench compare` that a preset fixes."""
+
+    methods: str = "all"  #: default method list
+    eval_length: int = 50  #: test trajectories are non-overlapping segments of this many frames
+    burn_in: int = 5  #: first steps of each trajectory left out of probe fitting and scoring
+    probe_segments: int = 40  #: at most this many train segments are filtered to fit the probe
+    #: per-method parameter defaults on this preset (flags and --methods override them)
+    method_params: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named preset."""
+
+    name: str
+    description: str
+    collect: CollectConfig
+    compare: CompareConfig
+
+
+PRESETS: dict[str, Preset] = {
+    "quick": Preset(
+        name="quick",
+        description="seconds to collect, minutes to compare: tests and `make demo`",
+        collect=CollectConfig(episodes=40, max_steps=150),
+        compare=CompareConfig(eval_length=50, probe_segments=40, method_params={}),
+    ),
+    "standard": Preset(
+        name="standard",
+        description="the published benchmark: hundreds of episodes",
+        collect=CollectConfig(episodes=300, max_steps=300),
+        compare=CompareConfig(eval_length=100, probe_segments=60, method_params={}),
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    """Look up a preset by name (UsageError listing the known ones)."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise UsageError(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}") from None
+
+
+def with_overrides(cfg: CollectConfig, **overrides: Any) -> CollectConfig:
+    """`cfg` with the non-None overrides applied."""
+    return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})

@@ -1,0 +1,197 @@
+"""Results: the per-run CSV schema (DESIGN.md 6), aggregation across seeds, tables.
+
+`runs.csv` has one row per run with the schema's columns in order, then `p_*` parameter
+columns of the methods present, then method-specific columns. `summary.csv` has mean and std
+across seeds per (method, method_label); `summary.md` is the markdown table of the headline
+columns; `latentbench report` rebuilds all of them from `runs.csv`.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from latentbench.errors import UsageError
+from latentbench.io import atomic_path, atomic_write_text
+
+__all__ = [
+    "ID_COLUMNS",
+    "METRIC_COLUMNS",
+    "HEADLINE",
+    "runs_frame",
+    "write_runs_csv",
+    "read_runs_csv",
+    "aggregate",
+    "markdown_table",
+]
+
+ID_COLUMNS = [
+    "run_id",
+    "run_date",
+    "git_commit",
+    "git_dirty",
+    "latentbench_version",
+    "torch_version",
+    "device",
+    "dataset_path",
+    "dataset_checksum",
+    "n_train_episodes",
+    "n_test_episodes",
+    "method",
+    "method_label",
+]
+TAIL_ID = ["seed", "status", "reason"]
+METRIC_COLUMNS = [
+    "fit_s",
+    "filter_ms_per_step",
+    "peak_mem_mb",
+    "r2_x",
+    "r2_x_dot",
+    "r2_theta",
+    "r2_theta_dot",
+    "rmse_x",
+    "rmse_x_dot",
+    "rmse_theta",
+    "rmse_theta_dot",
+    "nrmse",
+    "state_nll",
+    "coverage90",
+    "bpd",
+    "pred_rmse_k1",
+    "pred_rmse_k10",
+    "pred_rmse_k25",
+    "spectral_radius",
+    "ctrb_rank",
+]
+#: method-specific but common columns placed right after the schema
+EXTRA_COLUMNS = ["run_seed", "particles", "ess_mean"]
+#: (column, header, format) of the headline table
+HEADLINE = [
+    ("r2_x", "R2 x", "{:.3f}"),
+    ("r2_x_dot", "R2 xdot", "{:.3f}"),
+    ("r2_theta", "R2 th", "{:.3f}"),
+    ("r2_theta_dot", "R2 thdot", "{:.3f}"),
+    ("nrmse", "nRMSE", "{:.3f}"),
+    ("state_nll", "NLL", "{:.2f}"),
+    ("coverage90", "cov90", "{:.2f}"),
+    ("bpd", "bits/dim", "{:.3f}"),
+    ("pred_rmse_k10", "pred k10", "{:.3f}"),
+    ("ess_mean", "ESS", "{:.1f}"),
+    ("fit_s", "fit s", "{:.1f}"),
+    ("filter_ms_per_step", "ms/step", "{:.2f}"),
+]
+
+
+def runs_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
+    """Rows to a DataFrame with the schema's column order."""
+    df = pd.DataFrame(rows)
+    for c in ID_COLUMNS + TAIL_ID + METRIC_COLUMNS:
+        if c not in df.columns:
+            df[c] = math.nan
+    params = sorted(c for c in df.columns if c.startswith("p_"))
+    fixed = ID_COLUMNS + params + TAIL_ID + METRIC_COLUMNS + EXTRA_COLUMNS
+    rest = sorted(c for c in df.columns if c not in fixed)
+    cols = [c for c in fixed if c in df.columns] + rest
+    df = df[cols]
+    return df.sort_values(["method", "method_label", "seed"], kind="stable").reset_index(drop=True)
+
+
+def write_runs_csv(df: pd.DataFrame, path: Path) -> None:
+    """Write the per-run CSV atomically."""
+    with atomic_path(path) as tmp:
+        df.to_csv(tmp, index=False, float_format="%.6g")
+
+
+def read_runs_csv(path: Path) -> pd.DataFrame:
+    """Read a per-run CSV and check it has the schema's columns."""
+    if not path.exists():
+        raise UsageError(f"{path}: no such results file")
+    try:
+        df = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{path}: not a readable CSV ({str(exc).splitlines()[0]})") from None
+    missing = [c for c in ID_COLUMNS + TAIL_ID + METRIC_COLUMNS if c not in df.columns]
+    if missing:
+        raise UsageError(f"{path}: not a latentbench runs CSV (missing {', '.join(missing[:5])})")
+    return df
+
+
+def aggregate(df: pd.DataFrame) -> pd.DataFrame:
+    """Mean and std across seeds of each metric, per (method, method_label), ok runs only.
+
+    Returns:
+        one row per method label: method, method_label, p_* values, n_ok, n_failed, then
+        `<metric>_mean` and `<metric>_std` columns.
+    """
+    metric_cols = [c for c in METRIC_COLUMNS + ["ess_mean", "particles"] if c in df.columns]
+    params = [c for c in df.columns if c.startswith("p_")]
+    out = []
+    for (method, label), g in df.groupby(["method", "method_label"], sort=True):
+        ok = g[g["status"] == "ok"]
+        row: dict[str, Any] = {"method": method, "method_label": label}
+        for p in params:
+            vals = g[p].dropna().unique()
+            row[p] = vals[0] if len(vals) == 1 else (math.nan if len(vals) == 0 else "mixed")
+        row["n_ok"] = len(ok)
+        row["n_failed"] = int((g["status"] == "error").sum())
+        for c in metric_cols:
+            v = pd.to_numeric(ok[c], errors="coerce")
+            row[f"{c}_mean"] = float(v.mean()) if v.notna().any() else math.nan
+            row[f"{c}_std"] = float(v.std(ddof=1)) if v.notna().sum() > 1 else math.nan
+        out.append(row)
+    return pd.DataFrame(out)
+
+
+def _cell(mean: float, std: float, fmt: str) -> str:
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "n/a"
+    text = fmt.format(mean)
+    if std is not None and isinstance(std, float) and not math.isnan(std):
+        text += " ± " + fmt.format(std)
+    return text
+
+
+def headline_rows(summary: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
+    """Header and cell texts of the headline table (shared by markdown and rich)."""
+    cols = [(c, h, f) for c, h, f in HEADLINE if f"{c}_mean" in summary.columns]
+    header = ["method", "runs"] + [h for _, h, _ in cols]
+    rows = []
+    for _, r in summary.iterrows():
+        runs = f"{int(r['n_ok'])}" + (f" ({int(r['n_failed'])} failed)" if r["n_failed"] else "")
+        rows.append(
+            [str(r["method_label"]), runs]
+            + [_cell(r[f"{c}_mean"], r[f"{c}_std"], f) for c, _, f in cols]
+        )
+    return header, rows
+
+
+def markdown_table(summary: pd.DataFrame) -> str:
+    """The headline table as GitHub markdown (mean ± std across seeds; n/a where undefined)."""
+    header, rows = headline_rows(summary)
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(df: pd.DataFrame, out_dir: Path) -> pd.DataFrame:
+    """Write summary.csv and summary.md beside runs.csv; return the summary frame."""
+    summary = aggregate(df)
+    with atomic_path(out_dir / "summary.csv") as tmp:
+        summary.to_csv(tmp, index=False, float_format="%.6g")
+    atomic_write_text(out_dir / "summary.md", markdown_table(summary))
+    return summary
+
+
+def failed_runs(df: pd.DataFrame) -> list[tuple[str, str]]:
+    """(label, reason) of the runs that ended in error."""
+    bad = df[df["status"] == "error"]
+    return [(str(r["method_label"]), str(r["reason"])) for _, r in bad.iterrows()]
+
+
+def numeric(values: Any) -> np.ndarray:
+    """Coerce a column to float (NaN for missing)."""
+    return pd.to_numeric(values, errors="coerce").to_numpy(dtype=float)

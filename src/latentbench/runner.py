@@ -1,0 +1,375 @@
+"""The run grid: one job per (method label, parameters, dataset, seed), executed and stored.
+
+A run is identified by its label, resolved parameters, dataset checksum and replicate seed; its
+seed is hashed from that identity, so results do not depend on the order jobs run in
+(DESIGN.md 7). `execute_run` is a top-level function of picklable arguments so any backend
+(sequential, local processes, dask, ray: `latentbench.backends`) can run it; it writes its own
+result file `runs/<run_id>.json` atomically the moment it ends. A run that raises, or yields a
+non-finite output, becomes an error row with the reason; the grid goes on.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import subprocess
+import threading
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from latentbench import __version__
+from latentbench.errors import LatentbenchError, UsageError
+from latentbench.estimators.base import Estimator, FilterOutput, Observations, ParamValue
+from latentbench.io import atomic_path, atomic_write_text
+from latentbench.registry import MethodSpec, format_value, get_class
+
+__all__ = [
+    "RunSpec",
+    "CompareContext",
+    "run_seed",
+    "build_grid",
+    "execute_run",
+    "store_run",
+    "load_run",
+]
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One job of the grid (picklable)."""
+
+    method: str
+    label: str
+    params: dict[str, ParamValue]  # resolved: preset defaults overridden by explicit ones
+    replicate: int  # the user's seed value (--seeds)
+    seed: int  # hashed run seed
+    run_id: str
+
+
+@dataclass(frozen=True)
+class CompareContext:
+    """What every run of one compare needs (picklable)."""
+
+    dataset_path: str
+    dataset_checksum: str
+    out_dir: str
+    eval_length: int = 50
+    burn_in: int = 5
+    probe_segments: int = 40
+    device: str = "cpu"
+    torch_threads: int = 0  # 0 = leave torch's default
+    checkpoints: dict[str, str] = field(default_factory=dict)
+
+
+def run_seed(base_seed: int, label: str, checksum: str, replicate: int) -> int:
+    """Seed hashed from the run's identity (independent of execution order), in [0, 2**31)."""
+    h = hashlib.sha256(f"{base_seed}|{label}|{checksum}|{replicate}".encode()).digest()
+    return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
+
+
+def build_grid(
+    specs: list[MethodSpec],
+    seeds: list[int],
+    checksum: str,
+    method_defaults: dict[str, dict[str, Any]] | None = None,
+) -> list[RunSpec]:
+    """Expand methods x seeds into RunSpecs with resolved parameters and hashed seeds."""
+    method_defaults = method_defaults or {}
+    runs = []
+    for spec in specs:
+        cls = get_class(spec.name)
+        params: dict[str, ParamValue] = {k: s.default for k, s in cls.params.items()}
+        params.update(method_defaults.get(spec.name, {}))
+        params.update(spec.params)
+        for rep in seeds:
+            ident = json.dumps(
+                [
+                    spec.label,
+                    {k: format_value(v) for k, v in sorted(params.items())},
+                    checksum,
+                    rep,
+                ],
+                sort_keys=True,
+            )
+            run_id = hashlib.sha256(ident.encode()).hexdigest()[:16]
+            runs.append(
+                RunSpec(
+                    spec.name,
+                    spec.label,
+                    params,
+                    rep,
+                    run_seed(0, spec.label, checksum, rep),
+                    run_id,
+                )
+            )
+    return runs
+
+
+_DATA_CACHE: dict[str, Any] = {}
+
+
+def _dataset(ctx: CompareContext) -> Any:
+    """Load (once per process) and validate the dataset; check it is the expected one."""
+    from latentbench.data import load_dataset
+
+    ds = _DATA_CACHE.get(ctx.dataset_path)
+    if ds is None:
+        ds = load_dataset(ctx.dataset_path)
+        _DATA_CACHE.clear()
+        _DATA_CACHE[ctx.dataset_path] = ds
+    if ds.checksum != ctx.dataset_checksum:
+        raise UsageError(f"{ctx.dataset_path}: checksum changed since the compare started")
+    return ds
+
+
+class _PeakRSS:
+    """Samples this process's resident memory in a thread; `peak_mb` after `stop()`."""
+
+    def __init__(self, interval: float = 0.05) -> None:
+        import psutil
+
+        self._proc = psutil.Process()
+        self._interval = interval
+        self.peak = self._proc.memory_info().rss
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self._interval):
+            self.peak = max(self.peak, self._proc.memory_info().rss)
+
+    def stop(self) -> float:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self._proc.memory_info().rss)
+        return self.peak / 2**20
+
+
+def _git_info() -> tuple[str, bool | None]:
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(here), "status", "--porcelain", "--", "."],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout
+        return commit, bool(dirty.strip())
+    except (OSError, subprocess.SubprocessError):
+        return "", None
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _seed_all(seed: int) -> None:
+    import random
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _probe_subset(obs: Observations, k: int, seed: int) -> Observations:
+    """At most k trajectories of `obs`, chosen with a seeded generator."""
+    n = obs.n_traj
+    if n <= k:
+        return obs
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randperm(n, generator=g)[:k].sort().values
+    states = None if obs.states is None else obs.states[idx]
+    return Observations(obs.images[idx], obs.controls[idx], states)
+
+
+def _check_output(out: FilterOutput, obs: Observations, what: str) -> None:
+    try:
+        out.validate(obs.n_traj, obs.n_steps)
+    except ValueError as exc:
+        raise RuntimeError(f"{what}: {exc}") from None
+
+
+def _base_row(spec: RunSpec, ctx: CompareContext) -> dict[str, Any]:
+    commit, dirty = _git_info()
+    row: dict[str, Any] = {
+        "run_id": spec.run_id,
+        "run_date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "latentbench_version": __version__,
+        "torch_version": torch.__version__,
+        "device": ctx.device,
+        "dataset_path": ctx.dataset_path,
+        "dataset_checksum": ctx.dataset_checksum,
+        "n_train_episodes": math.nan,
+        "n_test_episodes": math.nan,
+        "method": spec.method,
+        "method_label": spec.label,
+    }
+    for k, v in sorted(spec.params.items()):
+        row[f"p_{k}"] = v
+    row.update({"seed": spec.replicate, "run_seed": spec.seed, "status": "ok", "reason": ""})
+    return row
+
+
+def execute_run(spec: RunSpec, ctx: CompareContext) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Fit, filter and score one run.
+
+    Returns:
+        the CSV row (status ok, error or skipped) and the plot trajectory arrays (empty unless
+        ok). Nothing is written here: the caller stores both with `store_run` as soon as the
+        run ends, wherever it ran.
+    """
+    from latentbench.results import METRIC_COLUMNS
+
+    if ctx.torch_threads > 0:
+        torch.set_num_threads(ctx.torch_threads)
+    row = _base_row(spec, ctx)
+    row.update({c: math.nan for c in METRIC_COLUMNS})
+    traj: dict[str, Any] = {}
+    try:
+        row.update(_run_body(spec, ctx, row, traj))
+    except KeyboardInterrupt:
+        raise
+    except Exception as exc:  # a failed run becomes an error row; the grid goes on
+        row["status"] = "error"
+        row["reason"] = _reason(exc)
+        if os.environ.get("LATENTBENCH_DEBUG"):
+            row["traceback"] = traceback.format_exc()
+        traj.clear()
+    return row, traj
+
+
+def _reason(exc: BaseException) -> str:
+    msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    if isinstance(exc, LatentbenchError):
+        return msg[:300]
+    return f"{type(exc).__name__}: {msg}"[:300]
+
+
+def _run_body(
+    spec: RunSpec, ctx: CompareContext, row: dict[str, Any], traj: dict[str, Any]
+) -> dict[str, Any]:
+    from latentbench.scoring import score, trajectory_for_plot
+
+    ds = _dataset(ctx)
+    cls = get_class(spec.method)
+    est: Estimator = cls(**spec.params)
+    reason = est.skip(dict(ds.attrs))
+    if reason:
+        return {"status": "skipped", "reason": reason}
+    train, val, test = ds.split("train"), ds.split("val"), ds.split("test")
+    row["n_train_episodes"], row["n_test_episodes"] = train.n_episodes, test.n_episodes
+    test_obs = test.segments(ctx.eval_length)
+    probe_obs = _probe_subset(train.segments(ctx.eval_length), ctx.probe_segments, spec.seed)
+    test_states = test_obs.states.numpy()
+    probe_states = probe_obs.states.numpy()
+    if not cls.needs_states:  # the harness enforces: estimators see images and controls only
+        train, val = train.without_states(), val.without_states()
+        test_obs, probe_obs = test_obs.without_states(), probe_obs.without_states()
+
+    _seed_all(spec.seed)
+    mem = _PeakRSS()
+    try:
+        t0 = time.perf_counter()
+        ckpt = ctx.checkpoints.get(spec.method)
+        if ckpt:
+            est.load_checkpoint(Path(ckpt))
+        else:
+            est.fit(train, val, seed=spec.seed, device=ctx.device)
+        _sync(ctx.device)
+        fit_s = time.perf_counter() - t0
+        probe_out = est.filter(probe_obs, seed=spec.seed + 1)
+        _check_output(probe_out, probe_obs, "filter on train segments")
+        _sync(ctx.device)
+        t0 = time.perf_counter()
+        test_out = est.filter(test_obs, seed=spec.seed + 2)
+        _sync(ctx.device)
+        filter_s = time.perf_counter() - t0
+        _check_output(test_out, test_obs, "filter on test segments")
+    finally:
+        peak_mb = mem.stop()
+    n_pixels = int(np.prod(test_obs.images.shape[2:]))
+    metrics, probe = score(
+        probe_out, probe_states, test_out, test_states, burn_in=ctx.burn_in, n_pixels=n_pixels
+    )
+    traj.update(trajectory_for_plot(test_out, test_states, probe))
+    bad = [k for k in ("r2_x", "nrmse") if not math.isfinite(metrics[k])]
+    if bad:
+        raise RuntimeError(f"non-finite metric(s) {', '.join(bad)}")
+    out: dict[str, Any] = dict(metrics)
+    out.update(
+        {
+            "fit_s": fit_s,
+            "filter_ms_per_step": 1000.0 * filter_s / test_obs.n_steps,
+            "peak_mem_mb": peak_mb,
+            "particles": math.nan if test_out.particles is None else test_out.particles.shape[2],
+            "ess_mean": math.nan if test_out.ess is None else float(test_out.ess.float().mean()),
+        }
+    )
+    ab = est.dynamics_matrices()
+    if ab is not None:
+        from latentbench.metrics import controllability_rank, spectral_radius
+
+        a, b = (np.asarray(m, dtype=np.float64) for m in ab)
+        out["spectral_radius"] = spectral_radius(a)
+        out["ctrb_rank"] = controllability_rank(a, b)
+    out.update(est.extra_columns())
+    return out
+
+
+def store_run(row: dict[str, Any], traj: dict[str, Any], out_dir: str | Path) -> None:
+    """Write a finished run: runs/<run_id>.traj.npz (if any), then runs/<run_id>.json.
+
+    The JSON file is written last, so its presence means the run is complete.
+    """
+    runs = Path(out_dir) / "runs"
+    if traj:
+        with atomic_path(runs / f"{row['run_id']}.traj.npz") as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **traj)
+    path = runs / f"{row['run_id']}.json"
+    atomic_write_text(path, json.dumps(_jsonable(row), sort_keys=True, indent=1) + "\n")
+
+
+def _jsonable(row: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for k, v in row.items():
+        if isinstance(v, np.generic):
+            v = v.item()
+        if isinstance(v, float) and not math.isfinite(v):
+            v = None
+        out[k] = v
+    return out
+
+
+def load_run(path: Path) -> dict[str, Any] | None:
+    """A stored run row, or None if the file is unreadable (then the run is redone)."""
+    try:
+        row = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return {k: (math.nan if v is None else v) for k, v in row.items()}
+
+
+def spec_dict(spec: RunSpec) -> dict[str, Any]:
+    """A RunSpec as plain JSON data (for the experiment manifest)."""
+    return asdict(spec)

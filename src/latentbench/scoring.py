@@ -1,0 +1,108 @@
+"""Scoring one run: from the estimator's FilterOutputs to the metric columns (DESIGN.md 5).
+
+Only this module (through `latentbench.metrics`) turns estimator outputs into numbers.
+The probe is fitted on the TRAIN split's filtered means and applied unchanged to the test split.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from latentbench import metrics as M
+from latentbench.estimators.base import FilterOutput
+
+__all__ = ["PRED_STEPS", "score", "trajectory_for_plot"]
+
+PRED_STEPS = (1, 10, 25)
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().to("cpu", torch.float64).numpy()
+
+
+def score(
+    train_out: FilterOutput,
+    train_states: np.ndarray,
+    test_out: FilterOutput,
+    test_states: np.ndarray,
+    *,
+    burn_in: int,
+    n_pixels: int,
+) -> tuple[dict[str, float], M.Probe]:
+    """Metric columns of one run, and the probe fitted on the train outputs.
+
+    Arguments:
+        train_out: filter output on train segments (N_a, T, ...), used only to fit the probe.
+        train_states: (N_a, T, 4) true states of those segments.
+        test_out: filter output on test segments (N_b, T, ...).
+        test_states: (N_b, T, 4) true states of the test segments.
+        burn_in: steps left out at the start of each trajectory.
+        n_pixels: D = C * H * W of a frame, for bits per dimension.
+    """
+    n_a, t_a = train_states.shape[:2]
+    n_b, t_b = test_states.shape[:2]
+    mask_a = M.burn_in_mask(n_a, t_a, burn_in)
+    mask_b = M.burn_in_mask(n_b, t_b, burn_in)
+    z_a = _np(train_out.means)[mask_a]
+    probe = M.fit_probe(z_a, train_states[mask_a])
+    z_b = _np(test_out.means)
+    true_b = test_states[mask_b]
+    pred_b = probe.apply(z_b)[mask_b]
+    row: dict[str, float] = {}
+    r2 = M.r2_per_dim(pred_b, true_b)
+    rmse = M.rmse_per_dim(pred_b, true_b)
+    for i, name in enumerate(M.STATE_NAMES):
+        row[f"r2_{name}"] = float(r2[i])
+        row[f"rmse_{name}"] = float(rmse[i])
+    row["nrmse"] = M.nrmse(pred_b, true_b)
+
+    row["state_nll"], row["coverage90"] = math.nan, math.nan
+    if test_out.particles is not None and test_out.log_weights is not None:
+        parts = probe.apply(_np(test_out.particles))[mask_b]
+        logw = _np(test_out.log_weights)[mask_b]
+        row["state_nll"] = M.state_nll_particles(parts, logw, true_b)
+        row["coverage90"] = M.coverage_particles(parts, logw, true_b)
+    elif test_out.covariances is not None:
+        lin = probe.linear
+        cov = _np(test_out.covariances)[mask_b]
+        cov_s = np.einsum("di,ndk,kj->nij", lin, cov, lin)
+        row["state_nll"] = M.state_nll_gaussian(pred_b, cov_s, true_b)
+        row["coverage90"] = M.coverage_gaussian(pred_b, cov_s, true_b)
+
+    row["bpd"] = math.nan
+    if test_out.log_evidence is not None:
+        row["bpd"] = M.bits_per_dim(_np(test_out.log_evidence), n_steps=t_b, n_dims=n_pixels)
+
+    for k in PRED_STEPS:
+        key = f"pred_rmse_k{k}"
+        row[key] = math.nan
+        if test_out.predict is None or k >= t_b - burn_in:
+            continue
+        pred_z = _np(test_out.predict(k))  # (N, T - k, d): prediction of z_{t+k} from t
+        if pred_z.shape[:2] != (n_b, t_b - k):
+            raise ValueError(f"predict({k}) must return ({n_b}, {t_b - k}, d), got {pred_z.shape}")
+        sel = mask_b[:, : t_b - k]
+        pred_s = probe.apply(pred_z)[sel]
+        row[key] = M.kstep_rmse(pred_s, test_states[:, k:][sel])
+    return row, probe
+
+
+def trajectory_for_plot(
+    out: FilterOutput, states: np.ndarray, probe: M.Probe, i: int = 0
+) -> dict[str, np.ndarray]:
+    """Probed posterior of test trajectory i for the report's trajectory plot.
+
+    Returns:
+        true (T, 4), mean (T, 4) and, where the method has a posterior spread, std (T, 4).
+    """
+    res = {"true": states[i], "mean": probe.apply(_np(out.means[i]))}
+    if out.particles is not None and out.log_weights is not None:
+        _, cov = M.particles_moments(probe.apply(_np(out.particles[i])), _np(out.log_weights[i]))
+        res["std"] = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0, None))
+    elif out.covariances is not None:
+        cov = probe.push_covariance(_np(out.covariances[i]))
+        res["std"] = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0, None))
+    return res
