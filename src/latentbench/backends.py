@@ -14,7 +14,7 @@ from typing import Any
 from latentbench.errors import UsageError
 from latentbench.runner import CompareContext, RunSpec, execute_run
 
-__all__ = ["BACKENDS", "run_all", "threads_per_job"]
+__all__ = ["BACKENDS", "check_backend", "run_all", "threads_per_job"]
 
 BACKENDS = ("auto", "sequential", "loky", "dask", "ray")
 DoneFn = Callable[[RunSpec, dict[str, Any], dict[str, Any]], None]
@@ -35,6 +35,36 @@ def _died_row(spec: RunSpec, ctx: CompareContext, why: str) -> dict[str, Any]:
     return row
 
 
+def check_backend(backend: str, address: str | None) -> None:
+    """Fail early (UsageError) on an unknown backend, a missing extra or an unreachable cluster."""
+    if backend not in BACKENDS:
+        raise UsageError(f"unknown backend {backend!r}; known backends: {', '.join(BACKENDS[1:])}")
+    if backend in ("dask", "ray") and not address:
+        raise UsageError(f"--backend {backend} needs --address HOST:PORT of a running cluster")
+    if backend == "dask":
+        _dask_client(str(address)).close()
+    elif backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise UsageError(
+                "the ray backend needs the ray extra: pip install 'latentbench[ray]'"
+            ) from None
+
+
+def _dask_client(address: str) -> Any:
+    try:
+        from distributed import Client
+    except ImportError:
+        raise UsageError(
+            "the dask backend needs the dask extra: pip install 'latentbench[dask]'"
+        ) from None
+    try:
+        return Client(address, timeout="10s")
+    except (OSError, TimeoutError) as exc:
+        raise UsageError(f"cannot reach the dask scheduler at {address} ({exc})") from None
+
+
 def run_all(
     runs: list[RunSpec],
     ctx: CompareContext,
@@ -48,10 +78,8 @@ def run_all(
     """Execute `runs` on `backend`, calling on_start / on_done per run."""
     if backend == "auto":
         backend = "sequential" if jobs <= 1 else "loky"
-    if backend not in BACKENDS:
-        raise UsageError(f"unknown backend {backend!r}; known backends: {', '.join(BACKENDS[1:])}")
-    if backend in ("dask", "ray") and not address:
-        raise UsageError(f"--backend {backend} needs --address HOST:PORT of a running cluster")
+    if backend not in BACKENDS or (backend in ("dask", "ray") and not address):
+        check_backend(backend, address)
     if backend == "sequential":
         for spec in runs:
             on_start(spec)
@@ -68,54 +96,64 @@ def run_all(
 def _run_loky(
     runs: list[RunSpec], ctx: CompareContext, jobs: int, on_start: StartFn, on_done: DoneFn
 ) -> None:
-    """Local processes through joblib's loky; a dead worker fails only its in-flight runs.
+    """Local processes through joblib's loky; a dead worker fails only the run that killed it.
 
-    When a worker dies, loky marks every in-flight future broken. Those runs are retried once
-    in a fresh pool; a run that was in flight during two deaths becomes an error row.
+    When a worker dies, loky breaks every future in flight, so those runs are only suspects.
+    The grid goes on in a fresh pool; then each suspect is rerun alone, and one that kills its
+    worker alone becomes an error row.
     """
+    suspects = _loky_pool(runs, ctx, jobs, on_start, on_done, alone=False)
+    for spec in suspects:
+        _loky_pool([spec], ctx, 1, on_start, on_done, alone=True)
+
+
+def _loky_pool(
+    runs: list[RunSpec],
+    ctx: CompareContext,
+    jobs: int,
+    on_start: StartFn,
+    on_done: DoneFn,
+    *,
+    alone: bool,
+) -> list[RunSpec]:
+    """Run `runs` in one loky pool; return the runs in flight when a worker died."""
     from concurrent.futures import FIRST_COMPLETED, wait
 
     from joblib.externals.loky import get_reusable_executor
     from joblib.externals.loky.process_executor import BrokenProcessPool, TerminatedWorkerError
 
-    pending = list(runs)
-    strikes: dict[str, int] = {}
-    while pending:
-        ex = get_reusable_executor(max_workers=jobs, reuse=False, kill_workers=True)
-        futures: dict[Any, RunSpec] = {}
-        queue = list(pending)
-        pending = []
-        broken = False
-        try:
-            while queue or futures:
-                while queue and len(futures) < jobs and not broken:
-                    spec = queue.pop(0)
-                    on_start(spec)
-                    futures[ex.submit(execute_run, spec, ctx)] = spec
-                if not futures:
-                    break
-                done, _ = wait(list(futures), return_when=FIRST_COMPLETED)
-                for fut in done:
-                    spec = futures.pop(fut)
-                    try:
-                        row, traj = fut.result()
-                    except (TerminatedWorkerError, BrokenProcessPool):
-                        broken = True
-                        strikes[spec.run_id] = strikes.get(spec.run_id, 0) + 1
-                        if strikes[spec.run_id] >= 2:
-                            on_done(spec, _died_row(spec, ctx, WORKER_DIED), {})
-                        else:
-                            pending.append(spec)
-                        continue
-                    on_done(spec, row, traj)
-                if broken and not futures:
-                    pending.extend(queue)
-                    queue = []
-        except BaseException:
-            ex.shutdown(wait=False, kill_workers=True)
-            raise
-        if not broken:
-            ex.shutdown(wait=True)
+    ex = get_reusable_executor(max_workers=jobs, timeout=30)
+    queue = list(runs)
+    futures: dict[Any, RunSpec] = {}
+    suspects: list[RunSpec] = []
+    broken = False
+    try:
+        while queue or futures:
+            while queue and len(futures) < jobs and not broken:
+                spec = queue.pop(0)
+                on_start(spec)
+                futures[ex.submit(execute_run, spec, ctx)] = spec
+            if not futures:
+                break
+            done, _ = wait(list(futures), return_when=FIRST_COMPLETED)
+            for fut in done:
+                spec = futures.pop(fut)
+                try:
+                    row, traj = fut.result()
+                except (TerminatedWorkerError, BrokenProcessPool):
+                    broken = True
+                    if alone:
+                        on_done(spec, _died_row(spec, ctx, WORKER_DIED), {})
+                    else:
+                        suspects.append(spec)
+                    continue
+                on_done(spec, row, traj)
+    except BaseException:
+        ex.shutdown(wait=False, kill_workers=True)
+        raise
+    if broken and queue:  # never started: carry on in a fresh pool
+        suspects += _loky_pool(queue, ctx, jobs, on_start, on_done, alone=False)
+    return suspects
 
 
 def _run_dask(
@@ -126,18 +164,11 @@ def _run_dask(
     The dataset path and Python environment must be the same on the workers (shared
     filesystem); rows come back to this process, which stores them.
     """
-    try:
-        from distributed import Client, as_completed
-        from distributed.client import FutureCancelledError
-        from distributed.scheduler import KilledWorker
-    except ImportError:
-        raise UsageError(
-            "the dask backend needs the dask extra: pip install 'latentbench[dask]'"
-        ) from None
-    try:
-        client = Client(address, timeout="10s")
-    except (OSError, TimeoutError) as exc:
-        raise UsageError(f"cannot reach the dask scheduler at {address} ({exc})") from None
+    client = _dask_client(address)
+    from distributed import as_completed
+    from distributed.client import FutureCancelledError
+    from distributed.scheduler import KilledWorker
+
     try:
         futures = {}
         for spec in runs:

@@ -28,7 +28,6 @@ app = typer.Typer(
 train_app = typer.Typer(no_args_is_help=True, help="Train one estimator and save a checkpoint.")
 app.add_typer(train_app, name="train")
 console = Console()
-err_console = Console(stderr=True)
 
 
 @app.callback()
@@ -219,8 +218,12 @@ def _parse_checkpoints(items: list[str]) -> dict[str, str]:
 def _print_summary(summary: Any) -> None:
     from latentbench.results import headline_rows
 
-    header, rows = headline_rows(summary)
-    table = Table(*header, title="mean ± std across seeds (test split, probe fitted on train)")
+    header, rows = headline_rows(summary, with_std=False)
+    table = Table(
+        *header,
+        title="mean across seeds (test split, probe fitted on train); summary.md has the std",
+        title_justify="left",
+    )
     for r in rows:
         table.add_row(*r)
     console.print(table)
@@ -239,6 +242,9 @@ def compare(
     preset: Annotated[str, typer.Option(help="Preset of compare settings.")] = "quick",
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     jobs: Annotated[int, typer.Option(help="Parallel local jobs.")] = 1,
+    threads: Annotated[
+        int | None, typer.Option(help="Torch threads per run (default: cores / jobs).")
+    ] = None,
     backend: Annotated[str, typer.Option(help="auto, sequential, loky, dask or ray.")] = "auto",
     address: Annotated[str | None, typer.Option(help="Cluster address for dask/ray.")] = None,
     checkpoint: Annotated[
@@ -287,7 +293,7 @@ def compare(
     failed = res.runs[res.runs["status"] == "error"]
     if len(failed):
         for _, r in failed.iterrows():
-            err_console.print(f"run failed: {r['method_label']} seed {r['seed']}: {r['reason']}")
+            _error_line(f"run failed: {r['method_label']} seed {r['seed']}: {r['reason']}")
         raise typer.Exit(1)
 
 
@@ -302,6 +308,11 @@ def report(
     _print_summary(do_report(csv, out))
 
 
+def _error_line(text: str) -> None:
+    """One unwrapped line on stderr."""
+    print(" ".join(text.split()), file=sys.stderr, flush=True)
+
+
 def main() -> None:
     """Console-script entry point: run the app and map errors to exit statuses."""
     import click
@@ -310,11 +321,11 @@ def main() -> None:
 
     debug = "--debug" in sys.argv[1:] or bool(os.environ.get("LATENTBENCH_DEBUG"))
     try:
-        app(standalone_mode=False)
+        rc = app(standalone_mode=False)  # click returns an Exit's code instead of raising it
     except LatentbenchError as exc:
         if debug:
             raise
-        err_console.print(f"error: {exc}", markup=False, highlight=False)
+        _error_line(f"error: {exc}")
         sys.exit(exc.exit_code)
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
@@ -322,16 +333,14 @@ def main() -> None:
         exc.show()
         sys.exit(exc.exit_code)
     except (KeyboardInterrupt, click.exceptions.Abort):
-        err_console.print("interrupted: finished runs are stored; rerun with --resume to continue")
+        _error_line(
+            "interrupted: finished runs are stored; rerun compare with --resume to continue"
+        )
         sys.exit(130)
     except Exception as exc:  # a bug: still one line unless --debug
         if debug:
             raise
         msg = str(exc).splitlines()[0] if str(exc) else ""
-        err_console.print(
-            f"error: {type(exc).__name__}: {msg} (rerun with --debug for details)",
-            markup=False,
-            highlight=False,
-        )
+        _error_line(f"error: {type(exc).__name__}: {msg} (rerun with --debug for details)")
         sys.exit(1)
-    sys.exit(0)
+    sys.exit(rc if isinstance(rc, int) else 0)

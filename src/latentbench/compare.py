@@ -17,7 +17,7 @@ from typing import Any
 
 import pandas as pd
 
-from latentbench.backends import run_all, threads_per_job
+from latentbench.backends import check_backend, run_all, threads_per_job
 from latentbench.errors import UsageError
 from latentbench.io import atomic_write_text
 from latentbench.presets import Preset
@@ -101,15 +101,22 @@ def run_compare(
     resume: bool = False,
     force: bool = False,
     checkpoints: dict[str, str] | None = None,
+    threads: int | None = None,
     progress: bool = True,
 ) -> CompareOutcome:
-    """Run the grid methods x seeds on `data` into `out` (see module docstring)."""
+    """Run the grid methods x seeds on `data` into `out` (see module docstring).
+
+    `threads` is torch's thread count in each run (default: the cores divided by `jobs`).
+    Torch's CPU kernels split reductions by thread count, so metrics agree bit for bit across
+    backends when `threads` is the same, and to float rounding otherwise.
+    """
     from latentbench.data import load_dataset
 
     if jobs < 1:
         raise UsageError(f"--jobs must be at least 1, got {jobs}")
     if not seeds:
         raise UsageError("--seeds needs at least one seed")
+    check_backend(backend, address)
     ds = load_dataset(data)
     runs = build_grid(specs, seeds, ds.checksum, preset.compare.method_params)
     _prepare_out(out, _manifest(ds.checksum, runs, preset), resume=resume, force=force)
@@ -119,7 +126,8 @@ def run_compare(
         if row is not None and row.get("status") in ("ok", "skipped"):
             stored[r.run_id] = row
     todo = [r for r in runs if r.run_id not in stored]
-    parallel = backend in ("loky", "dask", "ray") or (backend == "auto" and jobs > 1)
+    if threads is not None and threads < 1:
+        raise UsageError(f"--threads must be at least 1, got {threads}")
     ctx = CompareContext(
         dataset_path=str(Path(data).resolve()),
         dataset_checksum=ds.checksum,
@@ -128,7 +136,7 @@ def run_compare(
         burn_in=preset.compare.burn_in,
         probe_segments=preset.compare.probe_segments,
         device=device,
-        torch_threads=threads_per_job(jobs) if parallel else 0,
+        torch_threads=threads or threads_per_job(jobs),
         checkpoints=dict(checkpoints or {}),
     )
     del ds
@@ -182,7 +190,8 @@ class _GridProgress:
     """A rich progress line across the grid: done, running, failed, time left."""
 
     def __init__(self, total: int, done: int, *, enabled: bool) -> None:
-        self.total, self.done, self.failed, self.running = total, done, 0, 0
+        self.total, self.done, self.failed = total, done, 0
+        self._running: set[str] = set()
         self.enabled = enabled
         self._t0 = time.perf_counter()
         self._progress: Any = None
@@ -215,14 +224,14 @@ class _GridProgress:
         return self
 
     def _status(self) -> str:
-        return f"running {self.running}, failed {self.failed}"
+        return f"running {len(self._running)}, failed {self.failed}"
 
     def started(self, spec: RunSpec) -> None:
-        self.running += 1
+        self._running.add(spec.run_id)
         self._update(f"{spec.label} seed {spec.replicate}")
 
     def finished(self, spec: RunSpec, row: dict[str, Any]) -> None:
-        self.running = max(0, self.running - 1)
+        self._running.discard(spec.run_id)
         self.done += 1
         if row.get("status") == "error":
             self.failed += 1

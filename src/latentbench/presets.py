@@ -21,8 +21,10 @@ class CollectConfig:
     seed: int = 0  #: base seed of the environment resets, exploration and split
     episodes: int = 40  #: number of episodes
     max_steps: int = 200  #: truncate episodes after this many steps
-    policy: str = "lqr"  #: dqn, lqr or random
-    epsilon: float = 0.3  #: probability of a uniformly random action at each step
+    #: dqn, lqr or random; lqr at epsilon 0.5 covers theta best (std ~3.5 degrees, episodes
+    #: ~140 steps); the DQN's episodes collapse above epsilon 0.2 (see docs in policies.py)
+    policy: str = "lqr"
+    epsilon: float = 0.5  #: probability of a uniformly random action at each step
     init_scale: float = 1.0  #: widen gymnasium's initial-state range (+-0.05) by this factor
     image_size: int = 32  #: frames are image_size x image_size
     channels: int = 1  #: 1 grayscale or 3 RGB

@@ -155,17 +155,21 @@ def _cell(mean: float, std: float, fmt: str) -> str:
     return text
 
 
-def headline_rows(summary: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
-    """Header and cell texts of the headline table (shared by markdown and rich)."""
+def headline_rows(
+    summary: pd.DataFrame, *, with_std: bool = True
+) -> tuple[list[str], list[list[str]]]:
+    """Header and cell texts of the headline table (markdown with std, terminal without)."""
     cols = [(c, h, f) for c, h, f in HEADLINE if f"{c}_mean" in summary.columns]
+    if not with_std:
+        cols = [x for x in cols if x[0] not in ("state_nll", "coverage90", "nrmse")]
     header = ["method", "runs"] + [h for _, h, _ in cols]
     rows = []
     for _, r in summary.iterrows():
         runs = f"{int(r['n_ok'])}" + (f" ({int(r['n_failed'])} failed)" if r["n_failed"] else "")
-        rows.append(
-            [str(r["method_label"]), runs]
-            + [_cell(r[f"{c}_mean"], r[f"{c}_std"], f) for c, _, f in cols]
-        )
+        cells = [
+            _cell(r[f"{c}_mean"], r[f"{c}_std"] if with_std else math.nan, f) for c, _, f in cols
+        ]
+        rows.append([str(r["method_label"]), runs, *cells])
     return header, rows
 
 

@@ -66,7 +66,7 @@ class CompareContext:
     burn_in: int = 5
     probe_segments: int = 40
     device: str = "cpu"
-    torch_threads: int = 0  # 0 = leave torch's default
+    torch_threads: int = 0  # torch threads in each run; 0 = leave torch's setting
     checkpoints: dict[str, str] = field(default_factory=dict)
 
 
@@ -239,10 +239,19 @@ def execute_run(spec: RunSpec, ctx: CompareContext) -> tuple[dict[str, Any], dic
         ok). Nothing is written here: the caller stores both with `store_run` as soon as the
         run ends, wherever it ran.
     """
-    from latentbench.results import METRIC_COLUMNS
 
+    threads_before = torch.get_num_threads()
     if ctx.torch_threads > 0:
         torch.set_num_threads(ctx.torch_threads)
+    try:
+        return _execute(spec, ctx)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _execute(spec: RunSpec, ctx: CompareContext) -> tuple[dict[str, Any], dict[str, Any]]:
+    from latentbench.results import METRIC_COLUMNS
+
     row = _base_row(spec, ctx)
     row.update({c: math.nan for c in METRIC_COLUMNS})
     traj: dict[str, Any] = {}

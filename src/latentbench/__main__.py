@@ -1,0 +1,5 @@
+"""`python -m latentbench` runs the CLI."""
+
+from latentbench.cli import main
+
+main()

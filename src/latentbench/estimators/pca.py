@@ -1,0 +1,311 @@
+"""The floor: per-frame PCA of the images plus a linear one-step dynamics fit.
+
+Every learned method should beat it. `fit` computes the top `components` principal directions
+of the centred train frames (floats in [0, 1]; with `stack = 2` a frame's feature is
+[frame t, frame t - 1], the first frame of an episode standing in for its own predecessor) on
+a seeded subsample of at most MAX_FIT_FRAMES frames, then fits z_{t+1} = A z_t + B u_t + c by
+ridge least squares on the projections of consecutive train frames within episodes (never
+across two). `filter` projects each frame; the latent is the raw PCA score (not whitened).
+
+The principal directions come from a randomized SVD (Halko, Martinsson and Tropp 2011) with
+power iterations, driven by a torch.Generator and computed in chunks straight from the uint8
+frames, so memory stays at a few chunks whatever the image size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from latentbench.errors import UsageError, WorkError
+from latentbench.estimators.base import (
+    Estimator,
+    FilterOutput,
+    Observations,
+    ParamSpec,
+    ParamValue,
+)
+
+if TYPE_CHECKING:
+    from latentbench.data import SplitData
+
+__all__ = [
+    "PCAEstimator",
+    "MAX_FIT_FRAMES",
+    "stacked_features",
+    "column_mean",
+    "randomized_pca",
+    "fit_linear_dynamics",
+    "roll_linear",
+]
+
+MAX_FIT_FRAMES = 20000
+_CHUNK = 2048
+_OVERSAMPLE = 10
+_POWER_ITERS = 6
+_DENSE_BYTES = 1 << 30  # fit features up to this size are held as float32, else streamed
+
+
+def stacked_features(images: Tensor, idx: Tensor, prev: Tensor | None) -> Tensor:
+    """Flattened float features of frames `idx`, with their predecessors `prev` appended.
+
+    Arguments:
+        images: (F, C, H, W) uint8 frames.
+        idx: (n,) frame indices.
+        prev: (n,) indices of each frame's predecessor, or None for single frames.
+
+    Returns:
+        (n, D) float32 in [0, 1], D = C * H * W, or (n, 2 D) as [frame, predecessor].
+    """
+    x = images[idx].flatten(1).float().div_(255.0)
+    if prev is None:
+        return x
+    return torch.cat((x, images[prev].flatten(1).float().div_(255.0)), dim=1)
+
+
+def _chunks(n: int) -> Iterator[slice]:
+    for a in range(0, n, _CHUNK):
+        yield slice(a, min(a + _CHUNK, n))
+
+
+def column_mean(rows: Callable[[slice], Tensor], n: int) -> Tensor:
+    """(D,) float32 mean of n rows served in chunks by rows(s) -> (len(s), D)."""
+    total = sum(rows(s).sum(0, dtype=torch.float64) for s in _chunks(n))
+    return (torch.as_tensor(total) / n).float()
+
+
+def randomized_pca(
+    rows: Callable[[slice], Tensor], n: int, k: int, *, generator: torch.Generator
+) -> tuple[Tensor, Tensor, float]:
+    """Top-k principal directions of n centred feature rows served in chunks.
+
+    Arguments:
+        rows: rows(s) returns the (len(s), D) float32 centred features of rows s (any device).
+        n: number of rows.
+        k: components wanted, k <= min(n, D).
+        generator: CPU torch.Generator for the random test matrix.
+
+    Returns:
+        directions V (D, k) with orthonormal columns in decreasing variance order, the
+        variance along each direction (k,), and the total variance (a float), both over n.
+    """
+    first = rows(slice(0, 1))
+    dim, device = first.shape[1], first.device
+    q = min(k + _OVERSAMPLE, n, dim)
+
+    def times(m: Tensor) -> Tensor:  # X (n, D) @ m (D, q) -> (n, q)
+        return torch.cat([rows(s) @ m for s in _chunks(n)])
+
+    def times_t(m: Tensor) -> Tensor:  # X^T (D, n) @ m (n, q) -> (D, q)
+        return sum(rows(s).T @ m[s] for s in _chunks(n))  # type: ignore[return-value]
+
+    omega = torch.randn(dim, q, generator=generator).to(device)
+    basis = torch.linalg.qr(times(omega)).Q
+    for _ in range(_POWER_ITERS):
+        basis = torch.linalg.qr(times(torch.linalg.qr(times_t(basis)).Q)).Q
+    small = times_t(basis).T  # (q, D) = basis^T X
+    _, sing, vh = torch.linalg.svd(small.double(), full_matrices=False)
+    total = sum(float(rows(s).double().pow(2).sum()) for s in _chunks(n)) / n
+    return vh[:k].T.float(), (sing[:k] ** 2 / n).float(), total
+
+
+def fit_linear_dynamics(
+    z: Tensor, u: Tensor, lengths: Tensor, ridge: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Ridge least squares for z_{t+1} = A z_t + B u_t + c over pairs inside episodes.
+
+    Minimizes the mean over pairs of |z_{t+1} - A z_t - B u_t - c|^2 plus
+    ridge * sum_j var_j |W_j|^2, where W_j is the row of [A B]^T for regressor j (a component
+    of z_t, or u_t) and var_j that regressor's variance over the pairs: the penalty is relative,
+    so `ridge` means the same whatever the scale of the latent (PCA scores of the last
+    components can be tiny). c is not penalized. Pairs never cross from one episode to the next.
+    Rank-deficient designs (e.g. a constant control) get the minimum-norm solution.
+
+    Arguments:
+        z: (F, d) latents of frames concatenated episode after episode.
+        u: (F, 1) controls u_t applied after frame t.
+        lengths: (E,) episode lengths, summing to F.
+        ridge: relative penalty weight, >= 0.
+
+    Returns:
+        A (d, d), B (d, 1), c (d,), float64.
+    """
+    valid = _pair_mask(lengths, z.shape[0])[:-1]
+    if int(valid.sum()) == 0:
+        raise WorkError("no consecutive frame pairs inside an episode to fit the dynamics")
+    z64, u64 = z.detach().cpu().double(), u.detach().cpu().double()
+    x = torch.cat((z64[:-1], u64[:-1]), 1)[valid]  # (P, d + 1) regressors
+    y = z64[1:][valid]  # (P, d) targets
+    x_mean, y_mean = x.mean(0), y.mean(0)
+    xc, yc = x - x_mean, y - y_mean
+    scale = xc.shape[0] ** -0.5
+    pen = (float(ridge) * (xc**2).mean(0)).sqrt()
+    design = torch.cat((xc * scale, torch.diag(pen)))
+    target = torch.cat((yc * scale, torch.zeros(x.shape[1], y.shape[1], dtype=torch.float64)))
+    w = torch.linalg.lstsq(design, target, driver="gelsd").solution  # (d + 1, d)
+    d = z.shape[1]
+    c = y_mean - x_mean @ w
+    return w[:d].T.contiguous(), w[d:].T.contiguous(), c
+
+
+def _pair_mask(lengths: Tensor, n_frames: int) -> Tensor:
+    """(F,) bool: True where frame i and i + 1 are in the same episode."""
+    if int(lengths.sum()) != n_frames:
+        raise UsageError(f"episode lengths sum to {int(lengths.sum())}, not {n_frames} frames")
+    last = torch.cumsum(lengths, 0) - 1
+    mask = torch.ones(n_frames, dtype=torch.bool)
+    mask[last[lengths > 0]] = False
+    return mask
+
+
+def roll_linear(z: Tensor, u: Tensor, a: Tensor, b: Tensor, c: Tensor, k: int) -> Tensor:
+    """Open-loop k-step prediction with the linear dynamics from every start t.
+
+    Arguments:
+        z: (N, T, d) start latents; u: (N, T, 1) controls; a (d, d), b (d, 1), c (d,).
+        k: steps, 0 <= k <= T.
+
+    Returns:
+        (N, T - k, d): entry t is z_t rolled with u_t .. u_{t+k-1}.
+    """
+    t_total = z.shape[1]
+    if not 0 <= k <= t_total:
+        raise UsageError(f"prediction horizon k={k} must be in [0, {t_total}]")
+    n_start = t_total - k
+    s = z[:, :n_start]
+    for j in range(k):
+        s = s @ a.T + u[:, j : j + n_start] @ b.T + c
+    return s
+
+
+class PCAEstimator(Estimator):
+    """Per-frame PCA latent with a ridge-fitted linear dynamics model (the floor)."""
+
+    name: ClassVar[str] = "pca"
+    description: ClassVar[str] = "floor: per-frame PCA projection plus a linear dynamics fit"
+    params: ClassVar[dict[str, ParamSpec]] = {
+        "components": ParamSpec(16, "number of principal components (the latent dimension)"),
+        "stack": ParamSpec(
+            1, "frames per feature: 1, or 2 = [frame t, frame t - 1]", choices=(1, 2)
+        ),
+        "ridge": ParamSpec(1e-3, "ridge penalty on [A B] in the linear dynamics fit"),
+    }
+
+    def __init__(self, **params: ParamValue) -> None:
+        super().__init__(**params)
+        if int(self.hparams["components"]) < 1:
+            raise UsageError("parameter components of method 'pca' must be at least 1")
+        if not float(self.hparams["ridge"]) >= 0:
+            raise UsageError("parameter ridge of method 'pca' must be >= 0")
+        self._mean: Tensor | None = None
+        self._basis: Tensor | None = None
+        self._dyn: tuple[Tensor, Tensor, Tensor] | None = None
+        self._explained = float("nan")
+
+    @property
+    def feature_dim(self) -> int:
+        """Length of the feature vector PCA sees: C * H * W * stack (0 before fit)."""
+        return 0 if self._basis is None else int(self._basis.shape[0])
+
+    def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
+        """PCA on (a seeded subsample of) the train frames, then the linear dynamics.
+
+        Arguments:
+            train: the train split (images (F, C, H, W) uint8, controls (F, 1), lengths (E,)).
+            val: unused.
+            seed: seeds the subsample and the randomized SVD.
+            device: where the matrix products run.
+        """
+        self.device = torch.device(device)
+        k = int(self.hparams["components"])
+        images = train.images.to(self.device)
+        prev = self._split_prev(train) if int(self.hparams["stack"]) == 2 else None
+        dim = images[0].numel() * int(self.hparams["stack"])
+        n_fit = min(train.n_frames, MAX_FIT_FRAMES)
+        if k > min(n_fit, dim):
+            raise UsageError(
+                f"pca components={k} exceeds min(train frames {n_fit}, feature size {dim})"
+            )
+        gen = torch.Generator().manual_seed(int(seed))
+        idx = torch.arange(train.n_frames)
+        if train.n_frames > MAX_FIT_FRAMES:
+            idx = torch.randperm(train.n_frames, generator=gen)[:MAX_FIT_FRAMES].sort().values
+        feats = images[idx].flatten(1)  # (n, D) uint8, gathered once
+        if prev is not None:
+            feats = torch.cat((feats, images[prev[idx]].flatten(1)), 1)
+        self._mean = mean = column_mean(lambda s: feats[s].float().div_(255.0), len(idx))
+
+        def centred(s: slice) -> Tensor:
+            return feats[s].float().div_(255.0).sub_(mean)
+
+        dense = None  # small enough: convert once instead of on every pass
+        if feats.numel() * 4 <= _DENSE_BYTES:
+            dense = torch.cat([centred(s) for s in _chunks(len(idx))])
+
+        def rows(s: slice) -> Tensor:
+            return centred(s) if dense is None else dense[s]
+
+        self._basis, var, total = randomized_pca(rows, len(idx), k, generator=gen)
+        self._explained = min(1.0, float(var.sum()) / total) if total > 0 else 1.0
+        z = self._project(images, prev)
+        self._dyn = fit_linear_dynamics(
+            z.cpu(), train.controls, train.lengths, float(self.hparams["ridge"])
+        )
+
+    @staticmethod
+    def _split_prev(split: SplitData) -> Tensor:
+        """(F,) predecessor index of each frame; an episode's first frame is its own."""
+        prev = torch.arange(split.n_frames) - 1
+        prev[split.starts] = split.starts
+        return prev
+
+    def _project(self, images: Tensor, prev: Tensor | None) -> Tensor:
+        """PCA scores (F, k) float32 of frames images (F, C, H, W) with predecessors prev."""
+        if self._mean is None or self._basis is None:
+            raise WorkError("method 'pca' used before fit")
+        idx = torch.arange(images.shape[0])
+        out = []
+        for s in _chunks(images.shape[0]):
+            x = stacked_features(images, idx[s], None if prev is None else prev[s])
+            out.append((x - self._mean) @ self._basis)
+        return torch.cat(out) if out else torch.zeros(0, self._basis.shape[1])
+
+    def filter(self, obs: Observations, *, seed: int) -> FilterOutput:
+        """Project every frame: means (N, T, components) float32; predict(k) (N, T - k, d).
+
+        With stack = 2 the first frame of each trajectory stands in for its predecessor.
+        No particles, covariances or log-evidence (no density).
+        """
+        n, t_total = obs.n_traj, obs.n_steps
+        images = obs.images.to(self.device).flatten(0, 1)
+        prev = None
+        if int(self.hparams["stack"]) == 2:
+            grid = torch.arange(n * t_total).view(n, t_total)
+            prev = torch.cat((grid[:, :1], grid[:, :-1]), 1).flatten()
+        means = self._project(images, prev).cpu().view(n, t_total, -1)
+        dyn = self._dynamics()
+        controls = obs.controls.detach().cpu().double()
+
+        def predict(k: int) -> Tensor:
+            """(N, T - k, d) open-loop mean prediction with the fitted linear dynamics."""
+            return roll_linear(means.double(), controls, *dyn, k).float()
+
+        return FilterOutput(means=means, predict=predict)
+
+    def _dynamics(self) -> tuple[Tensor, Tensor, Tensor]:
+        if self._dyn is None:
+            raise WorkError("method 'pca' used before fit")
+        return self._dyn
+
+    def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """A (d, d) and B (d, 1) of the fitted linear dynamics, float64."""
+        a, b, _ = self._dynamics()
+        return a.numpy(), b.numpy()
+
+    def extra_columns(self) -> dict[str, ParamValue]:
+        """pca_explained_var: fraction of the fit frames' variance the components keep."""
+        return {"pca_explained_var": self._explained}

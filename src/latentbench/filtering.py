@@ -1,0 +1,502 @@
+"""A generic, batched particle filter in log space (DESIGN.md sections 4 and 5).
+
+Conventions: N trajectories, T steps, M particles, latent dimension d, control dimension c.
+Observations y_t exist at steps t = 0..T-1; the control u_t is applied after step t, so x_t
+depends on x_{t-1} and u_{t-1} (the control of step t-1, ``controls[:, t - 1]``). x_0 comes from the
+initial distribution (or an initial proposal). The model is given as three small objects
+(`Initial`, `Transition`, optional `Proposal`) and a log-likelihood callable; the filter owns the
+loop over time, the weights, the resampling and the evidence.
+
+Randomness: the filter draws its resampling noise from ``generator``; the model objects draw their
+own noise from the generator they hold (the reference classes take ``generator=``). Pass one
+generator to all of them and the same seed gives the same result.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+from latentbench.errors import UsageError, WorkError
+
+__all__ = [
+    "Transition",
+    "Proposal",
+    "Initial",
+    "InitialProposal",
+    "LogLikelihood",
+    "PFResult",
+    "particle_filter",
+    "systematic_resample",
+    "effective_sample_size",
+    "LinearGaussianTransition",
+    "GaussianInitial",
+]
+
+LogLikelihood = Callable[[Tensor, int], Tensor]
+"""``(x_t (N, M, d), t) -> log p(y_t | x_t) (N, M)``."""
+
+
+class Transition(Protocol):
+    """The dynamics p(x_t | x_{t-1}, u_{t-1})."""
+
+    def sample(self, x_prev: Tensor, u_prev: Tensor, t: int) -> Tensor:
+        """Draw x_t, reparameterized (differentiable w.r.t. the model's parameters).
+
+        Arguments:
+            x_prev: particles at step t-1, (N, M, d).
+            u_prev: the control applied after step t-1, (N, c).
+            t: the index of the step being produced (1..T-1).
+
+        Returns:
+            x_t, (N, M, d).
+        """
+        ...
+
+    def log_prob(self, x: Tensor, x_prev: Tensor, u_prev: Tensor, t: int) -> Tensor:
+        """log p(x_t | x_{t-1}, u_{t-1}): x, x_prev (N, M, d), u_prev (N, c) -> (N, M)."""
+        ...
+
+
+class Proposal(Protocol):
+    """A proposal q(x_t | x_{t-1}, u_{t-1}, ...) that may look at y_t (through its own state)."""
+
+    def sample(self, x_prev: Tensor, u_prev: Tensor, t: int) -> tuple[Tensor, Tensor]:
+        """Draw x_t and its log density.
+
+        Arguments:
+            x_prev: particles at step t-1, (N, M, d).
+            u_prev: the control applied after step t-1, (N, c).
+            t: the index of the step being produced (1..T-1).
+
+        Returns:
+            x_t (N, M, d) and log q(x_t | ...) (N, M).
+        """
+        ...
+
+
+class Initial(Protocol):
+    """The initial distribution p(x_0)."""
+
+    def sample(self, n: int, m: int) -> Tensor:
+        """Draw x_0 for n trajectories and m particles: returns (n, m, d)."""
+        ...
+
+    def log_prob(self, x: Tensor) -> Tensor:
+        """log p(x_0): x (N, M, d) -> (N, M)."""
+        ...
+
+
+class InitialProposal(Protocol):
+    """A proposal for x_0 (it may look at y_0 through its own state)."""
+
+    def sample(self, n: int, m: int) -> tuple[Tensor, Tensor]:
+        """Draw x_0 (n, m, d) and its log density log q(x_0) (n, m)."""
+        ...
+
+
+@dataclass
+class PFResult:
+    """What `particle_filter` returns; optional fields are None, never fake values.
+
+    Fields:
+        means: filtered posterior means E[x_t | y_0:t], (N, T, d).
+        particles: particles at each t after the weight update and before resampling,
+            (N, T, M, d); None when ``keep_particles=False``.
+        log_weights: their normalized log weights (logsumexp over M is 0), (N, T, M); None when
+            ``keep_particles=False``.
+        log_evidence: the estimate of log p(y_0:T-1 | u), (N,).
+        ess: effective sample size after the weight update at each t, (N, T).
+        resampled: whether resampling happened after step t, (N, T) bool (never after the last).
+    """
+
+    means: Tensor
+    particles: Tensor | None
+    log_weights: Tensor | None
+    log_evidence: Tensor
+    ess: Tensor
+    resampled: Tensor
+
+
+def effective_sample_size(log_weights: Tensor) -> Tensor:
+    """Effective sample size (sum w)^2 / sum w^2 of (possibly unnormalized) log weights.
+
+    Arguments:
+        log_weights: (N, M).
+
+    Returns:
+        ESS in [1, M], (N,).
+    """
+    return torch.exp(2.0 * torch.logsumexp(log_weights, 1) - torch.logsumexp(2.0 * log_weights, 1))
+
+
+def systematic_resample(log_weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Systematic resampling: one uniform per row, M evenly spaced points through the CDF.
+
+    Each index i is drawn floor(M w_i) or ceil(M w_i) times, and M w_i times on average.
+
+    Arguments:
+        log_weights: (possibly unnormalized) log weights, (N, M).
+        generator: the source of the N uniforms.
+
+    Returns:
+        ancestor indices in 0..M-1, sorted within each row, (N, M) long.
+    """
+    if log_weights.ndim != 2:
+        raise UsageError(f"log_weights must be (N, M), got shape {tuple(log_weights.shape)}")
+    n, m = log_weights.shape
+    lw = log_weights.detach().to(torch.float64)
+    cdf = torch.cumsum(torch.softmax(lw, dim=1), dim=1)
+    offsets = torch.rand((n, 1), generator=generator, device=lw.device, dtype=torch.float64)
+    points = (offsets + torch.arange(m, device=lw.device, dtype=torch.float64)) / m
+    idx = torch.searchsorted(cdf, points, right=True)
+    return idx.clamp_(max=m - 1)
+
+
+def _control_before(controls: Tensor, t: int) -> Tensor:
+    """The control applied after step t-1, which drives x_t: (N, T, c) -> (N, c)."""
+    return controls[:, t - 1]
+
+
+def _combine_weights(log_w_prev: Tensor, log_incr: Tensor) -> tuple[Tensor, Tensor]:
+    """Add the incremental weights to the previous normalized ones and renormalize.
+
+    Arguments:
+        log_w_prev: normalized log weights after step t-1 (after any resampling), (N, M).
+        log_incr: incremental log weights of step t, (N, M).
+
+    Returns:
+        normalized log weights (N, M) and log sum_m W_{t-1} w_t, the evidence increment (N,).
+    """
+    unnormalized = log_w_prev + log_incr
+    log_z = torch.logsumexp(unnormalized, dim=1)
+    return unnormalized - log_z[:, None], log_z
+
+
+def _weighted_mean(x: Tensor, log_w: Tensor) -> Tensor:
+    """Posterior mean: x (N, M, d), normalized log_w (N, M) -> (N, d)."""
+    return torch.einsum("nm,nmd->nd", torch.exp(log_w), x)
+
+
+def _check(tensor: Tensor, shape: tuple[int, ...], what: str, t: int) -> None:
+    """Raise UsageError when ``tensor`` is not of ``shape`` (what produced it, at step t)."""
+    if not isinstance(tensor, Tensor) or tuple(tensor.shape) != shape:
+        got = tuple(tensor.shape) if isinstance(tensor, Tensor) else type(tensor).__name__
+        raise UsageError(f"{what} at step {t} must have shape {shape}, got {got}")
+
+
+def _validate_inputs(
+    controls: Tensor, n_steps: int, n_particles: int, ess_threshold: float
+) -> None:
+    """Check the arguments of `particle_filter` that are known before it starts."""
+    if not isinstance(controls, Tensor) or controls.ndim != 3:
+        shape = tuple(controls.shape) if isinstance(controls, Tensor) else type(controls).__name__
+        raise UsageError(f"controls must be a tensor of shape (N, T, c), got {shape}")
+    if n_steps < 1:
+        raise UsageError(f"n_steps must be at least 1, got {n_steps}")
+    if controls.shape[1] < n_steps - 1:
+        raise UsageError(
+            f"controls have {controls.shape[1]} steps, need at least n_steps - 1 = {n_steps - 1}"
+        )
+    if n_particles < 1:
+        raise UsageError(f"n_particles must be at least 1, got {n_particles}")
+    if not 0.0 <= ess_threshold <= 1.0:
+        raise UsageError(f"ess_threshold must be in [0, 1], got {ess_threshold}")
+
+
+def _resample(
+    x: Tensor, log_w: Tensor, ess: Tensor, threshold: float, generator: torch.Generator | None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Resample the rows whose ESS is below ``threshold * M``; the others are left alone.
+
+    The uniforms are drawn for every row whether or not it resamples, so the generator's stream
+    does not depend on the data. Gradients flow through the resampled particle values but not
+    through the ancestor indices, and the resampled rows' weights restart at the constant 1/M.
+
+    Arguments:
+        x: particles (N, M, d); log_w: normalized log weights (N, M); ess: (N,).
+
+    Returns:
+        particles (N, M, d), log weights (N, M), and which rows resampled (N,) bool.
+    """
+    n, m, d = x.shape
+    if threshold >= 1.0:
+        mask = torch.ones(n, dtype=torch.bool, device=x.device)
+    else:
+        mask = ess < threshold * m
+    idx = systematic_resample(log_w, generator)
+    keep = torch.arange(m, device=x.device).expand(n, m)
+    idx = torch.where(mask[:, None], idx, keep)
+    x = torch.gather(x, 1, idx[:, :, None].expand(n, m, d))
+    uniform = torch.full_like(log_w, -math.log(m))
+    return x, torch.where(mask[:, None], uniform, log_w), mask
+
+
+def _first_step(
+    log_likelihood: LogLikelihood,
+    initial: Initial,
+    initial_proposal: InitialProposal | None,
+    n: int,
+    m: int,
+    device: torch.device,
+) -> tuple[Tensor, Tensor]:
+    """Draw x_0 and its incremental log weight: returns (N, M, d) and (N, M)."""
+    if initial_proposal is None:
+        x = initial.sample(n, m)
+        log_q = None
+    else:
+        x, log_q = initial_proposal.sample(n, m)
+    if not isinstance(x, Tensor) or x.ndim != 3 or x.shape[:2] != (n, m):
+        got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+        raise UsageError(f"the initial sample must have shape ({n}, {m}, d), got {got}")
+    if x.device != device:
+        raise UsageError(f"the initial sample is on {x.device}, controls on {device}")
+    log_incr = log_likelihood(x, 0)
+    _check(log_incr, (n, m), "log_likelihood", 0)
+    if log_q is not None:
+        _check(log_q, (n, m), "initial_proposal log_q", 0)
+        log_p = initial.log_prob(x)
+        _check(log_p, (n, m), "initial.log_prob", 0)
+        log_incr = log_incr + (log_p - log_q)
+    return x, log_incr
+
+
+def _next_step(
+    log_likelihood: LogLikelihood,
+    transition: Transition,
+    proposal: Proposal | None,
+    x_prev: Tensor,
+    u_prev: Tensor,
+    t: int,
+) -> tuple[Tensor, Tensor]:
+    """Propagate the particles to step t and weight them: returns (N, M, d) and (N, M).
+
+    Bootstrap: log w_t = log p(y_t | x_t). With a proposal:
+    log w_t = log p(y_t | x_t) + (log p(x_t | x_{t-1}, u_{t-1}) - log q), the bracket computed
+    first, so a proposal whose log q equals the transition's log density adds exactly zero.
+    """
+    shape = tuple(x_prev.shape)
+    if proposal is None:
+        x = transition.sample(x_prev, u_prev, t)
+        _check(x, shape, "transition.sample", t)
+        log_incr = log_likelihood(x, t)
+        _check(log_incr, shape[:2], "log_likelihood", t)
+        return x, log_incr
+    x, log_q = proposal.sample(x_prev, u_prev, t)
+    _check(x, shape, "proposal.sample", t)
+    _check(log_q, shape[:2], "proposal log_q", t)
+    log_incr = log_likelihood(x, t)
+    _check(log_incr, shape[:2], "log_likelihood", t)
+    log_p = transition.log_prob(x, x_prev, u_prev, t)
+    _check(log_p, shape[:2], "transition.log_prob", t)
+    return x, log_incr + (log_p - log_q)
+
+
+def particle_filter(
+    *,
+    log_likelihood: LogLikelihood,
+    transition: Transition,
+    initial: Initial,
+    controls: Tensor,
+    n_steps: int,
+    n_particles: int,
+    proposal: Proposal | None = None,
+    initial_proposal: InitialProposal | None = None,
+    ess_threshold: float = 0.5,
+    generator: torch.Generator | None = None,
+    differentiable: bool = False,
+    keep_particles: bool = True,
+) -> PFResult:
+    """Run a batched sequential importance resampling filter over N trajectories.
+
+    At each step t the weights are updated in log space, W_t ∝ W_{t-1} w_t, with the incremental
+    weight w_t = p(y_t | x_t) (bootstrap, ``proposal=None``: the transition density and the
+    proposal density cancel and are not computed) or
+    w_t = p(y_t | x_t) p(x_t | x_{t-1}, u_{t-1}) / q(x_t | ...) with a proposal (at t = 0 the
+    initial density and ``initial_proposal``). The evidence estimate is
+    sum_t log sum_m W_{t-1,m} w_{t,m}, which stays correct with adaptive resampling. After the
+    update at step t < T-1, a trajectory is resampled (systematic) when its ESS is below
+    ``ess_threshold * M``: 1.0 resamples every step, 0.0 never.
+
+    With ``differentiable=True`` the autograd graph is kept through the samples (the model
+    objects must sample by reparameterization) and the weights. Resampling is not differentiable:
+    the ancestor indices are computed from detached weights, gradients flow through the values
+    of the resampled particles only, and a resampled trajectory's weights restart at the constant
+    1/M (the usual biased "stop gradient at the indices" estimator). With ``False`` everything
+    runs under ``torch.no_grad()``.
+
+    Arguments:
+        log_likelihood: ``(x_t (N, M, d), t) -> log p(y_t | x_t) (N, M)``.
+        transition: the dynamics, see `Transition`.
+        initial: the distribution of x_0, see `Initial`.
+        controls: (N, T', c) with T' >= n_steps - 1; ``controls[:, t - 1]`` drives x_t. The
+            filter works on this tensor's device.
+        n_steps: T, the number of observed steps.
+        n_particles: M.
+        proposal: None for the bootstrap filter, else see `Proposal`.
+        initial_proposal: None to draw x_0 from ``initial``, else see `InitialProposal`.
+        ess_threshold: resample when ESS < ess_threshold * M; in [0, 1].
+        generator: source of the resampling uniforms (the model objects hold their own).
+        differentiable: keep the autograd graph (see above).
+        keep_particles: store particles and log weights of every step.
+
+    Returns:
+        a `PFResult` with means (N, T, d), particles (N, T, M, d) or None, log_weights
+        (N, T, M) or None, log_evidence (N,), ess (N, T) and resampled (N, T).
+
+    Raises:
+        UsageError: bad arguments or a model object returning the wrong shape.
+        WorkError: a non-finite evidence estimate (all weights zero, or NaN, somewhere).
+    """
+    _validate_inputs(controls, n_steps, n_particles, ess_threshold)
+    with torch.set_grad_enabled(differentiable and torch.is_grad_enabled()):
+        return _run(
+            log_likelihood,
+            transition,
+            initial,
+            controls,
+            n_steps,
+            n_particles,
+            proposal,
+            initial_proposal,
+            ess_threshold,
+            generator,
+            keep_particles,
+        )
+
+
+def _run(
+    log_likelihood: LogLikelihood,
+    transition: Transition,
+    initial: Initial,
+    controls: Tensor,
+    n_steps: int,
+    m: int,
+    proposal: Proposal | None,
+    initial_proposal: InitialProposal | None,
+    ess_threshold: float,
+    generator: torch.Generator | None,
+    keep_particles: bool,
+) -> PFResult:
+    """The loop over time of `particle_filter` (arguments as there; N from ``controls``)."""
+    n = controls.shape[0]
+    x, log_incr = _first_step(log_likelihood, initial, initial_proposal, n, m, controls.device)
+    log_w = torch.full((n, m), -math.log(m), dtype=log_incr.dtype, device=x.device)
+    log_evidence = torch.zeros(n, dtype=log_incr.dtype, device=x.device)
+    means, parts, weights, esss, flags = [], [], [], [], []
+    no_flag = torch.zeros(n, dtype=torch.bool, device=x.device)
+    for t in range(n_steps):
+        if t > 0:
+            u_prev = _control_before(controls, t)
+            x, log_incr = _next_step(log_likelihood, transition, proposal, x, u_prev, t)
+        log_w, log_z = _combine_weights(log_w, log_incr)
+        log_evidence = log_evidence + log_z
+        ess = effective_sample_size(log_w.detach())
+        means.append(_weighted_mean(x, log_w))
+        esss.append(ess)
+        if keep_particles:
+            parts.append(x)
+            weights.append(log_w)
+        if t < n_steps - 1 and ess_threshold > 0.0:
+            x, log_w, flag = _resample(x, log_w, ess, ess_threshold, generator)
+        else:
+            flag = no_flag
+        flags.append(flag)
+    if not torch.isfinite(log_evidence).all():
+        bad = torch.nonzero(~torch.isfinite(log_evidence)).flatten().tolist()
+        raise WorkError(f"particle filter: non-finite log evidence for trajectories {bad[:10]}")
+    return PFResult(
+        means=torch.stack(means, 1),
+        particles=torch.stack(parts, 1) if keep_particles else None,
+        log_weights=torch.stack(weights, 1) if keep_particles else None,
+        log_evidence=log_evidence,
+        ess=torch.stack(esss, 1),
+        resampled=torch.stack(flags, 1),
+    )
+
+
+def _gaussian_log_prob(diff: Tensor, chol: Tensor) -> Tensor:
+    """log N(diff; 0, L L^T): diff (..., d), lower Cholesky factor chol (d, d) -> (...)."""
+    d = diff.shape[-1]
+    flat = diff.reshape(-1, d).T
+    z = torch.linalg.solve_triangular(chol, flat, upper=False)
+    maha = (z * z).sum(0).reshape(diff.shape[:-1])
+    log_det = 2.0 * torch.log(torch.diagonal(chol)).sum()
+    return -0.5 * (maha + log_det + d * math.log(2.0 * math.pi))
+
+
+class LinearGaussianTransition:
+    """x_t = A x_{t-1} + B u_{t-1} + q, q ~ N(0, Q); batched over N and M.
+
+    The tensors are used as given (not copied), so gradients w.r.t. A, B or Q flow.
+
+    Arguments:
+        A: (d, d). B: (d, c). Q: (d, d), symmetric positive definite.
+        generator: source of the process noise (an attribute; may be replaced).
+    """
+
+    def __init__(
+        self, A: Tensor, B: Tensor, Q: Tensor, *, generator: torch.Generator | None = None
+    ) -> None:
+        d = A.shape[0]
+        if A.shape != (d, d) or B.ndim != 2 or B.shape[0] != d or Q.shape != (d, d):
+            raise UsageError(
+                f"need A (d, d), B (d, c), Q (d, d); got {tuple(A.shape)}, "
+                f"{tuple(B.shape)}, {tuple(Q.shape)}"
+            )
+        self.A, self.B, self.Q = A, B, Q
+        self.generator = generator
+
+    def mean(self, x_prev: Tensor, u_prev: Tensor) -> Tensor:
+        """A x_{t-1} + B u_{t-1}: x_prev (N, M, d), u_prev (N, c) -> (N, M, d)."""
+        u = u_prev.to(self.B.dtype)
+        return x_prev @ self.A.T + (u @ self.B.T)[:, None, :]
+
+    def sample(self, x_prev: Tensor, u_prev: Tensor, t: int) -> Tensor:
+        """Draw x_t: x_prev (N, M, d), u_prev (N, c) -> (N, M, d); t unused."""
+        mean = self.mean(x_prev, u_prev)
+        noise = torch.randn(
+            mean.shape, generator=self.generator, device=mean.device, dtype=mean.dtype
+        )
+        return mean + noise @ torch.linalg.cholesky(self.Q).T
+
+    def log_prob(self, x: Tensor, x_prev: Tensor, u_prev: Tensor, t: int) -> Tensor:
+        """log p(x_t | x_{t-1}, u_{t-1}): x, x_prev (N, M, d), u_prev (N, c) -> (N, M)."""
+        return _gaussian_log_prob(x - self.mean(x_prev, u_prev), torch.linalg.cholesky(self.Q))
+
+
+class GaussianInitial:
+    """x_0 ~ N(mean, cov).
+
+    Arguments:
+        mean: (d,). cov: (d, d), symmetric positive definite.
+        generator: source of the noise (an attribute; may be replaced).
+    """
+
+    def __init__(
+        self, mean: Tensor, cov: Tensor, *, generator: torch.Generator | None = None
+    ) -> None:
+        d = mean.shape[0]
+        if mean.ndim != 1 or cov.shape != (d, d):
+            raise UsageError(
+                f"need mean (d,) and cov (d, d); got {tuple(mean.shape)}, {tuple(cov.shape)}"
+            )
+        self.mean, self.cov = mean, cov
+        self.generator = generator
+
+    def sample(self, n: int, m: int) -> Tensor:
+        """Draw x_0: returns (n, m, d)."""
+        d = self.mean.shape[0]
+        noise = torch.randn(
+            (n, m, d), generator=self.generator, device=self.mean.device, dtype=self.mean.dtype
+        )
+        return self.mean + noise @ torch.linalg.cholesky(self.cov).T
+
+    def log_prob(self, x: Tensor) -> Tensor:
+        """log p(x_0): x (N, M, d) -> (N, M)."""
+        return _gaussian_log_prob(x - self.mean, torch.linalg.cholesky(self.cov))

@@ -1,0 +1,90 @@
+"""Shared fixtures: tiny datasets collected once per test session."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+torch.set_num_threads(min(2, torch.get_num_threads()))
+
+
+def synthetic_arrays(n_episodes: int = 4, length: int = 12, size: int = 8) -> dict[str, np.ndarray]:
+    """Content arrays of a small, valid dataset (random images; states follow the frame index)."""
+    rng = np.random.default_rng(0)
+    lengths = [length + i for i in range(n_episodes)]
+    n = sum(lengths)
+    episode = np.repeat(np.arange(n_episodes), lengths)
+    step = np.concatenate([np.arange(k) for k in lengths])
+    actions = rng.integers(0, 2, n)
+    ends = np.cumsum(lengths) - 1
+    actions[ends] = -1
+    return {
+        "images": rng.integers(0, 256, (n, size, size, 1), dtype=np.uint8),
+        "states": rng.normal(size=(n, 4)),
+        "actions": actions.astype(np.int64),
+        "episode": episode.astype(np.int64),
+        "step": step.astype(np.int64),
+        "episode_split": np.array(([0, 1, 2] * n_episodes)[:n_episodes], dtype=np.int8),
+    }
+
+
+SUPPORT = Path(__file__).resolve().parent / "support"
+
+
+@pytest.fixture(scope="session")
+def test_estimators(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Register tests/support/lb_test_estimators through a real entry-point record.
+
+    Returns the site folder; it is put on sys.path and PYTHONPATH (so subprocesses and loky
+    workers see it too).
+    """
+    import importlib
+    import sys
+
+    site = tmp_path_factory.mktemp("site")
+    info = site / "lb_test_estimators-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(
+        "Metadata-Version: 2.1\nName: lb-test-estimators\nVersion: 0.1\n"
+    )
+    (info / "entry_points.txt").write_text(
+        "[latentbench.estimators]\n"
+        "slowcentroid = lb_test_estimators:SlowCentroid\n"
+        "failing = lb_test_estimators:Failing\n"
+    )
+    (site / "lb_test_estimators.pth").write_text(str(SUPPORT) + "\n")
+    for p in (str(site), str(SUPPORT)):
+        if p not in sys.path:
+            sys.path.insert(0, p)
+    paths = [str(site), str(SUPPORT), os.environ.get("PYTHONPATH", "")]
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in paths if p)
+    importlib.invalidate_caches()
+    return site
+
+
+@pytest.fixture
+def synthetic_dataset(tmp_path: Path) -> Path:
+    from latentbench.data import write_dataset
+
+    path = tmp_path / "synthetic.h5"
+    write_dataset(path, synthetic_arrays(), {"image_size": 8, "channels": 1})
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real collected dataset: 9 LQR episodes of up to 60 steps, 32x32 grayscale."""
+    from dataclasses import replace
+
+    from latentbench.collect import collect
+    from latentbench.presets import PRESETS
+
+    path = tmp_path_factory.mktemp("data") / "tiny.h5"
+    cfg = replace(PRESETS["quick"].collect, episodes=9, max_steps=60, policy="lqr", epsilon=0.3)
+    collect(cfg, path)
+    return path

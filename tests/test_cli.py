@@ -1,0 +1,109 @@
+"""Bad input through the CLI: one line naming the problem, exit status 2, no traceback."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+CLI = [sys.executable, "-m", "latentbench"]
+
+
+def run(*args: str, timeout: int = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def assert_usage_error(res: subprocess.CompletedProcess[str], needle: str) -> None:
+    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
+    assert "Traceback" not in res.stderr
+    assert needle in res.stderr, res.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--preset", "huge"], "unknown preset"),
+        (["--policy", "ppo"], "unknown policy"),
+        (["--renderer", "opengl"], "unknown renderer"),
+        (["--episodes", "0"], "--episodes must be positive"),
+        (["--max-steps", "-3"], "--max-steps must be positive"),
+        (["--image-size", "3"], "image"),
+        (["--channels", "2"], "--channels must be 1 or 3"),
+        (["--epsilon", "1.5"], "--epsilon"),
+        (["--view", "fisheye"], "unknown view"),
+        (["--train-frac", "0.9"], "split fractions"),
+    ],
+)
+def test_collect_bad_options(tmp_path: Path, args: list[str], needle: str) -> None:
+    out = tmp_path / "d.h5"
+    res = run("collect", "--out", str(out), "--episodes", "3", "--max-steps", "5", *args)
+    assert_usage_error(res, needle)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_collect_refuses_to_overwrite(tmp_path: Path) -> None:
+    out = tmp_path / "d.h5"
+    out.write_text("precious")
+    res = run("collect", "--out", str(out), "--episodes", "3", "--max-steps", "5")
+    assert_usage_error(res, "exists")
+    assert out.read_text() == "precious"
+
+
+def test_info_on_bad_files(tmp_path: Path) -> None:
+    assert_usage_error(run("info", str(tmp_path / "missing.h5")), "no such dataset file")
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"\x00" * 100)
+    assert_usage_error(run("info", str(junk)), "not a readable HDF5")
+
+
+def test_info_reports(tiny_dataset: Path) -> None:
+    res = run("info", str(tiny_dataset))
+    assert res.returncode == 0, res.stderr
+    for word in ("checksum OK", "train", "theta_dot", "image px per std", "episode length"):
+        assert word in res.stdout
+
+
+def test_compare_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
+    out = str(tmp_path / "r")
+    assert_usage_error(
+        run("compare", "--data", str(tiny_dataset), "--methods", "nope", "--out", out),
+        "unknown method",
+    )
+    assert_usage_error(
+        run("compare", "--data", str(tiny_dataset), "--methods", "pca[zz=1]", "--out", out),
+        "known parameters",
+    )
+    assert_usage_error(
+        run("compare", "--data", str(tmp_path / "x.h5"), "--methods", "pca", "--out", out),
+        "no such dataset file",
+    )
+    assert_usage_error(
+        run(
+            "compare",
+            "--data",
+            str(tiny_dataset),
+            "--methods",
+            "pca",
+            "--seeds",
+            "a,b",
+            "--out",
+            out,
+        ),
+        "--seeds",
+    )
+    assert_usage_error(
+        run(
+            "compare", "--data", str(tiny_dataset), "--methods", "pca", "--jobs", "0", "--out", out
+        ),
+        "--jobs",
+    )
+    assert_usage_error(run("report", str(tmp_path / "none.csv")), "no such results file")
+
+
+def test_list_shows_methods_and_presets() -> None:
+    res = run("list")
+    assert res.returncode == 0, res.stderr
+    for word in ("ekf", "pca", "measure", "quick", "standard"):
+        assert word in res.stdout

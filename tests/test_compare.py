@@ -1,0 +1,269 @@
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from latentbench.compare import report, run_compare
+from latentbench.errors import UsageError
+from latentbench.presets import PRESETS
+from latentbench.registry import parse_methods
+from latentbench.results import METRIC_COLUMNS
+from latentbench.runner import build_grid
+
+#: columns that legitimately differ between two runs of the same grid
+VOLATILE = {
+    "run_date",
+    "fit_s",
+    "filter_ms_per_step",
+    "peak_mem_mb",
+    "git_dirty",
+    "git_commit",
+    "dataset_path",
+}
+QUICK = PRESETS["quick"]
+
+
+def _compare(data: Path, out: Path, methods: str, seeds=(0, 1), **kw):
+    return run_compare(
+        data=data,
+        specs=parse_methods(methods),
+        seeds=list(seeds),
+        out=out,
+        preset=QUICK,
+        progress=False,
+        **kw,
+    )
+
+
+def _stable(df: pd.DataFrame) -> pd.DataFrame:
+    keep = [c for c in df.columns if c not in VOLATILE]
+    return df[keep].sort_values("run_id").reset_index(drop=True)
+
+
+def test_failed_runs_become_rows_and_the_grid_goes_on(tmp_path, tiny_dataset, test_estimators):
+    res = _compare(tiny_dataset, tmp_path / "r", "slowcentroid,failing[mode=raise|nan]")
+    df = res.runs
+    assert len(df) == 6
+    ok = df[df["method"] == "slowcentroid"]
+    assert (ok["status"] == "ok").all()
+    assert (ok["r2_x"] > 0.9).all()
+    raised = df[df["method_label"] == "failing[mode=raise]"]
+    assert (raised["status"] == "error").all()
+    assert raised["reason"].str.contains("deliberate failure in fit").all()
+    nan = df[df["method_label"] == "failing[mode=nan]"]
+    assert (nan["status"] == "error").all()
+    assert nan["reason"].str.contains("non-finite").all()
+    assert nan[METRIC_COLUMNS].isna().all().all()
+    for name in ("runs.csv", "summary.csv", "summary.md", "plots/metrics.png"):
+        assert (tmp_path / "r" / name).exists()
+    assert (tmp_path / "r" / "plots" / "trajectory_slowcentroid.png").exists()
+
+
+def test_schema_columns_in_order(tmp_path, tiny_dataset, test_estimators):
+    df = pd.read_csv(
+        _compare(tiny_dataset, tmp_path / "r", "pca", seeds=(0,)).runs.pipe(
+            lambda d: (d.to_csv(tmp_path / "x.csv", index=False), tmp_path / "x.csv")[1]
+        )
+    )
+    schema = [
+        "run_id",
+        "run_date",
+        "git_commit",
+        "git_dirty",
+        "latentbench_version",
+        "torch_version",
+        "device",
+        "dataset_path",
+        "dataset_checksum",
+        "n_train_episodes",
+        "n_test_episodes",
+        "method",
+        "method_label",
+    ]
+    assert list(df.columns[: len(schema)]) == schema
+    cols = list(df.columns)
+    assert cols.index("seed") > max(cols.index(c) for c in cols if c.startswith("p_"))
+    tail = ["seed", "status", "reason", *METRIC_COLUMNS]
+    assert cols[cols.index("seed") : cols.index("seed") + len(tail)] == tail
+
+
+def test_resume_reuses_finished_and_retries_failed(tmp_path, tiny_dataset, test_estimators):
+    out = tmp_path / "r"
+    first = _compare(tiny_dataset, out, "slowcentroid,failing")
+    assert first.n_computed == 4
+    with pytest.raises(UsageError, match="already holds this experiment"):
+        _compare(tiny_dataset, out, "slowcentroid,failing")
+    again = _compare(tiny_dataset, out, "slowcentroid,failing", resume=True)
+    assert again.n_computed == 2  # the two failed runs are retried, the ok ones reused
+    assert again.n_reused == 2
+    pd.testing.assert_frame_equal(_stable(first.runs), _stable(again.runs))
+
+
+def test_a_different_experiment_is_refused(
+    tmp_path, tiny_dataset, synthetic_dataset, test_estimators
+):
+    out = tmp_path / "r"
+    _compare(tiny_dataset, out, "slowcentroid", seeds=(0,))
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    with pytest.raises(UsageError, match="different experiment"):
+        _compare(tiny_dataset, out, "slowcentroid", seeds=(0, 1), resume=True)
+    after = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert before == after
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(UsageError, match="not empty"):
+        _compare(tiny_dataset, tmp_path / "other", "slowcentroid", seeds=(0,))
+
+
+def test_seeds_do_not_depend_on_order(tiny_dataset, test_estimators):
+    specs = parse_methods("slowcentroid[noise=0.1|0.2],pca")
+    a = {r.run_id: r.seed for r in build_grid(specs, [0, 1, 2], "abc")}
+    b = {r.run_id: r.seed for r in build_grid(list(reversed(specs)), [2, 0, 1], "abc")}
+    assert a == b
+    assert len(set(a.values())) == len(a)
+
+
+def test_same_seed_same_metrics(tmp_path, tiny_dataset, test_estimators):
+    a = _compare(tiny_dataset, tmp_path / "a", "slowcentroid[noise=0.5],pca", seeds=(0,))
+    b = _compare(tiny_dataset, tmp_path / "b", "slowcentroid[noise=0.5],pca", seeds=(0,))
+    pd.testing.assert_frame_equal(_stable(a.runs), _stable(b.runs))
+
+
+def test_report_reproduces_summary(tmp_path, tiny_dataset, test_estimators):
+    out = tmp_path / "r"
+    _compare(tiny_dataset, out, "slowcentroid[noise=0.3],pca")
+    md = (out / "summary.md").read_text()
+    (out / "summary.md").unlink()
+    report(out / "runs.csv")
+    assert (out / "summary.md").read_text() == md
+
+
+def test_kill_then_resume_equals_uninterrupted(tmp_path, tiny_dataset, test_estimators):
+    methods = "slowcentroid[noise=0.2,sleep=1.5]"
+    seeds = "0,1,2,3,4"
+    cli = [
+        sys.executable,
+        "-m",
+        "latentbench",
+        "compare",
+        "--data",
+        str(tiny_dataset),
+        "--methods",
+        methods,
+        "--seeds",
+        seeds,
+        "--quiet",
+    ]
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [*cli, "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        done = list((out / "runs").glob("*.json")) if (out / "runs").exists() else []
+        if len(done) >= 2:
+            break
+        time.sleep(0.1)
+    assert proc.poll() is None, "compare ended before it could be interrupted"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    stored = len(list((out / "runs").glob("*.json")))
+    assert 2 <= stored < 5
+    res = subprocess.run(
+        [*cli, "--out", str(out), "--resume"], capture_output=True, text=True, timeout=300
+    )
+    assert res.returncode == 0, res.stderr
+    assert f"{5 - stored} runs computed, {stored} reused" in " ".join(res.stdout.split())
+    ref = tmp_path / "ref"
+    res = subprocess.run([*cli, "--out", str(ref)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    pd.testing.assert_frame_equal(
+        _stable(pd.read_csv(out / "runs.csv")), _stable(pd.read_csv(ref / "runs.csv"))
+    )
+
+
+def test_cli_exit_status_when_runs_fail(tmp_path, tiny_dataset, test_estimators):
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "latentbench",
+            "compare",
+            "--data",
+            str(tiny_dataset),
+            "--methods",
+            "slowcentroid,failing",
+            "--out",
+            str(tmp_path / "r"),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 1
+    assert "run failed: failing seed 0: RuntimeError: deliberate failure in fit" in res.stderr
+    assert "Traceback" not in res.stderr
+    manifest = json.loads((tmp_path / "r" / "experiment.json").read_text())
+    assert len(manifest["runs"]) == 2
+
+
+def test_loky_matches_sequential_and_survives_a_dead_worker(
+    tmp_path, tiny_dataset, test_estimators
+):
+    good_methods = "slowcentroid[noise=0.2],pca[components=4]"
+    # (mode=die kills its own process: run it only where a worker dies, never in this one)
+    seq = _compare(tiny_dataset, tmp_path / "seq", good_methods, seeds=(0, 1), threads=1)
+    par = _compare(
+        tiny_dataset, tmp_path / "par", good_methods + ",failing[mode=die]", seeds=(0, 1), jobs=2
+    )  # cores / jobs = 1 thread each on this machine
+    good = lambda d: _stable(d[d["method"] != "failing"].dropna(axis=1, how="all"))  # noqa: E731
+    # same thread count per run: the same metrics bit for bit
+    pd.testing.assert_frame_equal(good(seq.runs), good(par.runs), check_dtype=False)
+    died = par.runs[par.runs["method"] == "failing"]
+    assert (died["status"] == "error").all()
+    assert died["reason"].str.contains("worker died").all()
+    assert (par.runs[par.runs["method"] != "failing"]["status"] == "ok").all()
+
+
+def test_dask_local_cluster_matches_sequential(tmp_path, tiny_dataset, test_estimators):
+    distributed = pytest.importorskip("distributed")
+    methods = "slowcentroid[noise=0.2],pca[components=4]"
+    seq = _compare(tiny_dataset, tmp_path / "seq", methods, seeds=(0, 1), threads=1)
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        par = _compare(
+            tiny_dataset,
+            tmp_path / "dask",
+            methods,
+            seeds=(0, 1),
+            backend="dask",
+            address=cluster.scheduler_address,
+            threads=1,
+        )
+    pd.testing.assert_frame_equal(_stable(seq.runs), _stable(par.runs), check_dtype=False)
+
+
+def test_unreachable_cluster_and_bad_backend(tmp_path, tiny_dataset, test_estimators):
+    with pytest.raises(UsageError, match="cannot reach the dask scheduler"):
+        _compare(
+            tiny_dataset,
+            tmp_path / "a",
+            "pca",
+            seeds=(0,),
+            backend="dask",
+            address="tcp://127.0.0.1:9",
+        )
+    with pytest.raises(UsageError, match="needs --address"):
+        _compare(tiny_dataset, tmp_path / "b", "pca", seeds=(0,), backend="dask")
+    with pytest.raises(UsageError, match="unknown backend"):
+        _compare(tiny_dataset, tmp_path / "c", "pca", seeds=(0,), backend="mpi")
+    assert not (tmp_path / "a").exists()  # nothing written for an unreachable cluster
