@@ -267,3 +267,37 @@ def test_unreachable_cluster_and_bad_backend(tmp_path, tiny_dataset, test_estima
     with pytest.raises(UsageError, match="unknown backend"):
         _compare(tiny_dataset, tmp_path / "c", "pca", seeds=(0,), backend="mpi")
     assert not (tmp_path / "a").exists()  # nothing written for an unreachable cluster
+
+
+@pytest.mark.ray
+def test_ray_local_matches_sequential(tmp_path, tiny_dataset, test_estimators):
+    """Ray smoke test (needs the ray extra; skipped without it): a local Ray instance."""
+    pytest.importorskip("ray")
+    methods = "slowcentroid[noise=0.2],pca[components=4]"
+    seq = _compare(tiny_dataset, tmp_path / "seq", methods, seeds=(0,), threads=1)
+    par = _compare(
+        tiny_dataset,
+        tmp_path / "ray",
+        methods,
+        seeds=(0,),
+        backend="ray",
+        address="local",
+        threads=1,
+    )
+    pd.testing.assert_frame_equal(_stable(seq.runs), _stable(par.runs), check_dtype=False)
+
+
+def test_missing_ray_extra_is_named(tmp_path, tiny_dataset, monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_ray(name, *args, **kwargs):
+        if name == "ray" or name.startswith("ray."):
+            raise ImportError("No module named 'ray'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_ray)
+    with pytest.raises(UsageError, match=r"pip install 'latentbench\[ray\]'"):
+        _compare(tiny_dataset, tmp_path / "a", "pca", seeds=(0,), backend="ray", address="local")
+    assert not (tmp_path / "a").exists()

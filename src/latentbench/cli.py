@@ -317,7 +317,9 @@ def main() -> None:
     """Console-script entry point: run the app and map errors to exit statuses."""
     import click
 
-    from latentbench import train_cli  # noqa: F401  (registers `train` subcommands)
+    words = [a for a in sys.argv[1:] if not a.startswith("-")]
+    if words[:1] == ["train"]:  # import the trainers (torch, normflows) only when needed
+        from latentbench import train_cli  # noqa: F401  (registers `train` subcommands)
 
     debug = "--debug" in sys.argv[1:] or bool(os.environ.get("LATENTBENCH_DEBUG"))
     try:
