@@ -116,6 +116,7 @@ def run_compare(
         raise UsageError(f"--jobs must be at least 1, got {jobs}")
     if not seeds:
         raise UsageError("--seeds needs at least one seed")
+    t_start = time.perf_counter()
     check_backend(backend, address)
     ds = load_dataset(data)
     runs = build_grid(specs, seeds, ds.checksum, preset.compare.method_params)
@@ -161,7 +162,33 @@ def run_compare(
         )
     df = runs_frame([stored[r.run_id] for r in runs if r.run_id in stored])
     summary = write_outputs(df, out)
+    _write_run_info(out, ctx, backend=backend, jobs=jobs, n_computed=len(todo),
+                    wall_s=time.perf_counter() - t_start)
     return CompareOutcome(df, summary, n_computed=len(todo), n_reused=len(runs) - len(todo))
+
+
+def _write_run_info(out: Path, ctx: CompareContext, **extra: Any) -> None:
+    """run_info.json: the exact command, versions and machine of the last compare here."""
+    import os
+    import platform
+    import sys
+
+    import gymnasium
+    import torch
+
+    from latentbench import __version__
+    from latentbench.runner import _git_info
+
+    commit, dirty = _git_info()
+    info = {
+        "command": " ".join(["latentbench", *sys.argv[1:]]) if sys.argv else "",
+        "latentbench_version": __version__, "git_commit": commit, "git_dirty": dirty,
+        "python": platform.python_version(), "torch": torch.__version__,
+        "gymnasium": gymnasium.__version__, "platform": platform.platform(),
+        "cpu_count": os.cpu_count(), "device": ctx.device, "torch_threads": ctx.torch_threads,
+        **extra,
+    }
+    atomic_write_text(out / "run_info.json", json.dumps(info, indent=1, sort_keys=True) + "\n")
 
 
 def write_outputs(df: pd.DataFrame, out: Path) -> pd.DataFrame:
