@@ -1,0 +1,82 @@
+"""Tests of checkpoint files: round trip, refusal of tampered, truncated and foreign files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from latentbench.checkpoint import load_checkpoint, save_checkpoint
+from latentbench.errors import UsageError
+
+
+def _write(path: Path) -> dict[str, torch.Tensor]:
+    net = torch.nn.Linear(3, 2)
+    opt = torch.optim.Adam(net.parameters())
+    net(torch.ones(1, 3)).sum().backward()
+    opt.step()
+    tensors = dict(net.state_dict())
+    save_checkpoint(
+        path,
+        kind="demo",
+        tensors=tensors,
+        config={"a": 1, "b": [1.5, "x"]},
+        dataset_checksum="abc123",
+        state={"epoch": 3, "optimizer": opt.state_dict()},
+    )
+    return tensors
+
+
+def test_round_trip(tmp_path: Path) -> None:
+    path = tmp_path / "sub" / "model.pt"
+    tensors = _write(path)
+    ckpt = load_checkpoint(path, kind="demo")
+    assert ckpt.config == {"a": 1, "b": [1.5, "x"]}
+    assert ckpt.dataset_checksum == "abc123" and ckpt.state["epoch"] == 3
+    for k, v in tensors.items():
+        torch.testing.assert_close(ckpt.tensors[k], v, rtol=0, atol=0)
+    opt = torch.optim.Adam(torch.nn.Linear(3, 2).parameters())
+    opt.load_state_dict(ckpt.state["optimizer"])
+    assert [p.name for p in tmp_path.joinpath("sub").iterdir()] == ["model.pt"]  # no temp left
+
+
+def test_tampered_content_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "model.pt"
+    marker = torch.arange(16, dtype=torch.float32) + 1000.5
+    save_checkpoint(
+        path, kind="demo", tensors={"w": marker}, config={"a": 1}, dataset_checksum="abc123"
+    )
+    ref = path.read_bytes()
+    for old, new in ((marker.numpy().tobytes()[8:12], b"\x00\x00\x80\x3f"), (b"abc123", b"abd123")):
+        assert ref.count(old) == 1
+        path.write_bytes(ref.replace(old, new))
+        with pytest.raises(UsageError, match="model.pt"):
+            load_checkpoint(path)
+    path.write_bytes(ref)
+    torch.testing.assert_close(load_checkpoint(path).tensors["w"], marker)
+
+
+def test_truncated_garbage_and_foreign_files_are_refused(tmp_path: Path) -> None:
+    path = tmp_path / "model.pt"
+    _write(path)
+    path.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(UsageError, match="model.pt"):
+        load_checkpoint(path)
+    path.write_bytes(b"not a checkpoint")
+    with pytest.raises(UsageError, match="model.pt"):
+        load_checkpoint(path)
+    torch.save({"weights": torch.zeros(2)}, path)
+    with pytest.raises(UsageError, match="not a latentbench checkpoint"):
+        load_checkpoint(path)
+    with pytest.raises(UsageError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_wrong_kind_and_bad_config(tmp_path: Path) -> None:
+    path = tmp_path / "model.pt"
+    _write(path)
+    with pytest.raises(UsageError, match="expected 'nfpf'"):
+        load_checkpoint(path, kind="nfpf")
+    with pytest.raises(UsageError, match="plain JSON"):
+        save_checkpoint(path, kind="demo", tensors={}, config={"f": object()})

@@ -1,0 +1,89 @@
+"""Tests of the NFPF image flow: invertibility, exact log-determinant, a normalized density."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from latentbench.models.flow import ImageFlow, dequantize
+
+
+def _flow(prescale: str, shape: tuple[int, int, int] = (1, 4, 4), levels: int = 2) -> ImageFlow:
+    torch.manual_seed(0)
+    flow = ImageFlow(
+        shape, 2, levels=levels, blocks=2, hidden_channels=8, prescale=prescale, decoder_hidden=(8,)
+    ).double()
+    y = torch.rand(16, *shape, dtype=torch.float64) * 0.9 + 0.05
+    flow.initialize(y)
+    with torch.no_grad():  # move every block away from the identity it starts at
+        for p in flow.blocks.parameters():
+            p.add_(0.2 * torch.randn_like(p))
+    return flow
+
+
+@pytest.mark.parametrize("prescale", ["affine", "logit"])
+def test_invertible_and_log_det_matches_brute_force_jacobian(prescale: str) -> None:
+    flow = _flow(prescale)
+    y = torch.rand(4, 1, 4, 4, dtype=torch.float64) * 0.9 + 0.05
+    z, log_det = flow.encode(y)
+    assert z.shape == (4, 16)
+    torch.testing.assert_close(flow.decode(z), y, atol=1e-10, rtol=0)
+    for i in range(4):
+        jac = torch.autograd.functional.jacobian(
+            lambda v: flow.encode(v.reshape(1, 1, 4, 4))[0].reshape(-1), y[i].reshape(-1)
+        )
+        sign, expected = torch.linalg.slogdet(jac)
+        assert sign != 0
+        torch.testing.assert_close(log_det[i], expected, atol=1e-9, rtol=0)
+
+
+def test_identity_flow_is_the_analytic_gaussian_on_prescaled_pixels() -> None:
+    torch.manual_seed(1)
+    flow = ImageFlow(
+        (1, 8, 8), 3, levels=2, blocks=1, hidden_channels=8, decoder_hidden=(16,)
+    ).double()
+    y = torch.rand(5, 1, 8, 8, dtype=torch.float64)
+    flow.initialize(y)
+    flow.reset_to_identity()
+    x = torch.randn(5, 7, 3, dtype=torch.float64)
+    got = flow.log_prob(y, x)
+    # the identity blocks equal the inactive flow: a permutation of the standardized pixels
+    flow.active = False
+    z_inactive, _ = flow.encode(y)
+    flow.active = True
+    z, log_det = flow.encode(y)
+    torch.testing.assert_close(z, z_inactive, atol=1e-12, rtol=0)
+    assert sorted(
+        (y.flatten(1)[0] - flow.prescale.centre.flatten()) / flow.prescale.scale.flatten()
+    ) == pytest.approx(sorted(z[0].tolist()), abs=1e-12)
+    mu, sigma = flow.base.decoder(x), flow.base.sigma()
+    gauss = torch.distributions.Normal(mu, sigma).log_prob(z[:, None, :]).sum(-1)
+    expected = gauss - 64 * torch.log(flow.prescale.scale).sum()
+    torch.testing.assert_close(got, expected, atol=1e-9, rtol=0)
+    torch.testing.assert_close(
+        log_det, torch.full((5,), -64 * math.log(flow.prescale.scale.item()), dtype=torch.float64)
+    )
+
+
+def test_observation_density_integrates_to_one() -> None:
+    """Importance-sampling estimate of the integral of p(y | x) over R^4 (a 1x2x2 image)."""
+    flow = _flow("affine", shape=(1, 2, 2), levels=1)
+    x = torch.randn(1, 1, 2, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        draws = flow.sample(x.expand(4000, 1, 2)[:, 0], gen).flatten(1)
+        q = torch.distributions.MultivariateNormal(draws.mean(0), 4.0 * torch.cov(draws.T))
+        ys = q.sample((200_000,))
+        log_p = flow.log_prob(ys.reshape(-1, 1, 2, 2), x.expand(len(ys), 1, 2))[:, 0]
+        ratio = torch.exp(log_p - q.log_prob(ys))
+    integral, err = ratio.mean().item(), (ratio.std() / math.sqrt(len(ratio))).item()
+    assert err < 0.01
+    assert integral == pytest.approx(1.0, abs=4 * err)
+
+
+def test_dequantize_maps_pixels_into_their_bins() -> None:
+    images = torch.tensor([0, 17, 255], dtype=torch.uint8)
+    y = dequantize(images.repeat(100), torch.Generator().manual_seed(0))
+    assert torch.all(torch.floor(y * 256).to(torch.uint8) == images.repeat(100))
