@@ -23,7 +23,8 @@ install: $(VENV)/.installed
 demo: install
 	$(VENV)/bin/latentbench collect --preset quick --out data/quick.h5 --force
 	$(VENV)/bin/latentbench info data/quick.h5
-	$(VENV)/bin/latentbench compare --data data/quick.h5 --preset quick --out results/quick --force
+	$(VENV)/bin/latentbench compare --data data/quick.h5 --preset quick --methods all --seeds 0 \
+		--jobs 2 --out results/quick --force
 
 test: install
 	$(VENV)/bin/pytest

@@ -67,11 +67,8 @@ def test_failed_runs_become_rows_and_the_grid_goes_on(tmp_path, tiny_dataset, te
 
 
 def test_schema_columns_in_order(tmp_path, tiny_dataset, test_estimators):
-    df = pd.read_csv(
-        _compare(tiny_dataset, tmp_path / "r", "pca", seeds=(0,)).runs.pipe(
-            lambda d: (d.to_csv(tmp_path / "x.csv", index=False), tmp_path / "x.csv")[1]
-        )
-    )
+    _compare(tiny_dataset, tmp_path / "r", "pca", seeds=(0,))
+    df = pd.read_csv(tmp_path / "r" / "runs.csv")
     schema = [
         "run_id",
         "run_date",

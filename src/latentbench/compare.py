@@ -192,10 +192,16 @@ def _write_run_info(out: Path, ctx: CompareContext, **extra: Any) -> None:
 
 
 def write_outputs(df: pd.DataFrame, out: Path) -> pd.DataFrame:
-    """runs.csv, summary.csv, summary.md and plots/ from the per-run frame."""
+    """runs.csv, then summary.csv, summary.md and plots/ from it as written.
+
+    The summary is computed from the CSV read back, so `latentbench report runs.csv` gives the
+    same table to the last digit.
+    """
     from latentbench.plots import write_plots
+    from latentbench.results import read_runs_csv
 
     write_runs_csv(df, out / "runs.csv")
+    df = read_runs_csv(out / "runs.csv")
     summary = write_summary(df, out)
     write_plots(df, summary, out)
     return summary

@@ -88,7 +88,16 @@ PRESETS: dict[str, Preset] = {
         name="standard",
         description="the published benchmark: hundreds of episodes",
         collect=CollectConfig(episodes=300, max_steps=300),
-        compare=CompareConfig(eval_length=100, probe_segments=60, method_params={}),
+        compare=CompareConfig(
+            eval_length=100,
+            probe_segments=60,
+            # training budgets sized for the 2-hour standard run (about 15-20 min per seed)
+            method_params={
+                "nfpf": {"epochs": 16, "flow_warmup": 6, "beta_epochs": 3},
+                "sindy-ae": {"epochs": 20, "threshold_start": 6, "threshold_every": 3,
+                             "refine_epochs": 3},
+            },
+        ),
     ),
 }
 

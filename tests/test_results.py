@@ -1,0 +1,45 @@
+"""The committed reference results: schema, and `latentbench report` reproduces the table."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from latentbench.compare import report
+from latentbench.results import ID_COLUMNS, METRIC_COLUMNS, TAIL_ID, aggregate, markdown_table
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMITTED = sorted(p.parent for p in (ROOT / "results").glob("*/runs.csv"))
+
+
+def test_there_are_committed_results() -> None:
+    assert (ROOT / "results" / "quick" / "runs.csv").exists()
+
+
+@pytest.mark.parametrize("folder", COMMITTED, ids=[p.name for p in COMMITTED])
+def test_committed_csv_matches_schema(folder: Path) -> None:
+    df = pd.read_csv(folder / "runs.csv")
+    cols = list(df.columns)
+    assert cols[: len(ID_COLUMNS)] == ID_COLUMNS
+    i = cols.index("seed")
+    assert cols[i : i + len(TAIL_ID) + len(METRIC_COLUMNS)] == TAIL_ID + METRIC_COLUMNS
+    assert all(c.startswith("p_") for c in cols[len(ID_COLUMNS) : i])
+    assert set(df["status"]) <= {"ok", "error", "skipped"}
+    assert df["run_id"].is_unique
+    ok = df[df["status"] == "ok"]
+    assert ok["r2_x"].notna().all()
+    # methods without a density never report bits/dim
+    for method in ("ekf", "pca", "sindy-ae"):
+        assert ok[ok["method"] == method]["bpd"].isna().all()
+
+
+@pytest.mark.parametrize("folder", COMMITTED, ids=[p.name for p in COMMITTED])
+def test_report_reproduces_committed_table(folder: Path, tmp_path: Path) -> None:
+    shutil.copy(folder / "runs.csv", tmp_path / "runs.csv")
+    report(tmp_path / "runs.csv")
+    assert (tmp_path / "summary.md").read_text() == (folder / "summary.md").read_text()
+    df = pd.read_csv(folder / "runs.csv")
+    assert markdown_table(aggregate(df)) == (folder / "summary.md").read_text()
