@@ -162,8 +162,14 @@ def run_compare(
         )
     df = runs_frame([stored[r.run_id] for r in runs if r.run_id in stored])
     summary = write_outputs(df, out)
-    _write_run_info(out, ctx, backend=backend, jobs=jobs, n_computed=len(todo),
-                    wall_s=time.perf_counter() - t_start)
+    _write_run_info(
+        out,
+        ctx,
+        backend=backend,
+        jobs=jobs,
+        n_computed=len(todo),
+        wall_s=time.perf_counter() - t_start,
+    )
     return CompareOutcome(df, summary, n_computed=len(todo), n_reused=len(runs) - len(todo))
 
 
@@ -182,10 +188,16 @@ def _write_run_info(out: Path, ctx: CompareContext, **extra: Any) -> None:
     commit, dirty = _git_info()
     info = {
         "command": " ".join(["latentbench", *sys.argv[1:]]) if sys.argv else "",
-        "latentbench_version": __version__, "git_commit": commit, "git_dirty": dirty,
-        "python": platform.python_version(), "torch": torch.__version__,
-        "gymnasium": gymnasium.__version__, "platform": platform.platform(),
-        "cpu_count": os.cpu_count(), "device": ctx.device, "torch_threads": ctx.torch_threads,
+        "latentbench_version": __version__,
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "gymnasium": gymnasium.__version__,
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "device": ctx.device,
+        "torch_threads": ctx.torch_threads,
         **extra,
     }
     atomic_write_text(out / "run_info.json", json.dumps(info, indent=1, sort_keys=True) + "\n")

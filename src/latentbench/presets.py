@@ -94,8 +94,12 @@ PRESETS: dict[str, Preset] = {
             # training budgets sized for the 2-hour standard run (about 15-20 min per seed)
             method_params={
                 "nfpf": {"epochs": 16, "flow_warmup": 6, "beta_epochs": 3},
-                "sindy-ae": {"epochs": 20, "threshold_start": 6, "threshold_every": 3,
-                             "refine_epochs": 3},
+                "sindy-ae": {
+                    "epochs": 20,
+                    "threshold_start": 6,
+                    "threshold_every": 3,
+                    "refine_epochs": 3,
+                },
             },
         ),
     ),

@@ -1,0 +1,209 @@
+"""Tests of the CNFPF estimator and trainer on a tiny synthetic dataset (8x8 frames)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+
+from latentbench.data import SplitData
+from latentbench.errors import WorkError
+from latentbench.estimators.base import Observations
+from latentbench.estimators.cnfpf import CNFPFEstimator
+from latentbench.models.flow import ImageFlow
+from latentbench.models.proposal import FrameEncoder
+from latentbench.train_cnfpf import CNFPFConfig, CNFPFModel, load_cnfpf, train_cnfpf
+from latentbench.train_nfpf import NFPFConfig, NFPFModel, load_nfpf, train_nfpf
+
+torch.set_num_threads(1)
+
+TINY = CNFPFConfig(
+    epochs=1,
+    nfpf_epochs=1,
+    nfpf_flow_warmup=0,
+    window=8,
+    batch=8,
+    particles=4,
+    embed_dim=8,
+    flow_layers=2,
+    flow_hidden=16,
+    val_length=20,
+    val_segments=2,
+    defensive=0.0,
+)
+
+
+def _split(episodes: int, seed: int, length: int = 24) -> SplitData:
+    """A bright column on an 8x8 frame moved by the controls: position p, velocity v."""
+    gen = torch.Generator().manual_seed(seed)
+    images, controls = [], []
+    cols = torch.arange(8.0)
+    for _ in range(episodes):
+        p, v = 3.5 + torch.rand((), generator=gen) - 0.5, torch.zeros(())
+        for t in range(length):
+            u = 1.0 if torch.rand((), generator=gen) < 0.5 else -1.0
+            frame = (220 * torch.exp(-0.5 * ((cols - p) / 0.7) ** 2)).expand(8, 8)
+            images.append(frame.round().to(torch.uint8)[None])
+            controls.append(0.0 if t == length - 1 else u)
+            v = 0.8 * v + 0.2 * u
+            p = (p + v).clamp(0.5, 6.5)
+    return SplitData(
+        images=torch.stack(images),
+        controls=torch.tensor(controls)[:, None],
+        lengths=torch.full((episodes,), length),
+        name="tiny",
+    )
+
+
+def _untrained(dynamics: str = "linear") -> CNFPFModel:
+    """A CNFPF model over a data-initialized (untrained) tiny NFPF model."""
+    torch.manual_seed(0)
+    nfpf = NFPFModel(NFPFConfig(levels=1, blocks=1, hidden_channels=8, flow_warmup=0), (1, 8, 8))
+    nfpf.flow.initialize(_split(2, 5).images.float().div(255) + 0.002)
+    return CNFPFModel(dataclasses.replace(TINY, dynamics=dynamics), nfpf).eval()
+
+
+def _obs(n: int = 3) -> Observations:
+    seg = _split(n, 9).segments(24)
+    return Observations(images=seg.images, controls=seg.controls)
+
+
+def _run(model: torch.nn.Module, obs: Observations, **kw: bool) -> object:
+    with torch.no_grad():
+        return model.evidence(obs, particles=32, generator=torch.Generator().manual_seed(4), **kw)
+
+
+@pytest.mark.parametrize("dynamics", ["linear", "flow"])
+def test_prior_proposal_is_exactly_nfpfs_bootstrap_filter(dynamics: str) -> None:
+    model, obs = _untrained(dynamics), _obs()
+    boot = _run(model.nfpf, obs, proposal=False, keep=True)  # NFPF's own bootstrap PF
+    for module in model.new_modules():  # a random, non-identity proposal (and dynamics flow)
+        with torch.no_grad():
+            for p in module.parameters():
+                p.normal_(0.0, 0.05)
+    moved = _run(model, obs, proposal=True, keep=True)
+    assert not torch.allclose(moved.log_evidence, boot.log_evidence)
+    model.proposal.reset_to_prior()
+    if model.flow_dynamics is not None:
+        model.flow_dynamics.flow.reset_to_identity()
+    same = _run(model, obs, proposal=True, keep=True)
+    for field in ("means", "particles", "log_weights", "log_evidence", "ess", "resampled"):
+        assert torch.equal(getattr(same, field), getattr(boot, field)), field
+
+
+def test_image_flow_and_encoder_run_once_per_frame(monkeypatch: pytest.MonkeyPatch) -> None:
+    model, obs, calls = _untrained(), _obs(3), []
+    for cls, name in ((ImageFlow, "encode"), (FrameEncoder, "forward")):
+        original = getattr(cls, name)
+
+        def counted(self: object, v: torch.Tensor, _o: object = original, _n: str = name) -> object:
+            calls.append((_n, v.shape[0]))
+            return _o(self, v)  # type: ignore[operator]
+
+        monkeypatch.setattr(cls, name, counted)
+    _run(model, obs, proposal=True)
+    assert sorted(calls) == [("encode", 3 * 24), ("forward", 3 * 24)]
+
+
+def test_train_writes_a_checkpoint_the_estimator_filters_with(tmp_path: Path) -> None:
+    out = tmp_path / "cnfpf.pt"
+    cfg = dataclasses.replace(TINY, defensive=0.1)  # the defensive mixture in training
+    model = train_cnfpf(
+        _split(6, 0), _split(2, 1), cfg, dataset_checksum="abc", out=out, resume=False,
+        device="cpu", progress=False,
+    )  # fmt: skip
+    assert out.exists() and (tmp_path / "cnfpf.nfpf.pt").exists()
+    rec = model.history[-1]
+    assert rec["epoch"] == 1 and rec["val_ess"] > 0
+    est = CNFPFEstimator(particles=16)
+    est.load_checkpoint(out)
+    obs = _obs(2)
+    res = est.filter(obs, seed=3)
+    res.validate(2, 24)
+    assert res.ess is not None and tuple(res.ess.shape) == (2, 24)
+    assert res.particles is not None and tuple(res.particles.shape) == (2, 24, 16, 4)
+    assert res.predict is not None and tuple(res.predict(5).shape) == (2, 19, 4)
+    # the loaded model is the trained one: same filter output as the in-memory model
+    again = _run(model, obs, proposal=True)
+    torch.testing.assert_close(again.log_evidence, _run(est.model, obs, proposal=True).log_evidence)
+    assert est.extra_columns()["cnfpf_val_ess"] == rec["val_ess"]
+    mats = est.dynamics_matrices()
+    assert mats is not None and mats[0].shape == (4, 4) and mats[1].shape == (4, 1)
+
+
+def test_resume_reproduces_an_uninterrupted_run(tmp_path: Path) -> None:
+    train, val = _split(6, 0), _split(2, 1)
+    kw = dict(dataset_checksum="abc", resume=True, device="cpu", progress=False)
+    two = dataclasses.replace(TINY, epochs=2)
+    full = train_cnfpf(train, val, two, out=tmp_path / "a.pt", **kw)  # type: ignore[arg-type]
+    train_cnfpf(train, val, TINY, out=tmp_path / "b.pt", **kw)  # type: ignore[arg-type]
+    resumed = train_cnfpf(train, val, two, out=tmp_path / "b.pt", **kw)  # type: ignore[arg-type]
+    for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, msg=k)
+    assert load_cnfpf(tmp_path / "b.pt")[1]["epoch"] == 2
+
+
+def test_freeze_model_learns_only_the_proposal(tmp_path: Path) -> None:
+    train, val = _split(6, 0), _split(2, 1)
+    kw = dict(dataset_checksum="abc", resume=False, device="cpu", progress=False)
+    train_cnfpf(train, val, TINY, out=tmp_path / "c.pt", **kw)  # type: ignore[arg-type]
+    cfg = dataclasses.replace(TINY, freeze_model=True, epochs=2)
+    tuned = train_cnfpf(
+        train,
+        val,
+        cfg,
+        out=None,
+        init_checkpoint=tmp_path / "c.nfpf.pt",
+        **kw,  # type: ignore[arg-type]
+    )
+    nfpf_before = load_nfpf(tmp_path / "c.nfpf.pt")[0].state_dict()
+    for k, v in tuned.nfpf.state_dict().items():
+        assert torch.equal(v, nfpf_before[k]), k
+    fresh = CNFPFModel(cfg, load_nfpf(tmp_path / "c.nfpf.pt")[0])
+    pairs = zip(tuned.proposal.parameters(), fresh.proposal.parameters(), strict=True)
+    assert any(not torch.equal(a, b) for a, b in pairs)
+
+
+def _nan_after(monkeypatch: pytest.MonkeyPatch, good: int) -> None:
+    """Make CNFPFModel.evidence return a NaN evidence after `good` training calls."""
+    original, count = CNFPFModel.evidence, [0]
+
+    def evidence(self: CNFPFModel, obs: Observations, **kw: object) -> object:
+        res = original(self, obs, **kw)  # type: ignore[arg-type]
+        if kw.get("differentiable"):
+            count[0] += 1
+            if count[0] > good:
+                res.log_evidence = res.log_evidence * float("nan")
+        return res
+
+    monkeypatch.setattr(CNFPFModel, "evidence", evidence)
+
+
+def test_nan_step_is_skipped_and_repeated_nans_stop_the_run(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    train, val = _split(6, 0), _split(2, 1)
+    kw = dict(dataset_checksum="", out=None, resume=False, device="cpu", progress=False)
+    init = tmp_path / "n.pt"
+    train_nfpf(train, val, TINY.nfpf_config(), out=init)
+    _nan_after(monkeypatch, 1)
+    cfg = dataclasses.replace(TINY, epochs=2)
+    with pytest.warns(RuntimeWarning, match="non-finite loss or gradient, step skipped"):
+        model = train_cnfpf(train, val, cfg, init_checkpoint=init, **kw)  # type: ignore[arg-type]
+    skipped = sum(int(r["skipped"]) for r in model.history)
+    assert skipped >= 2 and model.history[0]["loss"] == model.history[0]["loss"]  # not NaN
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    _nan_after(monkeypatch, 0)
+    cfg = dataclasses.replace(TINY, max_bad_steps=3, epochs=5)
+    with pytest.warns(RuntimeWarning), pytest.raises(WorkError, match="3 consecutive"):
+        train_cnfpf(train, val, cfg, init_checkpoint=init, **kw)  # type: ignore[arg-type]
+
+
+def test_estimator_params_map_to_the_config() -> None:
+    est = CNFPFEstimator(train_particles=7, freeze_model=True, dynamics="flow", epochs=2)
+    cfg = est.config(seed=5)
+    assert (cfg.particles, cfg.freeze_model, cfg.dynamics, cfg.epochs, cfg.seed) == (
+        7, True, "flow", 2, 5,
+    )  # fmt: skip
