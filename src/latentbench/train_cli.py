@@ -79,12 +79,33 @@ def run_training(
     )
 
 
+def _print_result(result: Any) -> None:
+    """What a trainer returns worth showing: discovered equations, last epoch's numbers."""
+    equations = getattr(result, "equations", None)
+    if equations:
+        console.print(
+            f"discovered equations ({getattr(result, 'active_terms', '?')} active "
+            "terms, pysindy refit on the encoded train latents):"
+        )
+        for eq in equations:
+            console.print(f"  {eq}", markup=False, highlight=False)
+    history = getattr(result, "history", None) or getattr(
+        getattr(result, "model", None), "history", None
+    )
+    if history:
+        last = history[-1]
+        shown = ", ".join(f"{k} {v:.4g}" for k, v in last.items() if isinstance(v, float))
+        console.print(f"last epoch: {shown}", markup=False, highlight=False)
+
+
 def _make_command(method: str) -> None:
-    module, cfg_name, _ = TRAINERS[method]
+    module, cfg_name, fn_name = TRAINERS[method]
     try:
-        cfg_cls = getattr(importlib.import_module(module), cfg_name)
+        mod = importlib.import_module(module)
+        cfg_cls, train_fn = getattr(mod, cfg_name), getattr(mod, fn_name)
     except (ImportError, AttributeError):
         return  # trainer not available in this installation
+    takes_init = "init_checkpoint" in inspect.signature(train_fn).parameters
     helps = _field_help(cfg_cls)
     params = [
         inspect.Parameter(
@@ -112,6 +133,20 @@ def _make_command(method: str) -> None:
             annotation=Annotated[str, typer.Option(help="cpu or cuda.")],
         ),
     ]
+    if takes_init:
+        params.append(
+            inspect.Parameter(
+                "init_checkpoint",
+                inspect.Parameter.KEYWORD_ONLY,
+                default=None,
+                annotation=Annotated[
+                    Path | None,
+                    typer.Option(
+                        help="Start from this trained NFPF checkpoint (then train the proposal)."
+                    ),
+                ],
+            )
+        )
     names = []
     for f in dataclasses.fields(cfg_cls):
         if f.name in ("data", "out", "resume", "device") or f.type not in (
