@@ -107,6 +107,18 @@ def _run_loky(
         _loky_pool([spec], ctx, 1, on_start, on_done, alone=True)
 
 
+def _loky_worker_init() -> None:
+    """Runs in each loky worker: keep the worker across runs.
+
+    loky restarts a worker whose memory grew by 300 MB since its first task, taking that for a
+    leak; a training run legitimately grows more (dataset cache, allocator pools), and a restart
+    costs a fresh torch import and dataset load per run.
+    """
+    from joblib.externals.loky import process_executor
+
+    process_executor._MAX_MEMORY_LEAK_SIZE = 2**62
+
+
 def _loky_pool(
     runs: list[RunSpec],
     ctx: CompareContext,
@@ -122,7 +134,7 @@ def _loky_pool(
     from joblib.externals.loky import get_reusable_executor
     from joblib.externals.loky.process_executor import BrokenProcessPool, TerminatedWorkerError
 
-    ex = get_reusable_executor(max_workers=jobs, timeout=30)
+    ex = get_reusable_executor(max_workers=jobs, timeout=60, initializer=_loky_worker_init)
     queue = list(runs)
     futures: dict[Any, RunSpec] = {}
     suspects: list[RunSpec] = []
