@@ -100,6 +100,34 @@ def test_compare_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
         "--jobs",
     )
     assert_usage_error(run("report", str(tmp_path / "none.csv")), "no such results file")
+    assert_usage_error(
+        run(
+            "compare",
+            "--data",
+            str(tiny_dataset),
+            "--methods",
+            "pca",
+            "--checkpoint",
+            f"nfpf={tiny_dataset}",
+            "--out",
+            out,
+        ),
+        "no such method in the grid",
+    )
+    assert_usage_error(
+        run(
+            "compare",
+            "--data",
+            str(tiny_dataset),
+            "--methods",
+            "pca",
+            "--threads",
+            "0",
+            "--out",
+            out,
+        ),
+        "--threads",
+    )
 
 
 def test_list_shows_methods_and_presets() -> None:

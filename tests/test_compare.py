@@ -298,3 +298,28 @@ def test_missing_ray_extra_is_named(tmp_path, tiny_dataset, monkeypatch):
     with pytest.raises(UsageError, match=r"pip install 'latentbench\[ray\]'"):
         _compare(tiny_dataset, tmp_path / "a", "pca", seeds=(0,), backend="ray", address="local")
     assert not (tmp_path / "a").exists()
+
+
+def test_dataset_too_short_for_eval_segments_is_one_usage_error(tmp_path, synthetic_dataset):
+    # synthetic episodes have 12-15 frames, the quick preset scores 50-frame segments
+    with pytest.raises(UsageError, match="no episode of at least 50 frames"):
+        _compare(synthetic_dataset, tmp_path / "r", "pca", seeds=(0,))
+    assert not (tmp_path / "r").exists()
+
+
+def test_out_that_is_a_file_is_refused(tmp_path, tiny_dataset):
+    target = tmp_path / "file"
+    target.write_text("keep")
+    with pytest.raises(UsageError, match="is a file"):
+        _compare(tiny_dataset, target, "pca", seeds=(0,))
+    assert target.read_text() == "keep"
+
+
+def test_report_into_another_folder_keeps_the_original(tmp_path, tiny_dataset, test_estimators):
+    out = tmp_path / "r"
+    _compare(tiny_dataset, out, "slowcentroid", seeds=(0,))
+    before = (out / "plots" / "trajectory_slowcentroid.png").read_bytes()
+    report(out / "runs.csv", tmp_path / "other")
+    assert (tmp_path / "other" / "plots" / "trajectory_slowcentroid.png").exists()
+    assert (tmp_path / "other" / "summary.md").read_text() == (out / "summary.md").read_text()
+    assert (out / "plots" / "trajectory_slowcentroid.png").read_bytes() == before

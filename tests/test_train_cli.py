@@ -13,37 +13,69 @@ from latentbench.checkpoint import load_checkpoint
 CLI = [sys.executable, "-m", "latentbench", "train"]
 
 TINY = {
-    "nfpf": ["--epochs", "1", "--flow-warmup", "0", "--val-segments", "2",
-             "--val-particles", "8"],
-    "sindy-ae": ["--epochs", "2", "--threshold-start", "1", "--threshold-every", "1",
-                 "--refine-epochs", "1"],
+    "nfpf": ["--epochs", "1", "--flow-warmup", "0", "--val-segments", "2", "--val-particles", "8"],
+    "sindy-ae": [
+        "--epochs",
+        "2",
+        "--threshold-start",
+        "1",
+        "--threshold-every",
+        "1",
+        "--refine-epochs",
+        "1",
+    ],
     "cnfpf": ["--epochs", "1", "--nfpf-epochs", "1"],
 }
 
 
 @pytest.mark.parametrize("method", sorted(TINY))
-def test_train_writes_a_loadable_checkpoint(method: str, tiny_dataset: Path,
-                                            tmp_path: Path) -> None:
+def test_train_writes_a_loadable_checkpoint(
+    method: str, tiny_dataset: Path, tmp_path: Path
+) -> None:
     out = tmp_path / f"{method}.pt"
-    res = subprocess.run([*CLI, method, "--data", str(tiny_dataset), "--out", str(out),
-                          *TINY[method]], capture_output=True, text=True, timeout=600)
+    res = subprocess.run(
+        [*CLI, method, "--data", str(tiny_dataset), "--out", str(out), *TINY[method]],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     assert "wrote checkpoint" in res.stdout
     ckpt = load_checkpoint(out)
     from latentbench.data import load_dataset
 
     assert ckpt.dataset_checksum == load_dataset(tiny_dataset).checksum
-    again = subprocess.run([*CLI, method, "--data", str(tiny_dataset), "--out", str(out)],
-                           capture_output=True, text=True, timeout=120)
+    again = subprocess.run(
+        [*CLI, method, "--data", str(tiny_dataset), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert again.returncode == 2 and "pass --resume" in again.stderr
 
 
 def test_train_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
-    res = subprocess.run([*CLI, "nfpf", "--data", str(tmp_path / "none.h5"), "--out",
-                          str(tmp_path / "m.pt")], capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [*CLI, "nfpf", "--data", str(tmp_path / "none.h5"), "--out", str(tmp_path / "m.pt")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 2 and "no such dataset file" in res.stderr
     assert "Traceback" not in res.stderr
-    res = subprocess.run([*CLI, "nfpf", "--data", str(tiny_dataset), "--out",
-                          str(tmp_path / "m.pt"), "--device", "tpu"],
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [
+            *CLI,
+            "nfpf",
+            "--data",
+            str(tiny_dataset),
+            "--out",
+            str(tmp_path / "m.pt"),
+            "--device",
+            "tpu",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 2 and "--device" in res.stderr

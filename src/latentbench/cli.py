@@ -203,12 +203,16 @@ def _parse_seeds(text: str) -> list[int]:
     return sorted(set(seeds), key=seeds.index)
 
 
-def _parse_checkpoints(items: list[str]) -> dict[str, str]:
+def _parse_checkpoints(items: list[str], methods: set[str]) -> dict[str, str]:
     out = {}
     for item in items:
         name, eq, path = item.partition("=")
         if not eq or not name or not path:
             raise UsageError(f"--checkpoint takes NAME=PATH, got {item!r}")
+        if name not in methods:
+            raise UsageError(
+                f"--checkpoint {name}: no such method in the grid ({', '.join(sorted(methods))})"
+            )
         if not Path(path).is_file():
             raise UsageError(f"--checkpoint {name}: no such file {path}")
         out[name] = str(Path(path).resolve())
@@ -282,7 +286,8 @@ def compare(
         address=address,
         resume=resume,
         force=force,
-        checkpoints=_parse_checkpoints(checkpoint or []),
+        checkpoints=_parse_checkpoints(checkpoint or [], {s.name for s in specs}),
+        threads=threads,
         progress=not quiet,
     )
     _print_summary(res.summary)

@@ -40,14 +40,25 @@ class CompareOutcome:
     n_reused: int
 
 
-def _manifest(checksum: str, runs: list[RunSpec], preset: Preset) -> dict[str, Any]:
+def _manifest(
+    checksum: str, runs: list[RunSpec], preset: Preset, device: str, checkpoints: dict[str, str]
+) -> dict[str, Any]:
+    """What makes two compares the same experiment (so --resume may mix their runs)."""
     return {
         "dataset_checksum": checksum,
+        "device": device,
+        "checkpoints": {k: _file_digest(Path(v)) for k, v in sorted(checkpoints.items())},
         "preset": preset.name,
         "eval_length": preset.compare.eval_length,
         "burn_in": preset.compare.burn_in,
         "runs": sorted(r.run_id for r in runs),
     }
+
+
+def _file_digest(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _prepare_out(out: Path, manifest: dict[str, Any], *, resume: bool, force: bool) -> None:
@@ -114,21 +125,31 @@ def run_compare(
 
     if jobs < 1:
         raise UsageError(f"--jobs must be at least 1, got {jobs}")
+    if threads is not None and threads < 1:
+        raise UsageError(f"--threads must be at least 1, got {threads}")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file, not a folder")
     if not seeds:
         raise UsageError("--seeds needs at least one seed")
     t_start = time.perf_counter()
     check_backend(backend, address)
     ds = load_dataset(data)
     runs = build_grid(specs, seeds, ds.checksum, preset.compare.method_params)
-    _prepare_out(out, _manifest(ds.checksum, runs, preset), resume=resume, force=force)
+    for split in ("train", "test"):
+        if len(ds.split(split).window_starts(preset.compare.eval_length)) == 0:
+            raise UsageError(
+                f"{data}: the {split} split has no episode of at least "
+                f"{preset.compare.eval_length} frames (the preset's eval_length)"
+            )
+    manifest = _manifest(ds.checksum, runs, preset, device, dict(checkpoints or {}))
+    _prepare_out(out, manifest, resume=resume, force=force)
     stored: dict[str, dict[str, Any]] = {}
     for r in runs:
         row = load_run(out / "runs" / f"{r.run_id}.json")
         if row is not None and row.get("status") in ("ok", "skipped"):
             stored[r.run_id] = row
     todo = [r for r in runs if r.run_id not in stored]
-    if threads is not None and threads < 1:
-        raise UsageError(f"--threads must be at least 1, got {threads}")
+    remote = backend in ("dask", "ray")
     ctx = CompareContext(
         dataset_path=str(Path(data).resolve()),
         dataset_checksum=ds.checksum,
@@ -137,7 +158,8 @@ def run_compare(
         burn_in=preset.compare.burn_in,
         probe_segments=preset.compare.probe_segments,
         device=device,
-        torch_threads=threads or threads_per_job(jobs),
+        # remote workers: one thread per task unless told, the local core count means nothing
+        torch_threads=threads or (1 if remote else threads_per_job(jobs)),
         checkpoints=dict(checkpoints or {}),
     )
     del ds
@@ -215,7 +237,7 @@ def write_outputs(df: pd.DataFrame, out: Path) -> pd.DataFrame:
     write_runs_csv(df, out / "runs.csv")
     df = read_runs_csv(out / "runs.csv")
     summary = write_summary(df, out)
-    write_plots(df, summary, out)
+    write_plots(df, summary, out, runs_dir=out / "runs")
     return summary
 
 
@@ -227,7 +249,7 @@ def report(csv: Path, out: Path | None = None) -> pd.DataFrame:
     df = read_runs_csv(csv)
     target = out or csv.parent
     summary = write_summary(df, target)
-    write_plots(df, summary, target if (target / "runs").exists() else csv.parent)
+    write_plots(df, summary, target, runs_dir=csv.parent / "runs")
     return summary
 
 

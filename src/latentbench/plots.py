@@ -95,11 +95,17 @@ def plot_bars(summary: pd.DataFrame, path: Path) -> None:
     plt.close(fig)
 
 
-def write_plots(df: pd.DataFrame, summary: pd.DataFrame, out_dir: Path) -> list[Path]:
-    """Write plots/<label>.png (first ok run of each label) and plots/metrics.png."""
+def write_plots(
+    df: pd.DataFrame, summary: pd.DataFrame, out_dir: Path, *, runs_dir: Path
+) -> list[Path]:
+    """Write out_dir/plots/trajectory_<label>.png and plots/metrics.png.
+
+    Trajectories come from `runs_dir`/<run_id>.traj.npz of the first ok run of each label
+    (labels without one get no trajectory plot).
+    """
     written = []
     plots = out_dir / "plots"
-    runs = out_dir / "runs"
+    runs = runs_dir
     ok = df[df["status"] == "ok"].sort_values(["method_label", "seed"])
     for label, g in ok.groupby("method_label", sort=True):
         npz = runs / f"{g.iloc[0]['run_id']}.traj.npz"

@@ -110,6 +110,8 @@ def read_runs_csv(path: Path) -> pd.DataFrame:
     """Read a per-run CSV and check it has the schema's columns."""
     if not path.exists():
         raise UsageError(f"{path}: no such results file")
+    if not path.is_file():
+        raise UsageError(f"{path}: not a file")
     try:
         df = pd.read_csv(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:

@@ -76,6 +76,7 @@ def score(
     if test_out.log_evidence is not None:
         row["bpd"] = M.bits_per_dim(_np(test_out.log_evidence), n_steps=t_b, n_dims=n_pixels)
 
+    var_ref = np.var(true_b, axis=0)  # one reference variance for every k
     for k in PRED_STEPS:
         key = f"pred_rmse_k{k}"
         row[key] = math.nan
@@ -86,7 +87,7 @@ def score(
             raise ValueError(f"predict({k}) must return ({n_b}, {t_b - k}, d), got {pred_z.shape}")
         sel = mask_b[:, : t_b - k]
         pred_s = probe.apply(pred_z)[sel]
-        row[key] = M.kstep_rmse(pred_s, test_states[:, k:][sel])
+        row[key] = M.kstep_rmse(pred_s, test_states[:, k:][sel], var=var_ref)
     return row, probe
 
 
