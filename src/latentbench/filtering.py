@@ -36,6 +36,7 @@ __all__ = [
     "effective_sample_size",
     "LinearGaussianTransition",
     "GaussianInitial",
+    "open_loop_predict",
 ]
 
 LogLikelihood = Callable[[Tensor, int], Tensor]
@@ -500,3 +501,39 @@ class GaussianInitial:
     def log_prob(self, x: Tensor) -> Tensor:
         """log p(x_0): x (N, M, d) -> (N, M)."""
         return _gaussian_log_prob(x - self.mean, torch.linalg.cholesky(self.cov))
+
+
+def open_loop_predict(
+    rollout: Callable[[Tensor, Tensor], Tensor],
+    particles: Tensor,
+    log_weights: Tensor,
+    controls: Tensor,
+    *,
+    device: torch.device | str | None = None,
+) -> Callable[[int], Tensor]:
+    """Build a `FilterOutput.predict` hook from a filter's weighted particles.
+
+    Arguments:
+        rollout: noise-free dynamics, `(x (B, M, d), u (B, k, c)) -> x after k steps (B, M, d)`.
+        particles: (N, T, M, d) filtered particles; log_weights: (N, T, M) normalized.
+        controls: (N, T, c); controls[:, t] drives x_{t+1}.
+        device: where to run the rollout (default: the particles' device).
+
+    Returns:
+        predict(k) -> (N, T - k, d) for 1 <= k < T: the weighted mean, at each t, of the
+        particles at t rolled k steps open loop with the recorded controls u_t .. u_{t+k-1}.
+    """
+    n, t_len, m, d = particles.shape
+
+    @torch.no_grad()
+    def predict(k: int) -> Tensor:
+        if not 1 <= k < t_len:
+            raise UsageError(f"predict: k must be in [1, {t_len - 1}], got {k}")
+        x = particles[:, : t_len - k].reshape(-1, m, d).to(device)
+        u = controls.float().unfold(1, k, 1)[:, : t_len - k]  # (N, T-k, c, k)
+        u = u.permute(0, 1, 3, 2).reshape(n * (t_len - k), k, -1).to(x.device)
+        x = rollout(x, u)
+        w = log_weights[:, : t_len - k].reshape(-1, m).exp().to(x.device)
+        return torch.einsum("bm,bmd->bd", w, x).reshape(n, t_len - k, d).cpu()
+
+    return predict

@@ -330,7 +330,7 @@ def _run_body(
         {
             "fit_s": fit_s,
             # per trajectory-step: the test segments are filtered as one batch
-        "filter_ms_per_step": 1000.0 * filter_s / (test_obs.n_traj * test_obs.n_steps),
+            "filter_ms_per_step": 1000.0 * filter_s / (test_obs.n_traj * test_obs.n_steps),
             "peak_mem_mb": peak_mb,
             "particles": math.nan if test_out.particles is None else test_out.particles.shape[2],
             "ess_mean": math.nan if test_out.ess is None else float(test_out.ess.float().mean()),

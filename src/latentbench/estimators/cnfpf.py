@@ -18,46 +18,17 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from latentbench.data import SplitData
 from latentbench.errors import UsageError
 from latentbench.estimators.base import Estimator, FilterOutput, Observations, ParamSpec
+from latentbench.filtering import open_loop_predict
 from latentbench.train_cnfpf import CNFPFConfig, CNFPFModel, load_cnfpf, train_cnfpf
 
-__all__ = ["CNFPFEstimator", "rollout_predict"]
+__all__ = ["CNFPFEstimator"]
 
 _RENAMED = {"train_particles": "particles"}  # estimator parameter -> CNFPFConfig field
 _CHUNK_FLOATS = 2**25  # at most this many decoder outputs (N_chunk * M * D) per filter chunk
-
-
-def rollout_predict(
-    model: CNFPFModel, particles: Tensor, log_weights: Tensor, controls: Tensor
-) -> Any:
-    """Build `predict(k)`: open-loop mean prediction of x_{t+k} from the posterior at t.
-
-    Arguments:
-        particles: (N, T, M, d) filtered particles. log_weights: (N, T, M) normalized.
-        controls: (N, T, c); controls[:, t] drives x_{t+1}.
-
-    Returns:
-        predict(k) -> (N, T - k, d) for 1 <= k < T: the weighted mean of the particles rolled
-        noise-free through the model's dynamics (`CNFPFModel.rollout`).
-    """
-    n, t_len, m, d = particles.shape
-
-    @torch.no_grad()
-    def predict(k: int) -> Tensor:
-        if not 1 <= k < t_len:
-            raise UsageError(f"predict: k must be in [1, {t_len - 1}], got {k}")
-        x = particles[:, : t_len - k].reshape(-1, m, d)
-        u = controls.float().unfold(1, k, 1)[:, : t_len - k]  # (N, T-k, c, k)
-        u = u.permute(0, 1, 3, 2).reshape(n * (t_len - k), k, -1)
-        x = model.rollout(x, u)
-        w = log_weights[:, : t_len - k].reshape(-1, m).exp()
-        return torch.einsum("bm,bmd->bd", w, x).reshape(n, t_len - k, d)
-
-    return predict
 
 
 class CNFPFEstimator(Estimator):
@@ -149,8 +120,12 @@ class CNFPFEstimator(Estimator):
             log_weights=cat["log_weights"],
             log_evidence=cat["log_evidence"].double(),
             ess=cat["ess"],
-            predict=rollout_predict(
-                model.cpu(), cat["particles"], cat["log_weights"], obs.controls.cpu()
+            predict=open_loop_predict(
+                model.rollout,
+                cat["particles"],
+                cat["log_weights"],
+                obs.controls.cpu(),
+                device=next(model.parameters()).device,
             ),
         )
 

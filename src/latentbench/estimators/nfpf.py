@@ -17,45 +17,18 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from latentbench.data import SplitData
 from latentbench.errors import UsageError
 from latentbench.estimators.base import Estimator, FilterOutput, Observations, ParamSpec
+from latentbench.filtering import open_loop_predict
 from latentbench.train_nfpf import NFPFConfig, NFPFModel, load_nfpf, train_nfpf
 
-__all__ = ["NFPFEstimator", "predict_hook"]
+__all__ = ["NFPFEstimator"]
 
 # estimator parameter -> NFPFConfig field, where the names differ
 _RENAMED = {"train_particles": "particles"}
 _CHUNK_FLOATS = 2**25  # at most this many decoder outputs (N_chunk * M * D) per filter chunk
-
-
-def predict_hook(model: NFPFModel, particles: Tensor, log_weights: Tensor, controls: Tensor) -> Any:
-    """Build `predict(k)`: open-loop mean prediction of x_{t+k} from the posterior at t.
-
-    Arguments:
-        particles: (N, T, M, d) filtered particles. log_weights: (N, T, M) normalized.
-        controls: (N, T, c); controls[:, t] drives x_{t+1}.
-
-    Returns:
-        predict(k) -> (N, T - k, d) for 1 <= k < T.
-    """
-    n, t_len, m, d = particles.shape
-    dev = next(model.parameters()).device
-
-    @torch.no_grad()
-    def predict(k: int) -> Tensor:
-        if not 1 <= k < t_len:
-            raise UsageError(f"predict: k must be in [1, {t_len - 1}], got {k}")
-        x = particles[:, : t_len - k].reshape(-1, m, d).to(dev)
-        u = controls.float().unfold(1, k, 1)[:, : t_len - k]  # (N, T-k, c, k)
-        u = u.permute(0, 1, 3, 2).reshape(n * (t_len - k), k, -1).to(dev)
-        x = model.dynamics.rollout(x, u)
-        w = log_weights[:, : t_len - k].reshape(-1, m).exp().to(dev)
-        return torch.einsum("bm,bmd->bd", w, x).reshape(n, t_len - k, d).cpu()
-
-    return predict
 
 
 class NFPFEstimator(Estimator):
@@ -146,7 +119,13 @@ class NFPFEstimator(Estimator):
             log_weights=cat["log_weights"],
             log_evidence=cat["log_evidence"].double(),
             ess=cat["ess"],
-            predict=predict_hook(model, cat["particles"], cat["log_weights"], obs.controls.cpu()),
+            predict=open_loop_predict(
+                model.dynamics.rollout,
+                cat["particles"],
+                cat["log_weights"],
+                obs.controls.cpu(),
+                device=next(model.parameters()).device,
+            ),
         )
 
     def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray] | None:
