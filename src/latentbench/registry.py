@@ -139,7 +139,9 @@ def parse_value(name: str, key: str, spec: ParamSpec, text: str | ParamValue) ->
 
 def _split_top(text: str) -> list[str]:
     """Split on commas that are not inside brackets."""
-    parts, depth, cur = [], 0, []
+    parts: list[str] = []
+    cur: list[str] = []
+    depth = 0
     for ch in text:
         if ch == "[":
             depth += 1

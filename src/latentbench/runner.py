@@ -290,6 +290,7 @@ def _run_body(
     row["n_train_episodes"], row["n_test_episodes"] = train.n_episodes, test.n_episodes
     test_obs = test.segments(ctx.eval_length)
     probe_obs = _probe_subset(train.segments(ctx.eval_length), ctx.probe_segments, spec.seed)
+    assert test_obs.states is not None and probe_obs.states is not None  # from the file
     test_states = test_obs.states.numpy()
     probe_states = probe_obs.states.numpy()
     if not cls.needs_states:  # the harness enforces: estimators see images and controls only

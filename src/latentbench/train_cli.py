@@ -160,7 +160,8 @@ def _make_command(method: str) -> None:
             bool,
         ):
             continue
-        typ = {"int": int, "float": float, "str": str, "bool": bool}.get(f.type, f.type)
+        types: dict[Any, type] = {"int": int, "float": float, "str": str, "bool": bool}
+        typ: Any = types.get(f.type, f.type)
         default = f.default if f.default is not dataclasses.MISSING else None
         flag = "--" + f.name.replace("_", "-")
         decl = (f"{flag}/--no-{f.name.replace('_', '-')}",) if typ is bool else (flag,)
