@@ -46,7 +46,7 @@ bench: install
 	$(PY) bench/compare_scale.py
 
 results: install
-	$(VENV)/bin/latentbench collect --preset standard --out data/standard.h5
+	$(VENV)/bin/latentbench collect --preset standard --out data/standard.h5 --force
 	$(VENV)/bin/latentbench compare --data data/standard.h5 --preset standard --methods all --seeds 0,1,2 --jobs 2 --out results/standard --resume
 
 clean:
