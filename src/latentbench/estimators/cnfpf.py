@@ -22,13 +22,12 @@ import torch
 from latentbench.data import SplitData
 from latentbench.errors import UsageError
 from latentbench.estimators.base import Estimator, FilterOutput, Observations, ParamSpec
-from latentbench.filtering import open_loop_predict
+from latentbench.estimators.nfpf import chunked_filter, linear_matrices
 from latentbench.train_cnfpf import CNFPFConfig, CNFPFModel, load_cnfpf, train_cnfpf
 
 __all__ = ["CNFPFEstimator"]
 
 _RENAMED = {"train_particles": "particles"}  # estimator parameter -> CNFPFConfig field
-_CHUNK_FLOATS = 2**25  # at most this many decoder outputs (N_chunk * M * D) per filter chunk
 
 
 class CNFPFEstimator(Estimator):
@@ -100,41 +99,22 @@ class CNFPFEstimator(Estimator):
         model = self._require().eval()
         torch.set_flush_denormal(True)
         m = int(self.hparams["particles"])
-        gen = torch.Generator().manual_seed(seed)
-        chunk = max(1, _CHUNK_FLOATS // (m * model.nfpf.flow.n_dims))
         use = self.hparams["filter_proposal"] == "flow"
-        parts = []
-        for a in range(0, obs.n_traj, chunk):
-            sub = Observations(
-                images=obs.images[a : a + chunk].to(self.device),
-                controls=obs.controls[a : a + chunk].to(self.device),
-            )
-            parts.append(model.evidence(sub, particles=m, generator=gen, proposal=use, keep=True))
-        cat = {
-            f: torch.cat([getattr(p, f) for p in parts]).cpu()
-            for f in ("means", "particles", "log_weights", "log_evidence", "ess")
-        }
-        return FilterOutput(
-            means=cat["means"],
-            particles=cat["particles"],
-            log_weights=cat["log_weights"],
-            log_evidence=cat["log_evidence"].double(),
-            ess=cat["ess"],
-            predict=open_loop_predict(
-                model.rollout,
-                cat["particles"],
-                cat["log_weights"],
-                obs.controls.cpu(),
-                device=next(model.parameters()).device,
+        return chunked_filter(
+            lambda sub, gen: model.evidence(
+                sub, particles=m, generator=gen, proposal=use, keep=True
             ),
+            obs,
+            particles=m,
+            n_dims=model.nfpf.flow.n_dims,
+            device=self.device,
+            seed=seed,
+            rollout=model.rollout,
         )
 
     def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(A (d, d), B (d, 1)) of the linear part (the flow dynamics start from it)."""
-        dyn = self._require().nfpf.dynamics
-        with torch.no_grad():
-            A, B = dyn.matrices(dyn.mu0 if dyn.net is not None else None)
-        return A.detach().double().cpu().numpy(), B.detach().double().cpu().numpy()
+        return linear_matrices(self._require().nfpf.dynamics)
 
     def extra_columns(self) -> dict[str, Any]:
         """Final validation bits/dim and ESS (proposal and bootstrap) of the training history."""

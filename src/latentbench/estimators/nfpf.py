@@ -12,11 +12,13 @@ image density on [0, 1]^D (uniform dequantization drawn from the filter's seed).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from latentbench.data import SplitData
 from latentbench.errors import UsageError
@@ -24,11 +26,63 @@ from latentbench.estimators.base import Estimator, FilterOutput, Observations, P
 from latentbench.filtering import open_loop_predict
 from latentbench.train_nfpf import NFPFConfig, NFPFModel, load_nfpf, train_nfpf
 
-__all__ = ["NFPFEstimator"]
+__all__ = ["NFPFEstimator", "chunked_filter", "linear_matrices"]
 
 # estimator parameter -> NFPFConfig field, where the names differ
 _RENAMED = {"train_particles": "particles"}
 _CHUNK_FLOATS = 2**25  # at most this many decoder outputs (N_chunk * M * D) per filter chunk
+
+
+def chunked_filter(
+    run: Callable[[Observations, torch.Generator], Any],
+    obs: Observations,
+    *,
+    particles: int,
+    n_dims: int,
+    device: torch.device,
+    seed: int,
+    rollout: Callable[[Tensor, Tensor], Tensor],
+) -> FilterOutput:
+    """Filter (N, T) trajectories in chunks that bound memory; shared by NFPF and CNFPF.
+
+    Arguments:
+        run: `(sub-batch Observations on device, generator) -> PFResult` kept with particles.
+        particles, n_dims: M and D = C*H*W, to size chunks (at most _CHUNK_FLOATS outputs).
+        rollout: noise-free dynamics for the `predict(k)` hook.
+
+    Returns:
+        FilterOutput with means, particles, log_weights, log_evidence (nats), ess, predict.
+    """
+    gen = torch.Generator(device=device).manual_seed(seed)
+    chunk = max(1, _CHUNK_FLOATS // (particles * n_dims))
+    parts = []
+    for a in range(0, obs.n_traj, chunk):
+        sub = Observations(
+            images=obs.images[a : a + chunk].to(device),
+            controls=obs.controls[a : a + chunk].to(device),
+        )
+        parts.append(run(sub, gen))
+    cat = {
+        f: torch.cat([getattr(p, f) for p in parts]).cpu()
+        for f in ("means", "particles", "log_weights", "log_evidence", "ess")
+    }
+    return FilterOutput(
+        means=cat["means"],
+        particles=cat["particles"],
+        log_weights=cat["log_weights"],
+        log_evidence=cat["log_evidence"].double(),
+        ess=cat["ess"],
+        predict=open_loop_predict(
+            rollout, cat["particles"], cat["log_weights"], obs.controls.cpu(), device=device
+        ),
+    )
+
+
+def linear_matrices(dyn: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(A (d, d), B (d, 1)) of LinearDynamics as float64 numpy; state-dependent ones at mu_0."""
+    with torch.no_grad():
+        A, B = dyn.matrices(dyn.mu0 if dyn.net is not None else None)
+    return A.detach().double().cpu().numpy(), B.detach().double().cpu().numpy()
 
 
 class NFPFEstimator(Estimator):
@@ -92,48 +146,25 @@ class NFPFEstimator(Estimator):
         model = self._require().eval()
         torch.set_flush_denormal(True)
         m = int(self.hparams["particles"])
-        gen = torch.Generator(device=self.device).manual_seed(seed)
-        chunk = max(1, _CHUNK_FLOATS // (m * model.flow.n_dims))
-        parts: list[Any] = []
-        for a in range(0, obs.n_traj, chunk):
-            sub = Observations(
-                images=obs.images[a : a + chunk].to(self.device),
-                controls=obs.controls[a : a + chunk].to(self.device),
-            )
-            parts.append(
-                model.evidence(
-                    sub,
-                    particles=m,
-                    generator=gen,
-                    keep=True,
-                    proposal=self.hparams["filter_proposal"] == "encoder",
-                )
-            )
-        cat = {
-            f: torch.cat([getattr(p, f) for p in parts]).cpu()
-            for f in ("means", "particles", "log_weights", "log_evidence", "ess")
-        }
-        return FilterOutput(
-            means=cat["means"],
-            particles=cat["particles"],
-            log_weights=cat["log_weights"],
-            log_evidence=cat["log_evidence"].double(),
-            ess=cat["ess"],
-            predict=open_loop_predict(
-                model.dynamics.rollout,
-                cat["particles"],
-                cat["log_weights"],
-                obs.controls.cpu(),
-                device=next(model.parameters()).device,
+        return chunked_filter(
+            lambda sub, gen: model.evidence(
+                sub,
+                particles=m,
+                generator=gen,
+                keep=True,
+                proposal=self.hparams["filter_proposal"] == "encoder",
             ),
+            obs,
+            particles=m,
+            n_dims=model.flow.n_dims,
+            device=self.device,
+            seed=seed,
+            rollout=model.dynamics.rollout,
         )
 
     def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(A (d, d), B (d, 1)); for state-dependent dynamics, evaluated at x = mu_0."""
-        dyn = self._require().dynamics
-        with torch.no_grad():
-            A, B = dyn.matrices(dyn.mu0 if dyn.net is not None else None)
-        return A.detach().double().cpu().numpy(), B.detach().double().cpu().numpy()
+        return linear_matrices(self._require().dynamics)
 
     def extra_columns(self) -> dict[str, Any]:
         """Final validation bits/dim and training throughput, from the training history."""
