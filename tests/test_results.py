@@ -17,6 +17,18 @@ COMMITTED = sorted(p.parent for p in (ROOT / "results").glob("*/runs.csv"))
 
 def test_there_are_committed_results() -> None:
     assert (ROOT / "results" / "quick" / "runs.csv").exists()
+    std = pd.read_csv(ROOT / "results" / "standard" / "runs.csv")
+    per_method = std[std["status"] == "ok"].groupby("method")["seed"].apply(set)
+    assert set(per_method.index) >= {"ekf", "pca", "nfpf", "sindy-ae", "cnfpf"}
+    assert all(seeds == {0, 1, 2} for seeds in per_method), per_method
+
+
+@pytest.mark.parametrize("name", ["standard", "quick"])
+def test_readme_shows_the_committed_tables(name: str) -> None:
+    """The README's results tables are the committed summary.md tables, verbatim."""
+    readme = (ROOT / "README.md").read_text()
+    table = (ROOT / "results" / name / "summary.md").read_text().strip()
+    assert table in readme, f"README's {name} table differs from results/{name}/summary.md"
 
 
 @pytest.mark.parametrize("folder", COMMITTED, ids=[p.name for p in COMMITTED])
