@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import torch
 
-from latentbench.checkpoint import load_checkpoint, save_checkpoint
+from latentbench.checkpoint import config_from_dict, load_checkpoint, save_checkpoint
 from latentbench.errors import UsageError
 
 
@@ -80,3 +81,19 @@ def test_wrong_kind_and_bad_config(tmp_path: Path) -> None:
         load_checkpoint(path, kind="nfpf")
     with pytest.raises(UsageError, match="plain JSON"):
         save_checkpoint(path, kind="demo", tensors={}, config={"f": object()})
+
+
+@dataclass
+class _Cfg:
+    width: int = 8
+    depth: int = 2
+
+
+def test_config_from_dict_needs_exactly_the_fields() -> None:
+    assert config_from_dict(_Cfg, {"width": 3, "depth": 1}, source="m.pt") == _Cfg(3, 1)
+    with pytest.raises(UsageError, match=r"m.pt: checkpoint config lacks depth; it was written"):
+        config_from_dict(_Cfg, {"width": 3}, source="m.pt")
+    with pytest.raises(UsageError, match="lacks width and has unknown heads"):
+        config_from_dict(_Cfg, {"depth": 3, "heads": 2}, source="m.pt")
+    with pytest.raises(UsageError, match="not a dict"):
+        config_from_dict(_Cfg, [1, 2], source="m.pt")

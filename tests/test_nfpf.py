@@ -8,12 +8,13 @@ from pathlib import Path
 import pytest
 import torch
 
+from latentbench.checkpoint import load_checkpoint, save_checkpoint
 from latentbench.data import SplitData
 from latentbench.errors import UsageError, WorkError
 from latentbench.estimators.base import Observations
 from latentbench.estimators.nfpf import NFPFEstimator
 from latentbench.models.flow import dequantize
-from latentbench.train_nfpf import NFPFConfig, NFPFModel, bits_per_dim, train_nfpf
+from latentbench.train_nfpf import NFPFConfig, NFPFModel, bits_per_dim, load_nfpf, train_nfpf
 
 TINY = NFPFConfig(
     epochs=3,
@@ -192,6 +193,22 @@ def test_checkpoint_resume_and_load(tmp_path: Path) -> None:
     a, b = est.filter(obs, seed=2), _estimator(resumed, 20).filter(obs, seed=2)
     torch.testing.assert_close(a.means, b.means)
     assert est.dynamics_matrices() is not None and est.extra_columns()["nfpf_val_bpd"] > 0
+
+
+def test_checkpoint_of_another_config_version_is_refused(tmp_path: Path) -> None:
+    """A stored config without a field (an older version) must not be filled with defaults."""
+    path = tmp_path / "nfpf.pt"
+    train_nfpf(_split(8, 0), _split(2, 1), dataclasses.replace(TINY, epochs=1), out=path)
+    load_nfpf(path)  # the untouched checkpoint loads
+    ckpt = load_checkpoint(path)
+    old = dict(ckpt.config, nfpf={k: v for k, v in ckpt.config["nfpf"].items() if k != "levels"})
+    save_checkpoint(path, kind=ckpt.kind, tensors=ckpt.tensors, config=old, state=ckpt.state)
+    with pytest.raises(UsageError, match="lacks levels; it was written by another latentbench"):
+        load_nfpf(path)
+    new = dict(ckpt.config, nfpf=dict(ckpt.config["nfpf"], future_width=8))
+    save_checkpoint(path, kind=ckpt.kind, tensors=ckpt.tensors, config=new, state=ckpt.state)
+    with pytest.raises(UsageError, match="has unknown future_width"):
+        NFPFEstimator(particles=4).load_checkpoint(path)
 
 
 def test_estimator_params_map_to_the_config() -> None:

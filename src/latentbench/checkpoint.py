@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 from torch import Tensor
@@ -24,10 +24,20 @@ from torch import Tensor
 from latentbench.errors import UsageError
 from latentbench.io import atomic_path
 
-__all__ = ["FORMAT", "VERSION", "Checkpoint", "save_checkpoint", "load_checkpoint"]
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "Checkpoint",
+    "config_from_dict",
+    "save_checkpoint",
+    "load_checkpoint",
+]
 
 FORMAT = "latentbench-checkpoint"
 VERSION = 1
+
+
+C = TypeVar("C")
 
 
 @dataclass
@@ -150,3 +160,33 @@ def load_checkpoint(path: str | Path, *, kind: str | None = None) -> Checkpoint:
         dataset_checksum=str(payload["dataset_checksum"]),
         state=dict(payload["state"]),
     )
+
+
+def config_from_dict(cls: type[C], data: Any, *, source: str | Path) -> C:
+    """Rebuild a config dataclass from a checkpoint's stored dict, field for field.
+
+    A stored config must name exactly the fields of `cls`. Filling a missing field with today's
+    default would silently build another architecture (and then fail on the tensor shapes with
+    an obscure message), so a config written by another latentbench version is refused with a
+    message that names the fields that differ.
+
+    Arguments:
+        cls: a dataclass type such as `NFPFConfig`.
+        data: the stored dict. source: the checkpoint file, named in errors.
+
+    Raises:
+        UsageError: `data` is not a dict, lacks a field of `cls` or has one `cls` lacks.
+    """
+    if not isinstance(data, dict):
+        raise UsageError(f"{source}: checkpoint config for {cls.__name__} is not a dict")
+    names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    missing, extra = sorted(names - data.keys()), sorted(set(data) - names)
+    if missing or extra:
+        parts = ([f"lacks {', '.join(missing)}"] if missing else []) + (
+            [f"has unknown {', '.join(map(str, extra))}"] if extra else []
+        )
+        raise UsageError(
+            f"{source}: checkpoint config {' and '.join(parts)}; it was written by another "
+            "latentbench version, so train it again"
+        )
+    return cls(**data)

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from latentbench.checkpoint import load_checkpoint, save_checkpoint
+from latentbench.checkpoint import config_from_dict, load_checkpoint, save_checkpoint
 from latentbench.data import SplitData
 from latentbench.errors import UsageError, WorkError
 from latentbench.estimators.base import Observations
@@ -258,18 +258,19 @@ def _save(path: Path, model: CNFPFModel, opt: Any, epoch: int, gen: Any, checksu
                     state=state)  # fmt: skip
 
 
-def _build(config: dict[str, Any]) -> CNFPFModel:
-    """An untrained CNFPFModel of a checkpoint's config."""
+def _build(config: dict[str, Any], source: Path) -> CNFPFModel:
+    """An untrained CNFPFModel of a checkpoint's config (`source` names the file in errors)."""
     shape = tuple(int(s) for s in config["image_shape"])
-    nfpf = NFPFModel(NFPFConfig(**config["nfpf"]), shape)  # type: ignore[arg-type]
-    return CNFPFModel(CNFPFConfig(**config["cnfpf"]), nfpf)
+    nfpf_cfg = config_from_dict(NFPFConfig, config["nfpf"], source=source)
+    nfpf = NFPFModel(nfpf_cfg, shape)  # type: ignore[arg-type]
+    return CNFPFModel(config_from_dict(CNFPFConfig, config["cnfpf"], source=source), nfpf)
 
 
 def load_cnfpf(path: Path, device: str = "cpu") -> tuple[CNFPFModel, dict[str, Any]]:
     """Rebuild a trained CNFPF model from a checkpoint: returns (model, training state)."""
     ckpt = load_checkpoint(path, kind=KIND)
     try:
-        model = _build(ckpt.config)
+        model = _build(ckpt.config, path)
         model.load_state_dict(ckpt.tensors)
     except (KeyError, TypeError, RuntimeError, ValueError) as exc:
         raise UsageError(f"{path}: checkpoint does not match the CNFPF model ({exc})") from None

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from latentbench.checkpoint import load_checkpoint, save_checkpoint
+from latentbench.checkpoint import config_from_dict, load_checkpoint, save_checkpoint
 from latentbench.data import SplitData
 from latentbench.errors import UsageError, WorkError
 from latentbench.estimators.base import Observations
@@ -407,7 +407,7 @@ def load_nfpf(path: Path, device: str = "cpu") -> tuple[NFPFModel, dict[str, Any
     """Rebuild a trained model from a checkpoint: returns (model, training state)."""
     ckpt = load_checkpoint(path, kind=KIND)
     try:
-        cfg = NFPFConfig(**ckpt.config["nfpf"])
+        cfg = config_from_dict(NFPFConfig, ckpt.config["nfpf"], source=path)
         shape = tuple(int(s) for s in ckpt.config["image_shape"])
         model = NFPFModel(cfg, shape)  # type: ignore[arg-type]
         model.load_state_dict(ckpt.tensors)

@@ -30,7 +30,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from latentbench.checkpoint import load_checkpoint, save_checkpoint
+from latentbench.checkpoint import config_from_dict, load_checkpoint, save_checkpoint
 from latentbench.data import SplitData
 from latentbench.errors import UsageError, WorkError
 from latentbench.models.autoencoder import FrameAutoencoder
@@ -270,7 +270,7 @@ def load_sindy_ae(path: Path, device: str = "cpu") -> tuple[SindyAE, SindyAEConf
     """Rebuild a model from a checkpoint; returns (model, config, training state)."""
     ckpt = load_checkpoint(path, kind=KIND)
     try:
-        cfg = SindyAEConfig(**ckpt.config["sindy_ae"])
+        cfg = config_from_dict(SindyAEConfig, ckpt.config["sindy_ae"], source=path)
         shape = tuple(int(s) for s in ckpt.config["image_shape"])
         model = SindyAE(cfg, shape)  # type: ignore[arg-type]
         model.load_state_dict(ckpt.tensors)
