@@ -135,3 +135,23 @@ def test_list_shows_methods_and_presets() -> None:
     assert res.returncode == 0, res.stderr
     for word in ("ekf", "pca", "measure", "quick", "standard"):
         assert word in res.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["info", "--bogus"], "No such option: --bogus"),
+        (["compare", "--data", "x.h5"], "Missing option '--out'"),
+        (["nosuchcmd"], "No such command 'nosuchcmd'"),
+        (["collect", "--channels", "abc"], "Invalid value for '--channels'"),
+    ],
+)
+def test_parser_errors_are_one_line_with_status_2(args: list[str], needle: str) -> None:
+    res = run(*args)
+    assert_usage_error(res, needle)
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+
+def test_debug_flag_is_accepted_after_the_command(tmp_path: Path) -> None:
+    res = run("info", str(tmp_path / "missing.h5"), "--debug")
+    assert res.returncode == 1 and "DatasetError" in res.stderr and "Traceback" in res.stderr

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from latentbench.checkpoint import load_checkpoint
 
@@ -79,3 +80,26 @@ def test_train_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
         timeout=120,
     )
     assert res.returncode == 2 and "--device" in res.stderr
+
+
+def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path) -> None:
+    """--init-checkpoint replaces NFPF pre-training: no side checkpoint, the same NFPF weights."""
+    init, out = tmp_path / "nfpf.pt", tmp_path / "cnfpf.pt"
+    data = ["--data", str(tiny_dataset)]
+    res = subprocess.run(
+        [*CLI, "nfpf", *data, "--out", str(init), *TINY["nfpf"]], capture_output=True, text=True
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    missing = subprocess.run(
+        [*CLI, "cnfpf", *data, "--out", str(out), "--init-checkpoint", str(tmp_path / "no.pt")],
+        capture_output=True,
+        text=True,
+    )
+    assert missing.returncode == 2 and "no such checkpoint file" in missing.stderr
+    args = ["--out", str(out), "--init-checkpoint", str(init), "--epochs", "1", "--freeze-model"]
+    res = subprocess.run([*CLI, "cnfpf", *data, *args], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert not (tmp_path / "cnfpf.nfpf.pt").exists()  # no NFPF pre-training ran
+    nfpf, cnfpf = load_checkpoint(init).tensors, load_checkpoint(out).tensors
+    for name, value in nfpf.items():
+        assert torch.equal(cnfpf["nfpf." + name], value), name

@@ -239,15 +239,22 @@ def compare(
     out: Annotated[Path, typer.Option("--out", help="Results folder.")],
     methods: Annotated[
         str | None,
-        typer.Option(help="all, or run labels: 'ekf[measure=full],nfpf[particles=100|1000]'."),
+        typer.Option(help=r"all, or run labels: 'ekf\[measure=full],nfpf\[particles=100|1000]'."),
     ] = None,
     config: Annotated[Path | None, typer.Option("--config", help="TOML grid file.")] = None,
     seeds: Annotated[str, typer.Option(help="Comma-separated replicate seeds.")] = "0",
-    preset: Annotated[str, typer.Option(help="Preset of compare settings.")] = "quick",
+    preset: Annotated[
+        str,
+        typer.Option(
+            help="quick or standard: eval length, probe segments and training budgets; "
+            "match the dataset's preset."
+        ),
+    ] = "quick",
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     jobs: Annotated[int, typer.Option(help="Parallel local jobs.")] = 1,
     threads: Annotated[
-        int | None, typer.Option(help="Torch threads per run (default: cores / jobs).")
+        int | None,
+        typer.Option(help="Torch threads per run (default: cores / jobs; 1 on dask and ray)."),
     ] = None,
     backend: Annotated[str, typer.Option(help="auto, sequential, loky, dask or ray.")] = "auto",
     address: Annotated[str | None, typer.Option(help="Cluster address for dask/ray.")] = None,
@@ -318,36 +325,58 @@ def _error_line(text: str) -> None:
     print(" ".join(text.split()), file=sys.stderr, flush=True)
 
 
+def _click_exception_type() -> type[Exception]:
+    """The ClickException class typer raises: its bundled click (typer >= 0.2x) or click itself."""
+    from typer import BadParameter
+
+    return next(c for c in BadParameter.__mro__ if c.__name__ == "ClickException")
+
+
+def _interrupted() -> None:
+    _error_line("interrupted: finished runs are stored; rerun compare with --resume to continue")
+    sys.exit(130)
+
+
 def main() -> None:
     """Console-script entry point: run the app and map errors to exit statuses."""
-    import click
+    from typer import Abort, Exit
 
+    click_exception = _click_exception_type()
     words = [a for a in sys.argv[1:] if not a.startswith("-")]
     if words[:1] == ["train"]:  # import the trainers (torch, normflows) only when needed
         from latentbench import train_cli  # noqa: F401  (registers `train` subcommands)
 
-    debug = "--debug" in sys.argv[1:] or bool(os.environ.get("LATENTBENCH_DEBUG"))
+    args = [a for a in sys.argv[1:] if a != "--debug"]  # --debug works before or after the command
+    debug = len(args) < len(sys.argv) - 1 or bool(os.environ.get("LATENTBENCH_DEBUG"))
+    if debug:
+        os.environ["LATENTBENCH_DEBUG"] = "1"
     try:
-        rc = app(standalone_mode=False)  # click returns an Exit's code instead of raising it
+        rc = app(args=args, standalone_mode=False)  # typer returns an Exit's code, not raising it
     except LatentbenchError as exc:
         if debug:
             raise
         _error_line(f"error: {exc}")
         sys.exit(exc.exit_code)
-    except click.exceptions.Exit as exc:
+    except Exit as exc:
+        if exc.exit_code == 130:
+            _interrupted()
         sys.exit(exc.exit_code)
-    except click.ClickException as exc:
-        exc.show()
-        sys.exit(exc.exit_code)
-    except (KeyboardInterrupt, click.exceptions.Abort):
-        _error_line(
-            "interrupted: finished runs are stored; rerun compare with --resume to continue"
-        )
-        sys.exit(130)
+    except click_exception as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":  # a bare group: its help, then status 2
+            exc.show()  # type: ignore[attr-defined]
+        else:  # a parser error (unknown option, missing or ill-typed value): one line
+            ctx = getattr(exc, "ctx", None)
+            hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+            _error_line(f"error: {exc.format_message()}{hint}")  # type: ignore[attr-defined]
+        sys.exit(int(getattr(exc, "exit_code", 2)))
+    except (KeyboardInterrupt, Abort):
+        _interrupted()
     except Exception as exc:  # a bug: still one line unless --debug
         if debug:
             raise
         msg = str(exc).splitlines()[0] if str(exc) else ""
         _error_line(f"error: {type(exc).__name__}: {msg} (rerun with --debug for details)")
         sys.exit(1)
+    if rc == 130:  # typer turns Ctrl-C into Exit(130) and returns its code
+        _interrupted()
     sys.exit(rc if isinstance(rc, int) else 0)

@@ -44,9 +44,18 @@ def _field_help(cls: type) -> dict[str, str]:
 
 
 def run_training(
-    method: str, data: Path, out: Path, resume: bool, device: str, overrides: dict[str, Any]
+    method: str,
+    data: Path,
+    out: Path,
+    resume: bool,
+    device: str,
+    overrides: dict[str, Any],
+    init_checkpoint: Path | None = None,
 ) -> Any:
-    """Load `data`, build the method's config with `overrides`, train, save to `out`."""
+    """Load `data`, build the method's config with `overrides`, train, save to `out`.
+
+    `init_checkpoint` (CNFPF only) is a trained NFPF checkpoint to start from.
+    """
     from latentbench.data import load_dataset
 
     module, cfg_name, fn_name = TRAINERS[method]
@@ -61,6 +70,13 @@ def run_training(
         raise UsageError(f"--device must be cpu or cuda, got {device!r}")
     if out.exists() and not resume:
         raise UsageError(f"{out} exists; pass --resume to continue it, or choose another --out")
+    extra: dict[str, Any] = {}
+    if init_checkpoint is not None:
+        if "init_checkpoint" not in inspect.signature(train_fn).parameters:
+            raise UsageError(f"--init-checkpoint: {method} cannot start from a checkpoint")
+        if not Path(init_checkpoint).is_file():
+            raise UsageError(f"--init-checkpoint {init_checkpoint}: no such checkpoint file")
+        extra["init_checkpoint"] = Path(init_checkpoint)
     cfg = cfg_cls(**{k: v for k, v in overrides.items() if v is not None})
     if hasattr(cfg, "validate"):
         cfg.validate()
@@ -76,6 +92,7 @@ def run_training(
         resume=resume,
         device=device,
         progress=True,
+        **extra,
     )
 
 
@@ -181,7 +198,13 @@ def _make_command(method: str) -> None:
     def command(**kwargs: Any) -> None:
         overrides = {k: kwargs[k] for k in names}
         result = run_training(
-            method, kwargs["data"], kwargs["out"], kwargs["resume"], kwargs["device"], overrides
+            method,
+            kwargs["data"],
+            kwargs["out"],
+            kwargs["resume"],
+            kwargs["device"],
+            overrides,
+            init_checkpoint=kwargs.get("init_checkpoint"),
         )
         summary = getattr(result, "summary", None)
         text = summary() if callable(summary) else None
