@@ -12,7 +12,7 @@ import pytest
 
 from latentbench.compare import report, run_compare
 from latentbench.errors import UsageError
-from latentbench.presets import PRESETS
+from latentbench.presets import PRESETS, preset_of_dataset
 from latentbench.registry import parse_methods
 from latentbench.results import METRIC_COLUMNS
 from latentbench.runner import build_grid
@@ -323,3 +323,20 @@ def test_report_into_another_folder_keeps_the_original(tmp_path, tiny_dataset, t
     assert (tmp_path / "other" / "plots" / "trajectory_slowcentroid.png").exists()
     assert (tmp_path / "other" / "summary.md").read_text() == (out / "summary.md").read_text()
     assert (out / "plots" / "trajectory_slowcentroid.png").read_bytes() == before
+
+
+def test_preset_of_dataset_names_the_collect_size():
+    quick, standard = PRESETS["quick"].collect, PRESETS["standard"].collect
+    size = {"episodes": standard.episodes, "max_steps": standard.max_steps, "seed": 3}
+    assert preset_of_dataset(json.dumps(size)) == "standard"
+    assert preset_of_dataset({"episodes": quick.episodes, "max_steps": quick.max_steps}) == "quick"
+    assert preset_of_dataset({"episodes": 7, "max_steps": quick.max_steps}) is None
+    assert preset_of_dataset("not json") is None and preset_of_dataset(None) is None
+
+
+def test_compare_warns_when_the_preset_differs_from_the_datasets(
+    tmp_path, synthetic_dataset, monkeypatch
+):
+    monkeypatch.setattr("latentbench.compare.preset_of_dataset", lambda cfg: "standard")
+    with pytest.warns(UserWarning, match="pass --preset standard"), pytest.raises(UsageError):
+        _compare(synthetic_dataset, tmp_path / "r", "pca", seeds=(0,))

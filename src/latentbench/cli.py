@@ -332,6 +332,11 @@ def _click_exception_type() -> type[Exception]:
     return next(c for c in BadParameter.__mro__ if c.__name__ == "ClickException")
 
 
+def _warning_line(message: Warning | str, category: type[Warning], *_: Any, **__: Any) -> str:
+    """Warnings as one line, like errors: `warning: <message>`."""
+    return f"warning: {' '.join(str(message).split())}\n"
+
+
 def _interrupted() -> None:
     _error_line("interrupted: finished runs are stored; rerun compare with --resume to continue")
     sys.exit(130)
@@ -339,8 +344,11 @@ def _interrupted() -> None:
 
 def main() -> None:
     """Console-script entry point: run the app and map errors to exit statuses."""
+    import warnings
+
     from typer import Abort, Exit
 
+    warnings.formatwarning = _warning_line  # type: ignore[assignment]
     click_exception = _click_exception_type()
     words = [a for a in sys.argv[1:] if not a.startswith("-")]
     if words[:1] == ["train"]:  # import the trainers (torch, normflows) only when needed

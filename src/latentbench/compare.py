@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,7 @@ import pandas as pd
 from latentbench.backends import check_backend, run_all, threads_per_job
 from latentbench.errors import UsageError
 from latentbench.io import atomic_write_text
-from latentbench.presets import Preset
+from latentbench.presets import Preset, preset_of_dataset
 from latentbench.registry import MethodSpec
 from latentbench.results import runs_frame, write_runs_csv, write_summary
 from latentbench.runner import CompareContext, RunSpec, build_grid, load_run, store_run
@@ -134,6 +135,15 @@ def run_compare(
     t_start = time.perf_counter()
     check_backend(backend, address)
     ds = load_dataset(data)
+    collected_as = preset_of_dataset(ds.attrs.get("collect_config"))
+    if collected_as is not None and collected_as != preset.name:
+        warnings.warn(
+            f"{data} has the {collected_as} preset's size but compare runs --preset "
+            f"{preset.name} (its evaluation and training budgets); pass --preset {collected_as} "
+            "for the published settings",
+            UserWarning,
+            stacklevel=2,
+        )
     runs = build_grid(specs, seeds, ds.checksum, preset.compare.method_params)
     for split in ("train", "test"):
         if len(ds.split(split).window_starts(preset.compare.eval_length)) == 0:

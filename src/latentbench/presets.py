@@ -6,12 +6,13 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 from latentbench.errors import UsageError
 
-__all__ = ["CollectConfig", "CompareConfig", "Preset", "PRESETS", "get_preset"]
+__all__ = ["CollectConfig", "CompareConfig", "Preset", "PRESETS", "get_preset", "preset_of_dataset"]
 
 
 @dataclass(frozen=True)
@@ -117,3 +118,22 @@ def get_preset(name: str) -> Preset:
 def with_overrides(cfg: CollectConfig, **overrides: Any) -> CollectConfig:
     """`cfg` with the non-None overrides applied."""
     return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+
+
+def preset_of_dataset(collect_config: Any) -> str | None:
+    """The preset whose collect size a dataset has, from its `collect_config` attribute.
+
+    Arguments:
+        collect_config: the dataset's `collect_config` attribute (a JSON string or a dict).
+
+    Returns:
+        the name of the one preset with the same episodes and max_steps, or None (custom sizes,
+        or an attribute that does not parse).
+    """
+    try:
+        cfg = json.loads(collect_config) if isinstance(collect_config, str) else collect_config
+        size = (int(cfg["episodes"]), int(cfg["max_steps"]))
+    except (TypeError, ValueError, KeyError):
+        return None
+    names = [n for n, p in PRESETS.items() if (p.collect.episodes, p.collect.max_steps) == size]
+    return names[0] if len(names) == 1 else None
