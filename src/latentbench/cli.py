@@ -365,10 +365,8 @@ def main() -> None:
             raise
         _error_line(f"error: {exc}")
         sys.exit(exc.exit_code)
-    except Exit as exc:
-        if exc.exit_code == 130:
-            _interrupted()
-        sys.exit(exc.exit_code)
+    except Exit as exc:  # typer returns it in non-standalone mode; an older one may raise it
+        rc = exc.exit_code
     except click_exception as exc:
         if type(exc).__name__ == "NoArgsIsHelpError":  # a bare group: its help, then status 2
             exc.show()  # type: ignore[attr-defined]
@@ -385,6 +383,6 @@ def main() -> None:
         msg = str(exc).splitlines()[0] if str(exc) else ""
         _error_line(f"error: {type(exc).__name__}: {msg} (rerun with --debug for details)")
         sys.exit(1)
-    if rc == 130:  # typer turns Ctrl-C into Exit(130) and returns its code
+    if rc == 130:  # typer turns Ctrl-C into Exit(130)
         _interrupted()
     sys.exit(rc if isinstance(rc, int) else 0)
