@@ -17,10 +17,12 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from latentbench.estimators.base import Observations
+from latentbench.datatypes import Observations
 from latentbench.filtering import particle_filter
+from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.methods.nfpf.train import load_nfpf
 from latentbench.models.flow import dequantize
-from latentbench.train_nfpf import NFPFConfig, NFPFModel, load_nfpf
 
 __all__ = ["main"]
 

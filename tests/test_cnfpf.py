@@ -11,11 +11,15 @@ import torch
 from latentbench.data import SplitData
 from latentbench.errors import WorkError
 from latentbench.estimators.base import Observations
-from latentbench.estimators.cnfpf import CNFPFEstimator
+from latentbench.methods.cnfpf.config import CNFPFConfig
+from latentbench.methods.cnfpf.estimator import CNFPFEstimator
+from latentbench.methods.cnfpf.model import CNFPFModel
+from latentbench.methods.cnfpf.train import load_cnfpf, train_cnfpf
+from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.methods.nfpf.train import load_nfpf, train_nfpf
+from latentbench.models.encoders import FrameEncoder
 from latentbench.models.flow import ImageFlow
-from latentbench.models.proposal import FrameEncoder
-from latentbench.train_cnfpf import CNFPFConfig, CNFPFModel, load_cnfpf, train_cnfpf
-from latentbench.train_nfpf import NFPFConfig, NFPFModel, load_nfpf, train_nfpf
 
 torch.set_num_threads(1)
 
@@ -25,7 +29,7 @@ TINY = CNFPFConfig(
     nfpf_flow_warmup=0,
     window=8,
     batch=8,
-    particles=4,
+    train_particles=4,
     embed_dim=8,
     flow_layers=2,
     flow_hidden=16,
@@ -110,15 +114,16 @@ def test_image_flow_and_encoder_run_once_per_frame(monkeypatch: pytest.MonkeyPat
 def test_train_writes_a_checkpoint_the_estimator_filters_with(tmp_path: Path) -> None:
     out = tmp_path / "cnfpf.pt"
     cfg = dataclasses.replace(TINY, defensive=0.1)  # the defensive mixture in training
-    model = train_cnfpf(
+    trainer = train_cnfpf(
         _split(6, 0), _split(2, 1), cfg, dataset_checksum="abc", out=out, resume=False,
         device="cpu", progress=False,
     )  # fmt: skip
+    model = trainer.model
     assert out.exists() and (tmp_path / "cnfpf.nfpf.pt").exists()
-    rec = model.history[-1]
+    rec = trainer.history[-1]
     assert rec["epoch"] == 1 and rec["val_ess"] > 0
     est = CNFPFEstimator(particles=16)
-    est.load_checkpoint(out)
+    est.load_checkpoint(out, device="cpu")
     obs = _obs(2)
     res = est.filter(obs, seed=3)
     res.validate(2, 24)
@@ -137,12 +142,12 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path: Path) -> None:
     train, val = _split(6, 0), _split(2, 1)
     kw = dict(dataset_checksum="abc", resume=True, device="cpu", progress=False)
     two = dataclasses.replace(TINY, epochs=2)
-    full = train_cnfpf(train, val, two, out=tmp_path / "a.pt", **kw)  # type: ignore[arg-type]
+    full = train_cnfpf(train, val, two, out=tmp_path / "a.pt", **kw).model  # type: ignore[arg-type]
     train_cnfpf(train, val, TINY, out=tmp_path / "b.pt", **kw)  # type: ignore[arg-type]
-    resumed = train_cnfpf(train, val, two, out=tmp_path / "b.pt", **kw)  # type: ignore[arg-type]
+    resumed = train_cnfpf(train, val, two, out=tmp_path / "b.pt", **kw).model  # type: ignore[arg-type]
     for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, msg=k)
-    assert load_cnfpf(tmp_path / "b.pt")[1]["epoch"] == 2
+    assert load_cnfpf(tmp_path / "b.pt")[1].state["epoch"] == 2
 
 
 def test_freeze_model_learns_only_the_proposal(tmp_path: Path) -> None:
@@ -150,14 +155,8 @@ def test_freeze_model_learns_only_the_proposal(tmp_path: Path) -> None:
     kw = dict(dataset_checksum="abc", resume=False, device="cpu", progress=False)
     train_cnfpf(train, val, TINY, out=tmp_path / "c.pt", **kw)  # type: ignore[arg-type]
     cfg = dataclasses.replace(TINY, freeze_model=True, epochs=2)
-    tuned = train_cnfpf(
-        train,
-        val,
-        cfg,
-        out=None,
-        init_checkpoint=tmp_path / "c.nfpf.pt",
-        **kw,  # type: ignore[arg-type]
-    )
+    cfg = dataclasses.replace(cfg, init_checkpoint=str(tmp_path / "c.nfpf.pt"))
+    tuned = train_cnfpf(train, val, cfg, out=None, **kw).model  # type: ignore[arg-type]
     nfpf_before = load_nfpf(tmp_path / "c.nfpf.pt")[0].state_dict()
     for k, v in tuned.nfpf.state_dict().items():
         assert torch.equal(v, nfpf_before[k]), k
@@ -190,20 +189,21 @@ def test_nan_step_is_skipped_and_repeated_nans_stop_the_run(
     train_nfpf(train, val, TINY.nfpf_config(), out=init)
     _nan_after(monkeypatch, 1)
     cfg = dataclasses.replace(TINY, epochs=2)
+    cfg = dataclasses.replace(cfg, init_checkpoint=str(init))
     with pytest.warns(RuntimeWarning, match="non-finite loss or gradient, step skipped"):
-        model = train_cnfpf(train, val, cfg, init_checkpoint=init, **kw)  # type: ignore[arg-type]
-    skipped = sum(int(r["skipped"]) for r in model.history)
-    assert skipped >= 2 and model.history[0]["loss"] == model.history[0]["loss"]  # not NaN
-    assert all(torch.isfinite(p).all() for p in model.parameters())
+        trainer = train_cnfpf(train, val, cfg, **kw)  # type: ignore[arg-type]
+    skipped = sum(int(r["skipped"]) for r in trainer.history)
+    assert skipped >= 2 and trainer.history[0]["loss"] == trainer.history[0]["loss"]  # not NaN
+    assert all(torch.isfinite(p).all() for p in trainer.model.parameters())
     _nan_after(monkeypatch, 0)
-    cfg = dataclasses.replace(TINY, max_bad_steps=3, epochs=5)
+    cfg = dataclasses.replace(TINY, max_bad_steps=3, epochs=5, init_checkpoint=str(init))
     with pytest.warns(RuntimeWarning), pytest.raises(WorkError, match="3 consecutive"):
-        train_cnfpf(train, val, cfg, init_checkpoint=init, **kw)  # type: ignore[arg-type]
+        train_cnfpf(train, val, cfg, **kw)  # type: ignore[arg-type]
 
 
 def test_estimator_params_map_to_the_config() -> None:
     est = CNFPFEstimator(train_particles=7, freeze_model=True, dynamics="flow", epochs=2)
     cfg = est.config(seed=5)
-    assert (cfg.particles, cfg.freeze_model, cfg.dynamics, cfg.epochs, cfg.seed) == (
+    assert (cfg.train_particles, cfg.freeze_model, cfg.dynamics, cfg.epochs, cfg.seed) == (
         7, True, "flow", 2, 5,
     )  # fmt: skip

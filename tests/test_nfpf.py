@@ -12,15 +12,17 @@ from latentbench.checkpoint import load_checkpoint, save_checkpoint
 from latentbench.data import SplitData
 from latentbench.errors import UsageError, WorkError
 from latentbench.estimators.base import Observations
-from latentbench.estimators.nfpf import NFPFEstimator
+from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.estimator import NFPFEstimator
+from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.methods.nfpf.train import NFPFTrainer, evidence_bpd, load_nfpf, train_nfpf
 from latentbench.models.flow import dequantize
-from latentbench.train_nfpf import NFPFConfig, NFPFModel, bits_per_dim, load_nfpf, train_nfpf
 
 TINY = NFPFConfig(
     epochs=3,
     window=8,
     batch=8,
-    particles=4,
+    train_particles=4,
     levels=1,
     blocks=1,
     hidden_channels=8,
@@ -62,13 +64,18 @@ def _split(episodes: int, seed: int, length: int = 40) -> SplitData:
 
 
 @pytest.fixture(scope="module")
-def trained() -> NFPFModel:
+def trainer() -> NFPFTrainer:
     torch.set_num_threads(1)
     return train_nfpf(_split(8, 0), _split(2, 1), TINY, dataset_checksum="x")
 
 
-def test_training_loss_falls(trained: NFPFModel) -> None:
-    hist = trained.history
+@pytest.fixture(scope="module")
+def trained(trainer: NFPFTrainer) -> NFPFModel:
+    return trainer.model
+
+
+def test_training_loss_falls(trainer: NFPFTrainer) -> None:
+    hist = trainer.history
     assert len(hist) == 3 and all(h["skipped"] == 0 for h in hist)
     assert hist[-1]["loss"] < hist[0]["loss"] - 0.1
     assert hist[-1]["val_bpd"] < hist[0]["val_bpd"]
@@ -109,7 +116,7 @@ def test_log_evidence_is_the_dequantized_density(trained: NFPFModel) -> None:
         terms = [trained.flow.log_prob(y[:, t], out.particles[:, t]) for t in range(10)]
         expected = torch.stack(terms).sum(0)
     torch.testing.assert_close(out.log_evidence.float(), expected[:, 0], rtol=1e-5, atol=1e-3)
-    bpd = bits_per_dim(out.log_evidence, 10, 64)
+    bpd = evidence_bpd(out.log_evidence, 10, 64)
     assert bpd == pytest.approx(
         float(
             -(out.log_evidence - 640 * torch.log(torch.tensor(256.0)))
@@ -153,9 +160,9 @@ def test_nan_loss_step_is_skipped_with_a_warning(monkeypatch: pytest.MonkeyPatch
     _nan_after(monkeypatch, 2)
     cfg = dataclasses.replace(TINY, epochs=1)
     with pytest.warns(RuntimeWarning, match="non-finite loss or gradient, step skipped"):
-        model = train_nfpf(_split(8, 0), _split(2, 1), cfg)
-    assert model.history[0]["skipped"] == 2
-    assert all(torch.isfinite(p).all() for p in model.parameters())
+        trainer = train_nfpf(_split(8, 0), _split(2, 1), cfg)
+    assert trainer.history[0]["skipped"] == 2
+    assert all(torch.isfinite(p).all() for p in trainer.model.parameters())
 
 
 def test_repeated_nan_loss_stops_the_run(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -188,9 +195,9 @@ def test_checkpoint_resume_and_load(tmp_path: Path) -> None:
     assert len(hist_r) == 2
     assert hist_r[1]["loss"] == pytest.approx(hist_f[1]["loss"], rel=1e-4)
     est = NFPFEstimator(particles=20)
-    est.load_checkpoint(path)
+    est.load_checkpoint(path, device="cpu")
     obs = _split(1, 3, length=10).segments(10)
-    a, b = est.filter(obs, seed=2), _estimator(resumed, 20).filter(obs, seed=2)
+    a, b = est.filter(obs, seed=2), _estimator(resumed.model, 20).filter(obs, seed=2)
     torch.testing.assert_close(a.means, b.means)
     assert est.dynamics_matrices() is not None and est.extra_columns()["nfpf_val_bpd"] > 0
 
@@ -201,20 +208,22 @@ def test_checkpoint_of_another_config_version_is_refused(tmp_path: Path) -> None
     train_nfpf(_split(8, 0), _split(2, 1), dataclasses.replace(TINY, epochs=1), out=path)
     load_nfpf(path)  # the untouched checkpoint loads
     ckpt = load_checkpoint(path)
-    old = dict(ckpt.config, nfpf={k: v for k, v in ckpt.config["nfpf"].items() if k != "levels"})
+    old = dict(
+        ckpt.config, method={k: v for k, v in ckpt.config["method"].items() if k != "levels"}
+    )
     save_checkpoint(path, kind=ckpt.kind, tensors=ckpt.tensors, config=old, state=ckpt.state)
     with pytest.raises(UsageError, match="lacks levels; it was written by another latentbench"):
         load_nfpf(path)
-    new = dict(ckpt.config, nfpf=dict(ckpt.config["nfpf"], future_width=8))
+    new = dict(ckpt.config, method=dict(ckpt.config["method"], future_width=8))
     save_checkpoint(path, kind=ckpt.kind, tensors=ckpt.tensors, config=new, state=ckpt.state)
     with pytest.raises(UsageError, match="has unknown future_width"):
-        NFPFEstimator(particles=4).load_checkpoint(path)
+        NFPFEstimator(particles=4).load_checkpoint(path, device="cpu")
 
 
 def test_estimator_params_map_to_the_config() -> None:
     est = NFPFEstimator(train_particles=8, epochs=2, dynamics="state")
     cfg = est.config(seed=5)
-    assert (cfg.particles, cfg.epochs, cfg.dynamics, cfg.seed) == (8, 2, "state", 5)
+    assert (cfg.train_particles, cfg.epochs, cfg.dynamics, cfg.seed) == (8, 2, "state", 5)
     with pytest.raises(UsageError):
         NFPFEstimator(constraint="bogus")
     with pytest.raises(UsageError, match="fit or load_checkpoint"):

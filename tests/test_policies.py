@@ -6,22 +6,18 @@ import numpy as np
 import pytest
 import torch
 
-from latentbench import policies
-from latentbench.envs.cartpole import linearize_upright, make_env
-from latentbench.errors import UsageError
-from latentbench.policies import (
-    DEFAULT_EPSILON,
-    DEFAULT_POLICY,
+from latentbench import dqn, policies
+from latentbench.dqn import (
     DQN_DEFAULT_TIMESTEPS,
-    POLICIES,
     SHIPPED_ASSET,
-    Policy,
     build_q_network,
     dqn_cache_key,
     load_dqn_agent,
-    make_policy,
     train_dqn,
 )
+from latentbench.envs.cartpole import linearize_upright, make_env
+from latentbench.errors import UsageError
+from latentbench.policies import DEFAULT_EPSILON, DEFAULT_POLICY, POLICIES, Policy, make_policy
 
 TINY = 300  # DQN timesteps for tests: below learning_starts, so no gradient step unless overridden
 
@@ -149,7 +145,7 @@ def test_rebuilt_network_equals_sb3_q_network() -> None:
     from stable_baselines3 import DQN
 
     model = DQN("MlpPolicy", make_env(), policy_kwargs={"net_arch": [256, 256]}, seed=3)
-    net = build_q_network(policies._q_state_dict(model))
+    net = build_q_network(dqn.q_state_dict(model))
     obs = torch.randn(50, 4)
     with torch.no_grad():
         torch.testing.assert_close(net(obs), model.q_net(obs), rtol=0, atol=0)
@@ -182,7 +178,7 @@ def test_train_then_cache(tmp_path, monkeypatch) -> None:
     def no_training(**kwargs: object) -> None:
         raise AssertionError("trained although a cache file exists")
 
-    monkeypatch.setattr(policies, "train_dqn", no_training)
+    monkeypatch.setattr(dqn, "train_dqn", no_training)
     second = make_policy("dqn", epsilon=0.1, seed=7, cache_dir=tmp_path, dqn_timesteps=TINY)
     assert second.describe() == {**d, "agent_source": "cache"}
     states = np.random.default_rng(4).normal(scale=0.1, size=(50, 4))

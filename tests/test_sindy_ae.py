@@ -10,8 +10,9 @@ import torch
 
 from latentbench.data import SplitData
 from latentbench.errors import UsageError
-from latentbench.estimators.sindy_ae import SindyAEEstimator
-from latentbench.train_sindy import SindyAEConfig, encode_split, load_sindy_ae, train_sindy_ae
+from latentbench.methods.sindy_ae.config import SindyAEConfig
+from latentbench.methods.sindy_ae.estimator import SindyAEEstimator
+from latentbench.methods.sindy_ae.train import encode_split, load_sindy_ae, train_sindy_ae
 
 A_TRUE, B_TRUE, DT = -2.0, 1.5, 0.02
 
@@ -88,7 +89,7 @@ def test_recovers_active_terms_and_signs(trained, blob):
     z = torch.cat(encode_split(trained.model, blob[0]))[:, 0].numpy()
     s, c = np.polyfit(blob[0].states[:, 0].numpy(), z, 1)
     active = {lib_names[i] for i in np.flatnonzero(xi)} - {"1"}
-    assert active == {"z0", "1 u0"}, trained.equations
+    assert active == {"z0", "1 u0"}, trained.model.refit.equations()
     assert xi[lib_names.index("z0")] == pytest.approx(A_TRUE, rel=0.15)
     assert xi[lib_names.index("1 u0")] / s == pytest.approx(B_TRUE, rel=0.15)
     assert xi[lib_names.index("1")] == pytest.approx(-A_TRUE * c, abs=0.3)
@@ -100,7 +101,7 @@ def test_thresholding_removes_terms_and_refinement_keeps_mask(trained):
     assert active[0] == trained.model.library.n_terms
     assert all(b <= a for a, b in zip(active, active[1:], strict=False))
     scheduled = [h["epoch"] for h in hist if "removed" in h]
-    assert scheduled == [14.0, 19.0, 24.0]  # threshold_start 15, every 5, none in refinement
+    assert scheduled == [15, 20, 25]  # threshold_start 15, every 5, none in refinement
     refine = active[-BLOB_CFG.refine_epochs - 1 :]
     assert len(set(refine)) == 1  # the mask is fixed from the last threshold on
     xi, mask = trained.model.sindy.xi.detach(), trained.model.sindy.mask
@@ -121,13 +122,14 @@ def test_checkpoint_round_trip_resume_and_tampering(tmp_path, blob):
         device="cpu",
         progress=False,
     )
-    model, cfg2, state = load_sindy_ae(path)
-    assert cfg2 == cfg and state["done"] and state["dataset_checksum"] == "abc"
+    model, ckpt = load_sindy_ae(path)
+    state = ckpt.state
+    assert model.cfg == cfg and state["done"] and ckpt.dataset_checksum == "abc"
     obs = train.episode(0)
     x = obs.float_images()
     torch.testing.assert_close(model.ae.encode(x), res.model.ae.encode(x), rtol=0, atol=0)
     torch.testing.assert_close(model.refit.xi, res.model.refit.xi, rtol=0, atol=0)
-    assert state["refit_equations"] == res.equations
+    assert state["refit_equations"] == res.model.refit.equations()
     again = train_sindy_ae(
         train, val, cfg, dataset_checksum="abc", out=path, resume=True, device="cpu", progress=False
     )

@@ -42,6 +42,8 @@ def test_train_writes_a_loadable_checkpoint(
     )
     assert res.returncode == 0, res.stderr[-2000:]
     assert "wrote checkpoint" in res.stdout
+    if method == "sindy-ae":  # the discovered equations are printed
+        assert "discovered equations" in res.stdout and "z0' =" in res.stdout
     ckpt = load_checkpoint(out)
     from latentbench.data import load_dataset
 
@@ -103,3 +105,21 @@ def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path
     nfpf, cnfpf = load_checkpoint(init).tensors, load_checkpoint(out).tensors
     for name, value in nfpf.items():
         assert torch.equal(cnfpf["nfpf." + name], value), name
+    # compare --checkpoint: both trained models are loaded (on --device) instead of fitted
+    results = tmp_path / "results"
+    res = subprocess.run(
+        [
+            sys.executable, "-m", "latentbench", "compare", *data, "--out", str(results),
+            "--methods", "nfpf[particles=20],cnfpf[particles=20]", "--quiet",
+            "--checkpoint", f"nfpf={init}", "--checkpoint", f"cnfpf={out}", "--device", "cpu",
+        ],
+        capture_output=True,
+        text=True,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    import pandas as pd
+
+    rows = pd.read_csv(results / "runs.csv")
+    assert list(rows["status"]) == ["ok", "ok"], rows["reason"].tolist()
+    assert (rows["device"] == "cpu").all() and rows["r2_x"].notna().all()
+    assert (rows["fit_s"] < 30).all()  # a load, not a training run

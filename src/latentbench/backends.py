@@ -28,9 +28,9 @@ def threads_per_job(jobs: int) -> int:
 
 
 def _died_row(spec: RunSpec, ctx: CompareContext, why: str) -> dict[str, Any]:
-    from latentbench.runner import _base_row
+    from latentbench.runner import base_row
 
-    row = _base_row(spec, ctx)
+    row = base_row(spec, ctx)
     row.update({"status": "error", "reason": why})
     return row
 

@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from latentbench.errors import LatentbenchError, UsageError
+from latentbench.train_cli import build_train_app, check_device
 
 __all__ = ["app", "main"]
 
@@ -23,19 +24,11 @@ app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
-    help="Benchmark of state estimators that see CartPole-v1 only through images.",
+    help="Benchmark of state estimators that see CartPole-v1 only through images. "
+    "Add --debug anywhere on the command line to see tracebacks.",
 )
-train_app = typer.Typer(no_args_is_help=True, help="Train one estimator and save a checkpoint.")
-app.add_typer(train_app, name="train")
 console = Console()
-
-
-@app.callback()
-def _root(
-    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors.")] = False,
-) -> None:
-    if debug:
-        os.environ["LATENTBENCH_DEBUG"] = "1"
+app.add_typer(build_train_app(console), name="train")
 
 
 def _progress_collect() -> tuple[Any, Any]:
@@ -271,13 +264,7 @@ def compare(
     from latentbench.registry import load_grid_toml, parse_methods
 
     p = get_preset(preset)
-    if device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise UsageError("--device cuda: no CUDA device is available to torch")
-    elif device != "cpu":
-        raise UsageError(f"--device must be cpu or cuda, got {device!r}")
+    check_device(device)
     if config is not None and methods is not None:
         raise UsageError("give either --methods or --config, not both")
     specs = load_grid_toml(config) if config is not None else parse_methods(methods or "all")
@@ -350,10 +337,6 @@ def main() -> None:
 
     warnings.formatwarning = _warning_line  # type: ignore[assignment]
     click_exception = _click_exception_type()
-    words = [a for a in sys.argv[1:] if not a.startswith("-")]
-    if words[:1] == ["train"]:  # import the trainers (torch, normflows) only when needed
-        from latentbench import train_cli  # noqa: F401  (registers `train` subcommands)
-
     args = [a for a in sys.argv[1:] if a != "--debug"]  # --debug works before or after the command
     debug = len(args) < len(sys.argv) - 1 or bool(os.environ.get("LATENTBENCH_DEBUG"))
     if debug:

@@ -22,6 +22,7 @@ from latentbench.backends import check_backend, run_all, threads_per_job
 from latentbench.errors import UsageError
 from latentbench.io import atomic_write_text
 from latentbench.presets import Preset, preset_of_dataset
+from latentbench.progress import Bar
 from latentbench.registry import MethodSpec
 from latentbench.results import runs_frame, write_runs_csv, write_summary
 from latentbench.runner import CompareContext, RunSpec, build_grid, load_run, store_run
@@ -215,9 +216,9 @@ def _write_run_info(out: Path, ctx: CompareContext, **extra: Any) -> None:
     import torch
 
     from latentbench import __version__
-    from latentbench.runner import _git_info
+    from latentbench.runner import git_info
 
-    commit, dirty = _git_info()
+    commit, dirty = git_info()
     info = {
         "command": " ".join(["latentbench", *sys.argv[1:]]) if sys.argv else "",
         "latentbench_version": __version__,
@@ -270,34 +271,11 @@ class _GridProgress:
         self.total, self.done, self.failed = total, done, 0
         self._running: set[str] = set()
         self.enabled = enabled
-        self._t0 = time.perf_counter()
-        self._progress: Any = None
 
     def __enter__(self) -> _GridProgress:
-        if self.enabled:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            self._progress = Progress(
-                TextColumn("[bold]runs"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("{task.fields[status]}"),
-                TimeElapsedColumn(),
-                TextColumn("left"),
-                TimeRemainingColumn(),
-                transient=False,
-            )
-            self._progress.__enter__()
-            self._task = self._progress.add_task(
-                "runs", total=self.total, completed=self.done, status=self._status()
-            )
+        self._bar = Bar("runs", self.total, completed=self.done, enabled=self.enabled)
+        self._bar.__enter__()
+        self._bar.update(info=self._status())
         return self
 
     def _status(self) -> str:
@@ -312,17 +290,14 @@ class _GridProgress:
         self.done += 1
         if row.get("status") == "error":
             self.failed += 1
-            if self._progress is not None:
-                self._progress.console.print(
-                    f"[red]run failed[/red] {spec.label} seed {spec.replicate}: {row['reason']}"
-                )
+            self._bar.print(
+                f"[red]run failed[/red] {spec.label} seed {spec.replicate}: {row['reason']}"
+            )
         self._update("")
 
     def _update(self, current: str) -> None:
-        if self._progress is not None:
-            status = self._status() + (f" | {current}" if current else "")
-            self._progress.update(self._task, completed=self.done, status=status)
+        status = self._status() + (f" | {current}" if current else "")
+        self._bar.update(completed=self.done, info=status)
 
     def __exit__(self, *exc: object) -> None:
-        if self._progress is not None:
-            self._progress.__exit__(*exc)
+        self._bar.__exit__(*exc)

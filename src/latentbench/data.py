@@ -13,17 +13,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
 
+from latentbench.datatypes import SplitData
 from latentbench.errors import DatasetError
-from latentbench.estimators.base import Observations
 from latentbench.io import atomic_path
 
 __all__ = [
@@ -140,109 +138,6 @@ def _check_arrays(a: dict[str, np.ndarray], path: Path) -> None:
         raise DatasetError(where + f"episode_split must have one code per episode ({n_ep})")
     if np.any((sp < 0) | (sp >= len(SPLITS))):
         raise DatasetError(where + "episode_split codes must be 0 (train), 1 (val) or 2 (test)")
-
-
-@dataclass
-class SplitData:
-    """The frames of one split, concatenated episode after episode.
-
-    Attributes:
-        images: (F, C, H, W) uint8.
-        controls: (F, 1) float32, u_t applied after frame t (0 after an episode's last frame).
-        lengths: (E,) int64 episode lengths (frames), in file order.
-        states: (F, 4) float64 true states, or None when the harness withholds them.
-    """
-
-    images: Tensor
-    controls: Tensor
-    lengths: Tensor
-    states: Tensor | None = None
-    name: str = ""
-    _starts: Tensor = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        self._starts = torch.cumsum(self.lengths, 0) - self.lengths
-
-    @property
-    def n_frames(self) -> int:
-        return int(self.images.shape[0])
-
-    @property
-    def n_episodes(self) -> int:
-        return int(self.lengths.shape[0])
-
-    @property
-    def starts(self) -> Tensor:
-        """(E,) index of each episode's first frame."""
-        return self._starts
-
-    def without_states(self) -> SplitData:
-        """The same split with true states removed."""
-        return SplitData(self.images, self.controls, self.lengths, None, self.name)
-
-    def episode(self, i: int) -> Observations:
-        """Episode i as one trajectory: Observations with N = 1, T = its length."""
-        a, n = int(self._starts[i]), int(self.lengths[i])
-        return self._gather(torch.arange(a, a + n)[None])
-
-    def _gather(self, idx: Tensor) -> Observations:
-        """Observations for frame indices idx (N, T)."""
-        states = None if self.states is None else self.states[idx]
-        return Observations(images=self.images[idx], controls=self.controls[idx], states=states)
-
-    def window_starts(self, length: int, *, generator: torch.Generator | None = None) -> Tensor:
-        """First frames of non-overlapping windows of `length` frames inside episodes.
-
-        With a generator each episode's windows begin at a random offset in [0, length), so
-        successive epochs see different cuts; without one they begin at the episode start.
-        Episodes shorter than `length` give no window.
-
-        Returns:
-            (W,) int64 frame indices, episode order.
-        """
-        if length < 1:
-            raise ValueError("window length must be positive")
-        out = []
-        for a, n in zip(self._starts.tolist(), self.lengths.tolist(), strict=True):
-            if n < length:
-                continue
-            slack = n - length
-            off = 0
-            if generator is not None and slack > 0:
-                off = int(torch.randint(0, min(slack, length - 1) + 1, (1,), generator=generator))
-            out.append(torch.arange(a + off, a + n - length + 1, length))
-        return torch.cat(out) if out else torch.zeros(0, dtype=torch.long)
-
-    def windows(
-        self, length: int, batch_size: int, *, generator: torch.Generator, drop_last: bool = False
-    ) -> Iterator[Observations]:
-        """One epoch of shuffled batches of windows (no window crosses two episodes).
-
-        Yields:
-            Observations with images (B, length, C, H, W) uint8 and controls (B, length, 1).
-        """
-        starts = self.window_starts(length, generator=generator)
-        if len(starts) == 0:
-            raise DatasetError(
-                f"{self.name or 'split'} has no episode of at least {length} frames for windows"
-            )
-        starts = starts[torch.randperm(len(starts), generator=generator)]
-        offsets = torch.arange(length)
-        for i in range(0, len(starts), batch_size):
-            chunk = starts[i : i + batch_size]
-            if drop_last and len(chunk) < batch_size:
-                break
-            yield self._gather(chunk[:, None] + offsets[None])
-
-    def segments(self, length: int) -> Observations:
-        """All non-overlapping windows of `length` frames from each episode's start.
-
-        This is the fixed-length test set: (N, length, ...) with N the number of segments.
-        """
-        starts = self.window_starts(length)
-        if len(starts) == 0:
-            raise DatasetError(f"{self.name or 'split'} has no episode of at least {length} frames")
-        return self._gather(starts[:, None] + torch.arange(length)[None])
 
 
 @dataclass

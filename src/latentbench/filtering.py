@@ -17,12 +17,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol, TypeVar
 
 import torch
 from torch import Tensor
 
+from latentbench.datatypes import FilterOutput, Observations
 from latentbench.errors import UsageError, WorkError
+
+A = TypeVar("A")  # a Tensor or an ndarray
 
 __all__ = [
     "Transition",
@@ -37,6 +40,9 @@ __all__ = [
     "LinearGaussianTransition",
     "GaussianInitial",
     "open_loop_predict",
+    "roll_each_start",
+    "chunked_filter",
+    "CHUNK_FLOATS",
 ]
 
 LogLikelihood = Callable[[Tensor, int], Tensor]
@@ -537,3 +543,75 @@ def open_loop_predict(
         return torch.einsum("bm,bmd->bd", w, x).reshape(n, t_len - k, d).cpu()
 
     return predict
+
+
+CHUNK_FLOATS = 2**25  #: at most this many decoder outputs (N_chunk * M * D) per filter chunk
+
+
+def chunked_filter(
+    run: Callable[[Observations, torch.Generator], Any],
+    obs: Observations,
+    *,
+    particles: int,
+    n_dims: int,
+    device: torch.device,
+    seed: int,
+    rollout: Callable[[Tensor, Tensor], Tensor],
+) -> FilterOutput:
+    """Filter (N, T) trajectories in chunks that bound memory; shared by NFPF and CNFPF.
+
+    Arguments:
+        run: `(sub-batch Observations on device, generator) -> PFResult` kept with particles.
+        particles, n_dims: M and D = C*H*W, to size chunks (at most CHUNK_FLOATS outputs).
+        rollout: noise-free dynamics for the `predict(k)` hook.
+
+    Returns:
+        FilterOutput with means, particles, log_weights, log_evidence (nats), ess, predict.
+    """
+    gen = torch.Generator(device=device).manual_seed(seed)
+    chunk = max(1, CHUNK_FLOATS // (particles * n_dims))
+    parts = []
+    for a in range(0, obs.n_traj, chunk):
+        sub = Observations(
+            images=obs.images[a : a + chunk].to(device),
+            controls=obs.controls[a : a + chunk].to(device),
+        )
+        parts.append(run(sub, gen))
+    cat = {
+        f: torch.cat([getattr(p, f) for p in parts]).cpu()
+        for f in ("means", "particles", "log_weights", "log_evidence", "ess")
+    }
+    return FilterOutput(
+        means=cat["means"],
+        particles=cat["particles"],
+        log_weights=cat["log_weights"],
+        log_evidence=cat["log_evidence"].double(),
+        ess=cat["ess"],
+        predict=open_loop_predict(
+            rollout, cat["particles"], cat["log_weights"], obs.controls.cpu(), device=device
+        ),
+    )
+
+
+def roll_each_start(z: A, u: Any, k: int, step: Callable[[A, Any], A]) -> A:
+    """Open-loop k-step prediction from every start t with the recorded controls.
+
+    The one k-step roll of the harness's `predict(k)` hooks (PCA, EKF, SINDy-AE, lgssm).
+
+    Arguments:
+        z: (N, T, d) start latents (a Tensor or an ndarray).
+        u: (N, T, ...) controls; u[:, t] is applied after step t.
+        k: steps, 0 <= k <= T.
+        step: one step of the dynamics, `(s (N, n, d), u (N, n, ...)) -> s (N, n, d)`.
+
+    Returns:
+        (N, T - k, d): entry t is z_t rolled with u_t .. u_{t+k-1}.
+    """
+    t_total = z.shape[1]  # type: ignore[attr-defined]
+    if not 0 <= k <= t_total:
+        raise UsageError(f"prediction horizon k={k} must be in [0, {t_total}]")
+    n_start = t_total - k
+    s = z[:, :n_start]  # type: ignore[index]
+    for j in range(k):
+        s = step(s, u[:, j : j + n_start])
+    return s

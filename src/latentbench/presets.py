@@ -60,7 +60,6 @@ class CollectConfig:
 class CompareConfig:
     """Settings of `latentbench compare` that a preset fixes."""
 
-    methods: str = "all"  #: default method list
     eval_length: int = 50  #: test trajectories are non-overlapping segments of this many frames
     burn_in: int = 5  #: first steps of each trajectory left out of probe fitting and scoring
     probe_segments: int = 40  #: at most this many train segments are filtered to fit the probe

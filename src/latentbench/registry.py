@@ -21,8 +21,9 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
+from latentbench.config import ParamSpec, ParamValue
 from latentbench.errors import UsageError
-from latentbench.estimators.base import Estimator, ParamSpec, ParamValue
+from latentbench.estimators.base import Estimator
 
 __all__ = [
     "ENTRY_POINT_GROUP",
@@ -39,9 +40,9 @@ ENTRY_POINT_GROUP = "latentbench.estimators"
 BUILTIN: dict[str, str] = {
     "ekf": "latentbench.estimators.ekf:EKFEstimator",
     "pca": "latentbench.estimators.pca:PCAEstimator",
-    "nfpf": "latentbench.estimators.nfpf:NFPFEstimator",
-    "sindy-ae": "latentbench.estimators.sindy_ae:SindyAEEstimator",
-    "cnfpf": "latentbench.estimators.cnfpf:CNFPFEstimator",
+    "nfpf": "latentbench.methods.nfpf.estimator:NFPFEstimator",
+    "sindy-ae": "latentbench.methods.sindy_ae.estimator:SindyAEEstimator",
+    "cnfpf": "latentbench.methods.cnfpf.estimator:CNFPFEstimator",
 }
 
 

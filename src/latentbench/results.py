@@ -12,7 +12,6 @@ import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 
 from latentbench.errors import UsageError
@@ -190,14 +189,3 @@ def write_summary(df: pd.DataFrame, out_dir: Path) -> pd.DataFrame:
         summary.to_csv(tmp, index=False, float_format="%.6g")
     atomic_write_text(out_dir / "summary.md", markdown_table(summary))
     return summary
-
-
-def failed_runs(df: pd.DataFrame) -> list[tuple[str, str]]:
-    """(label, reason) of the runs that ended in error."""
-    bad = df[df["status"] == "error"]
-    return [(str(r["method_label"]), str(r["reason"])) for _, r in bad.iterrows()]
-
-
-def numeric(values: Any) -> np.ndarray:
-    """Coerce a column to float (NaN for missing)."""
-    return pd.to_numeric(values, errors="coerce").to_numpy(dtype=float)

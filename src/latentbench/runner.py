@@ -27,10 +27,13 @@ import numpy as np
 import torch
 
 from latentbench import __version__
+from latentbench.config import ParamValue
+from latentbench.datatypes import FilterOutput, Observations
 from latentbench.errors import LatentbenchError, UsageError
-from latentbench.estimators.base import Estimator, FilterOutput, Observations, ParamValue
+from latentbench.estimators.base import Estimator
 from latentbench.io import atomic_path, atomic_write_text
 from latentbench.registry import MethodSpec, format_value, get_class
+from latentbench.torch_settings import flush_denormal, isolated
 
 __all__ = [
     "RunSpec",
@@ -40,6 +43,8 @@ __all__ = [
     "execute_run",
     "store_run",
     "load_run",
+    "git_info",
+    "base_row",
 ]
 
 
@@ -155,7 +160,8 @@ class _PeakRSS:
         return self.peak / 2**20
 
 
-def _git_info() -> tuple[str, bool | None]:
+def git_info() -> tuple[str, bool | None]:
+    """(commit, dirty) of the latentbench source tree; ("", None) outside a git checkout."""
     here = Path(__file__).resolve().parent
     try:
         commit = subprocess.run(
@@ -208,8 +214,9 @@ def _check_output(out: FilterOutput, obs: Observations, what: str) -> None:
         raise RuntimeError(f"{what}: {exc}") from None
 
 
-def _base_row(spec: RunSpec, ctx: CompareContext) -> dict[str, Any]:
-    commit, dirty = _git_info()
+def base_row(spec: RunSpec, ctx: CompareContext) -> dict[str, Any]:
+    """The identity columns of a run's CSV row (status ok until something else happens)."""
+    commit, dirty = git_info()
     row: dict[str, Any] = {
         "run_id": spec.run_id,
         "run_date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
@@ -240,19 +247,14 @@ def execute_run(spec: RunSpec, ctx: CompareContext) -> tuple[dict[str, Any], dic
         run ends, wherever it ran.
     """
 
-    threads_before = torch.get_num_threads()
-    if ctx.torch_threads > 0:
-        torch.set_num_threads(ctx.torch_threads)
-    try:
+    with isolated(ctx.torch_threads):  # no run leaks a process-wide torch setting
         return _execute(spec, ctx)
-    finally:
-        torch.set_num_threads(threads_before)
 
 
 def _execute(spec: RunSpec, ctx: CompareContext) -> tuple[dict[str, Any], dict[str, Any]]:
     from latentbench.results import METRIC_COLUMNS
 
-    row = _base_row(spec, ctx)
+    row = base_row(spec, ctx)
     row.update({c: math.nan for c in METRIC_COLUMNS})
     traj: dict[str, Any] = {}
     try:
@@ -278,10 +280,22 @@ def _reason(exc: BaseException) -> str:
 def _run_body(
     spec: RunSpec, ctx: CompareContext, row: dict[str, Any], traj: dict[str, Any]
 ) -> dict[str, Any]:
-    from latentbench.scoring import score, trajectory_for_plot
-
     ds = _dataset(ctx)
     cls = get_class(spec.method)
+    with flush_denormal(cls.flush_denormal):  # for fit, filter and the scoring's predict hook
+        return _run_estimator(cls, spec, ctx, ds, row, traj)
+
+
+def _run_estimator(
+    cls: type[Estimator],
+    spec: RunSpec,
+    ctx: CompareContext,
+    ds: Any,
+    row: dict[str, Any],
+    traj: dict[str, Any],
+) -> dict[str, Any]:
+    from latentbench.scoring import score, trajectory_for_plot
+
     est: Estimator = cls(**spec.params)
     reason = est.skip(dict(ds.attrs))
     if reason:
@@ -303,7 +317,7 @@ def _run_body(
         t0 = time.perf_counter()
         ckpt = ctx.checkpoints.get(spec.method)
         if ckpt:
-            est.load_checkpoint(Path(ckpt))
+            est.load_checkpoint(Path(ckpt), device=ctx.device)
         else:
             est.fit(train, val, seed=spec.seed, device=ctx.device)
         _sync(ctx.device)

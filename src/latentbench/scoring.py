@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from latentbench import metrics as M
-from latentbench.estimators.base import FilterOutput
+from latentbench.datatypes import FilterOutput
 
 __all__ = ["PRED_STEPS", "score", "trajectory_for_plot"]
 

@@ -45,6 +45,7 @@ from latentbench.estimators.base import (
     ParamSpec,
     ParamValue,
 )
+from latentbench.filtering import roll_each_start
 
 if TYPE_CHECKING:
     from latentbench.data import SplitData
@@ -71,13 +72,8 @@ def rollout(states: np.ndarray, controls: np.ndarray, k: int) -> np.ndarray:
     Returns:
         (N, T - k, 4): entry t is the state after stepping states[:, t] with u_t .. u_{t+k-1}.
     """
-    t_total = states.shape[1]
-    if not 0 <= k <= t_total:
-        raise UsageError(f"prediction horizon k={k} must be in [0, {t_total}]")
-    n_start = t_total - k
-    s = states[:, :n_start]
-    for j in range(k):
-        s = cartpole.step(s, controls[:, j : j + n_start] * cartpole.PARAMS.force_mag)
+    force = cartpole.PARAMS.force_mag
+    s = roll_each_start(states, controls, k, lambda s, u: cartpole.step(s, u * force))
     return np.asarray(s, dtype=np.float64)
 
 

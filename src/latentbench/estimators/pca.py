@@ -29,6 +29,7 @@ from latentbench.estimators.base import (
     ParamSpec,
     ParamValue,
 )
+from latentbench.filtering import roll_each_start
 
 if TYPE_CHECKING:
     from latentbench.data import SplitData
@@ -163,7 +164,7 @@ def _pair_mask(lengths: Tensor, n_frames: int) -> Tensor:
 
 
 def roll_linear(z: Tensor, u: Tensor, a: Tensor, b: Tensor, c: Tensor, k: int) -> Tensor:
-    """Open-loop k-step prediction with the linear dynamics from every start t.
+    """Open-loop k-step prediction with z' = A z + B u + c from every start t.
 
     Arguments:
         z: (N, T, d) start latents; u: (N, T, 1) controls; a (d, d), b (d, 1), c (d,).
@@ -172,14 +173,7 @@ def roll_linear(z: Tensor, u: Tensor, a: Tensor, b: Tensor, c: Tensor, k: int) -
     Returns:
         (N, T - k, d): entry t is z_t rolled with u_t .. u_{t+k-1}.
     """
-    t_total = z.shape[1]
-    if not 0 <= k <= t_total:
-        raise UsageError(f"prediction horizon k={k} must be in [0, {t_total}]")
-    n_start = t_total - k
-    s = z[:, :n_start]
-    for j in range(k):
-        s = s @ a.T + u[:, j : j + n_start] @ b.T + c
-    return s
+    return roll_each_start(z, u, k, lambda s, uj: s @ a.T + uj @ b.T + c)
 
 
 class PCAEstimator(Estimator):

@@ -17,8 +17,9 @@ import torch
 from torch import Tensor, nn
 
 from latentbench.errors import UsageError
+from latentbench.models.encoders import FrameEncoder
 
-__all__ = ["ConvEncoder", "ConvDecoder", "FrameAutoencoder", "stack_frames"]
+__all__ = ["ConvDecoder", "FrameAutoencoder", "stack_frames"]
 
 
 def stack_frames(images: Tensor, frames: int, previous: Tensor | None = None) -> Tensor:
@@ -39,50 +40,8 @@ def stack_frames(images: Tensor, frames: int, previous: Tensor | None = None) ->
     return torch.cat([images, images - prev], 2)
 
 
-class ConvEncoder(nn.Module):
-    """Three stride-2 convolutions and two linear layers: (B, C_in, H, W) -> (B, d).
-
-    Arguments:
-        in_channels: C_in.
-        height, width: H, W (each divisible by 8).
-        latent_dim: d.
-        width_mult: channels of the first convolution (then x2, x4).
-        hidden: units of the hidden linear layer.
-    """
-
-    def __init__(
-        self,
-        in_channels: int,
-        height: int,
-        width: int,
-        latent_dim: int,
-        width_mult: int = 16,
-        hidden: int = 128,
-    ) -> None:
-        super().__init__()
-        c = width_mult
-        self.conv = nn.Sequential(
-            nn.Conv2d(in_channels, c, 4, 2, 1),
-            nn.ELU(),
-            nn.Conv2d(c, 2 * c, 4, 2, 1),
-            nn.ELU(),
-            nn.Conv2d(2 * c, 4 * c, 4, 2, 1),
-            nn.ELU(),
-        )
-        self.head = nn.Sequential(
-            nn.Flatten(),
-            nn.Linear(4 * c * (height // 8) * (width // 8), hidden),
-            nn.ELU(),
-            nn.Linear(hidden, latent_dim),
-        )
-
-    def forward(self, x: Tensor) -> Tensor:
-        """(B, C_in, H, W) -> (B, d)."""
-        return self.head(self.conv(x))
-
-
 class ConvDecoder(nn.Module):
-    """Mirror of ConvEncoder: (B, d) -> (B, C, H, W) in [0, 1].
+    """Mirror of the autoencoder's `FrameEncoder`: (B, d) -> (B, C, H, W) in [0, 1].
 
     The output is sigmoid(deconv(z) + base), with `base` a learned logit image that
     `FrameAutoencoder.calibrate_` sets to the logit of the mean frame, so training starts from
@@ -154,7 +113,15 @@ class FrameAutoencoder(nn.Module):
         if frames not in (1, 2):
             raise UsageError(f"frames must be 1 or 2, got {frames}")
         self.frames = frames
-        self.encoder = ConvEncoder(channels * frames, height, width, latent_dim, width_mult)
+        c = width_mult
+        self.encoder = FrameEncoder(
+            (channels * frames, height, width),
+            latent_dim,
+            conv=(c, 2 * c, 4 * c),
+            kernel=4,
+            hidden=(128,),
+            activation="elu",
+        )
         self.decoder = ConvDecoder(channels, height, width, latent_dim, width_mult)
         self.register_buffer("in_shift", torch.zeros(channels * frames, height, width))
         self.register_buffer("in_scale", torch.ones(channels * frames, 1, 1))

@@ -110,6 +110,12 @@ class LinearDynamics(nn.Module):
             B = B + delta[..., dd:].reshape(*x_prev.shape[:-1], self.d, self.c)
         return self._constrain(A), B
 
+    def numpy_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A (d, d), B (d, c)) as float64 numpy; state-dependent ones evaluated at mu_0."""
+        with torch.no_grad():
+            A, B = self.matrices(self.mu0 if self.net is not None else None)
+        return A.detach().double().cpu().numpy(), B.detach().double().cpu().numpy()
+
     def mean(self, x_prev: Tensor, u_prev: Tensor) -> Tensor:
         """A x_{t-1} + B u_{t-1}: x_prev (N, M, d), u_prev (N, c) -> (N, M, d)."""
         u = u_prev.to(x_prev.dtype)

@@ -32,11 +32,11 @@ from torch import Tensor, nn
 
 from latentbench.filtering import Initial, Transition
 from latentbench.models.dynamics import LatentTransition, LinearDynamics
+from latentbench.models.encoders import FrameEncoder
 
 __all__ = [
     "ConditionalAffineCoupling",
     "ConditionalVectorFlow",
-    "FrameEncoder",
     "FlowProposal",
     "FlowDynamics",
     "FlowTransition",
@@ -171,34 +171,6 @@ class ConditionalVectorFlow(nn.Module):
         return z.reshape(x.shape), log_det.reshape(lead)
 
 
-class FrameEncoder(nn.Module):
-    """Three stride-2 3x3 convolutions (16, 32, 32 channels, SiLU) and a linear map to E numbers.
-
-    Arguments:
-        image_shape: (C, H, W) of the input (C counts every stacked channel). embed_dim: E.
-    """
-
-    def __init__(self, image_shape: tuple[int, int, int], embed_dim: int = 32) -> None:
-        super().__init__()
-        c = image_shape[0]
-        self.conv = nn.Sequential(
-            nn.Conv2d(c, 16, 3, 2, 1),
-            nn.SiLU(),
-            nn.Conv2d(16, 32, 3, 2, 1),
-            nn.SiLU(),
-            nn.Conv2d(32, 32, 3, 2, 1),
-            nn.SiLU(),
-            nn.Flatten(),
-        )
-        with torch.no_grad():
-            width = self.conv(torch.zeros(1, *image_shape)).shape[1]
-        self.head = nn.Sequential(nn.Linear(width, embed_dim), nn.SiLU())
-
-    def forward(self, v: Tensor) -> Tensor:
-        """v (B, C, H, W) pre-scaled frames -> (B, E)."""
-        return self.head(self.conv(v))
-
-
 def prior_sample(transition: Any, x_prev: Tensor, u_prev: Tensor, t: int) -> tuple[Tensor, Tensor]:
     """Draw x~ from a filtering `Transition` and its log density: (N, M, d), (N, M).
 
@@ -316,7 +288,10 @@ class FlowProposal(nn.Module):
         self.defensive = float(defensive)
         kw: dict[str, Any] = {"layers": layers, "hidden": hidden, "scale_bound": scale_bound}
         c, h, w = image_shape
-        self.encoder = FrameEncoder((2 * c, h, w), embed_dim)
+        self.encoder = FrameEncoder(
+            (2 * c, h, w), embed_dim, conv=(16, 32, 32), kernel=3, activation="silu",
+            out_activation=True,
+        )  # fmt: skip
         ctx = embed_dim + 2 * latent_dim + control_dim
         self.step_flow = ConditionalVectorFlow(latent_dim, ctx, **kw)
         self.init_flow = ConditionalVectorFlow(latent_dim, embed_dim, **kw)

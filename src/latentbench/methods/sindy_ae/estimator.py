@@ -1,6 +1,6 @@
 """The SINDy autoencoder as an estimator (Champion, Lusch, Kutz & Brunton 2019).
 
-`fit` trains `latentbench.train_sindy.train_sindy_ae`; `filter` encodes every frame to z_t
+`fit` trains with `latentbench.methods.sindy_ae.train`; `filter` encodes every frame to z_t
 (optionally blended with the SINDy model's one-step prediction, param `smooth`), and
 `predict(k)` rolls the sparse model open loop with the recorded controls. The method has no
 density: log_evidence, covariances and particles are None (so bits/dim and state NLL are NaN).
@@ -8,46 +8,27 @@ density: log_evidence, covariances and particles are None (so bits/dim and state
 
 from __future__ import annotations
 
-from dataclasses import fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from latentbench.config import ParamSpec, config_from_params, config_params
+from latentbench.datatypes import FilterOutput, Observations, SplitData
 from latentbench.errors import UsageError, WorkError
-from latentbench.estimators.base import Estimator, FilterOutput, Observations, ParamSpec
-from latentbench.train_sindy import SindyAE, SindyAEConfig, load_sindy_ae, train_sindy_ae
-
-if TYPE_CHECKING:
-    from latentbench.data import SplitData
-    from latentbench.models.sindy import SindyModel
+from latentbench.estimators.base import Estimator
+from latentbench.filtering import roll_each_start
+from latentbench.methods.sindy_ae.config import SindyAEConfig
+from latentbench.methods.sindy_ae.model import SindyAE
+from latentbench.methods.sindy_ae.train import load_sindy_ae, train_sindy_ae
+from latentbench.models.sindy import SindyModel
 
 __all__ = ["SindyAEEstimator", "PREDICT_CLAMP"]
 
 PREDICT_CLAMP = 100.0  #: open-loop latents are clipped to +-this (latents are standardized)
 _FILTER_CHUNK = 64
-
-_TRAIN_PARAMS: dict[str, ParamSpec] = {
-    "latent_dim": ParamSpec(4, "latent dimension d"),
-    "frames": ParamSpec(2, "encoder input: 1 frame, or 2 (frame and difference)", (1, 2)),
-    "poly_order": ParamSpec(1, "highest polynomial degree in the SINDy library"),
-    "include_sine": ParamSpec(False, "add sin(z_i), cos(z_i) to the library"),
-    "width": ParamSpec(16, "channels of the first convolution"),
-    "window": ParamSpec(8, "frames per training window"),
-    "batch_size": ParamSpec(32, "windows per step"),
-    "epochs": ParamSpec(24, "training epochs"),
-    "lr": ParamSpec(1e-3, "Adam learning rate of the autoencoder"),
-    "w_dz": ParamSpec(1.0, "weight of the latent dynamics consistency loss"),
-    "w_dx": ParamSpec(0.5, "weight of the decoder dynamics consistency loss"),
-    "w_l1": ParamSpec(1e-3, "weight of the L1 penalty on Xi"),
-    "threshold": ParamSpec(0.5, "sequential threshold on |Xi| (latent units per second)"),
-    "threshold_start": ParamSpec(10, "first epoch after which thresholding happens"),
-    "threshold_every": ParamSpec(4, "threshold every this many epochs"),
-    "refine_epochs": ParamSpec(4, "final epochs with the mask fixed, no L1"),
-    "refit_threshold": ParamSpec(0.5, "STLSQ threshold of the pysindy refit"),
-}
 
 
 class SindyAEEstimator(Estimator):
@@ -56,7 +37,7 @@ class SindyAEEstimator(Estimator):
     name: ClassVar[str] = "sindy-ae"
     description: ClassVar[str] = "SINDy autoencoder: conv AE latent with sparse learned dynamics"
     params: ClassVar[dict[str, ParamSpec]] = {
-        **_TRAIN_PARAMS,
+        **config_params(SindyAEConfig),
         "dynamics": ParamSpec(
             "refit",
             "model used by smooth/predict: the pysindy refit or the jointly trained Xi",
@@ -73,10 +54,8 @@ class SindyAEEstimator(Estimator):
         self.config: SindyAEConfig | None = None
 
     def config_for(self, seed: int) -> SindyAEConfig:
-        """The training config from the params (other fields at SindyAEConfig defaults)."""
-        names = {f.name for f in fields(SindyAEConfig)}
-        kw = {k: v for k, v in self.hparams.items() if k in names}
-        return SindyAEConfig(**kw, seed=int(seed))  # type: ignore[arg-type]
+        """The training config these parameters describe."""
+        return config_from_params(SindyAEConfig, self.hparams, seed=int(seed))
 
     def skip(self, data_attrs: dict[str, Any]) -> str | None:
         """Decline frames whose size is not a multiple of 8 (the conv stack halves it 3 times)."""
@@ -87,23 +66,16 @@ class SindyAEEstimator(Estimator):
         """Train the autoencoder and SINDy model on the train split (val: diagnostics only)."""
         self.device = torch.device(device)
         cfg = self.config_for(seed)
-        res = train_sindy_ae(
-            train.without_states(),
-            val.without_states(),
-            cfg,
-            dataset_checksum="",
-            out=None,
-            resume=False,
-            device=device,
-            progress=False,
-        )
-        self.model, self.config = res.model, cfg
+        self.model = train_sindy_ae(
+            train.without_states(), val.without_states(), cfg, device=device
+        ).model
+        self.config = cfg
 
-    def load_checkpoint(self, path: Path) -> None:
-        """Load a model written by `latentbench train sindy-ae` instead of fitting."""
-        self.model, self.config, state = load_sindy_ae(path, str(self.device))
-        if not state.get("done"):
-            raise UsageError(f"{path}: training did not finish (no refit); resume it first")
+    def load_checkpoint(self, path: Path, *, device: str) -> None:
+        """Load a model written by `latentbench train sindy-ae` onto `device` instead of fitting."""
+        self.device = torch.device(device)
+        self.model, _ = load_sindy_ae(path, device)
+        self.config = self.model.cfg
 
     def _dynamics(self) -> SindyModel:
         if self.model is None:
@@ -130,7 +102,12 @@ class SindyAEEstimator(Estimator):
         means = z.cpu()
 
         def predict(k: int) -> Tensor:
-            return _rollout(dyn, means, u, k, self.device)
+            """Open loop from every z_t with u_t .. u_{t+k-1}: (N, T - k, d), clipped."""
+
+            def step(s: Tensor, uj: Tensor) -> Tensor:
+                return dyn.step(s, uj.to(self.device)).clamp(-PREDICT_CLAMP, PREDICT_CLAMP)
+
+            return roll_each_start(means.to(self.device), u, k, step).cpu()
 
         return FilterOutput(means=means, predict=predict)
 
@@ -156,16 +133,3 @@ class SindyAEEstimator(Estimator):
             return {}
         dyn = self._dynamics()
         return {"sindy_equations": "; ".join(dyn.equations()), "sindy_active_terms": dyn.n_active}
-
-
-def _rollout(dyn: SindyModel, z: Tensor, u: Tensor, k: int, device: torch.device) -> Tensor:
-    """Open loop from every z_t with u_t .. u_{t+k-1}: (N, T, d), (N, T, 1) -> (N, T - k, d)."""
-    t_total = z.shape[1]
-    if not 0 <= k <= t_total:
-        raise UsageError(f"prediction horizon k={k} must be in [0, {t_total}]")
-    n = t_total - k
-    s = z[:, :n].to(device)
-    with torch.no_grad():
-        for j in range(k):
-            s = dyn.step(s, u[:, j : j + n].to(device)).clamp(-PREDICT_CLAMP, PREDICT_CLAMP)
-    return s.cpu()

@@ -1,0 +1,54 @@
+"""CNFPF as an estimator: NFPF's estimator with CNFPF's config, training and model; `filter`
+runs the harness's particle filter (`latentbench.filtering`) with the learned proposal (or,
+with ``filter_proposal=prior``, the bootstrap PF on the same model)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import torch
+
+from latentbench.config import ParamSpec, config_params
+from latentbench.datatypes import Observations
+from latentbench.filtering import PFResult
+from latentbench.methods.cnfpf.config import CNFPFConfig
+from latentbench.methods.cnfpf.train import load_cnfpf, train_cnfpf
+from latentbench.methods.nfpf.estimator import NFPFEstimator
+from latentbench.methods.nfpf.model import NFPFModel
+
+__all__ = ["CNFPFEstimator"]
+
+
+class CNFPFEstimator(NFPFEstimator):
+    """Particle filter with a conditional normalizing-flow proposal (Chen, Wen & Li 2021)."""
+
+    name: ClassVar[str] = "cnfpf"
+    description: ClassVar[str] = (
+        "NFPF's flow likelihood and dynamics, filtered with a learned conditional-flow proposal "
+        "q(x_t | x_t-1, u, y_t), trained end to end by the differentiable PF bound"
+    )
+    params: ClassVar[dict[str, ParamSpec]] = {
+        "particles": ParamSpec(1000, "particles of the filter at test time"),
+        "filter_proposal": ParamSpec(
+            "flow", "test-time proposal (prior: bootstrap PF, same model)", ("flow", "prior")
+        ),
+        **config_params(CNFPFConfig),
+    }
+    config_class: ClassVar[type] = CNFPFConfig
+    train_fn: ClassVar[Callable[..., Any]] = staticmethod(train_cnfpf)
+    load_fn: ClassVar[Callable[..., Any]] = staticmethod(load_cnfpf)
+    extra_keys: ClassVar[tuple[tuple[str, str], ...]] = tuple(
+        (f"cnfpf_{k}", k) for k in ("val_bpd", "val_ess", "val_bpd_bootstrap", "val_ess_bootstrap")
+    )
+
+    def flow_model(self) -> NFPFModel:
+        """NFPF's model inside CNFPF (the flow likelihood and the linear dynamics)."""
+        return self._require().nfpf
+
+    def evidence(self, sub: Observations, gen: torch.Generator, particles: int) -> PFResult:
+        """The PF with the learned proposal (or the prior) on one chunk, particles kept."""
+        use = self.hparams["filter_proposal"] == "flow"
+        return self._require().evidence(
+            sub, particles=particles, generator=gen, proposal=use, keep=True
+        )

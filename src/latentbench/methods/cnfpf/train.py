@@ -1,0 +1,203 @@
+"""Training of the CNFPF: its `Trainer` for the shared loop (`latentbench.training.fit`).
+
+The trainer (i) gets an NFPF model, either from ``init_checkpoint`` or by training a short one
+with NFPF's own trainer (``nfpf_epochs``; checkpointed beside ``out`` as
+``<out stem>.nfpf<suffix>``), then (ii) adds a `FlowProposal` (and, with ``dynamics="flow"``, a
+`FlowDynamics` over NFPF's linear transition), both starting at the identity, and maximizes the
+differentiable particle-filter estimate of log p(y_k:k+K | u) / (K D) computed with that
+proposal. Samples are reparameterized, so the proposal gets gradients through them; ancestor
+indices are not differentiated (see `latentbench.filtering`). With ``freeze_model`` only the new
+modules learn; otherwise everything learns end to end, the NFPF parameters at ``model_lr`` times
+the rate.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from latentbench.checkpoint import Checkpoint, config_from_dict
+from latentbench.datatypes import Observations, SplitData
+from latentbench.errors import UsageError, WorkError
+from latentbench.methods.cnfpf.config import CNFPFConfig
+from latentbench.methods.cnfpf.model import CNFPFModel
+from latentbench.methods.nfpf.train import build_nfpf, evidence_bpd, load_nfpf, train_nfpf
+from latentbench.training import Generators, Trainer, fit, load_trained
+
+__all__ = ["KIND", "CNFPFTrainer", "train_cnfpf", "load_cnfpf", "build_cnfpf"]
+
+KIND = "cnfpf"
+
+
+def build_cnfpf(ckpt: Checkpoint, source: Path) -> CNFPFModel:
+    """An untrained CNFPF model of a checkpoint's config (`source` names the file in errors)."""
+    nfpf = build_nfpf(ckpt.config["nfpf"], ckpt.config["image_shape"], source)
+    return CNFPFModel(config_from_dict(CNFPFConfig, ckpt.config["method"], source=source), nfpf)
+
+
+@torch.no_grad()
+def validate(model: CNFPFModel, val: SplitData) -> dict[str, float]:
+    """Validation bits/dim and mean ESS of the PF with the proposal and of the bootstrap PF."""
+    cfg = model.cfg
+    length = min(cfg.val_length, int(val.lengths.max()))
+    segs = val.segments(length)
+    dev = next(model.parameters()).device
+    obs = Observations(
+        segs.images[: cfg.val_segments].to(dev), segs.controls[: cfg.val_segments].to(dev)
+    )
+    out = {}
+    for name, use in (("", True), ("_bootstrap", False)):
+        gen = torch.Generator(device=dev).manual_seed(cfg.seed + 7)
+        try:
+            res = model.evidence(obs, particles=cfg.train_particles, generator=gen, proposal=use)
+        except WorkError:  # a segment with zero likelihood everywhere: record NaN, go on
+            out[f"val_bpd{name}"] = out[f"val_ess{name}"] = math.nan
+            continue
+        out[f"val_bpd{name}"] = evidence_bpd(res.log_evidence, length, model.nfpf.flow.n_dims)
+        out[f"val_ess{name}"] = float(res.ess.mean())
+    return out
+
+
+class CNFPFTrainer(Trainer):
+    """CNFPF's part of the shared training loop.
+
+    Arguments:
+        train, val: splits (val only for validation bits/dim and ESS, a diagnostic).
+        cfg: settings. device: torch device.
+        out: the CNFPF checkpoint (the NFPF pre-training checkpoints beside it), or None.
+        resume, progress, dataset_checksum: as for `fit`, passed to the NFPF pre-training.
+    """
+
+    kind = KIND
+    flush_denormal = True
+    shared_generator = True  # one CPU stream for windows and noise (a GPU gets its own noise)
+
+    def __init__(
+        self,
+        train: SplitData,
+        val: SplitData,
+        cfg: CNFPFConfig,
+        device: str,
+        *,
+        out: Path | None = None,
+        resume: bool = False,
+        progress: bool = False,
+        dataset_checksum: str = "",
+    ) -> None:
+        cfg.validate()
+        self.train, self.val, self.config = train.without_states(), val, cfg
+        self.device = torch.device(device)
+        self.noise_seed = self.data_seed = cfg.seed + 1000
+        self.out, self.resume, self.progress = out, resume, progress
+        self.dataset_checksum = dataset_checksum
+        self.model: CNFPFModel
+
+    def _nfpf(self) -> Any:
+        """The NFPF model from ``init_checkpoint`` or from a short NFPF training run."""
+        cfg = self.config
+        if cfg.init_checkpoint:
+            nfpf, ckpt = load_nfpf(Path(cfg.init_checkpoint), str(self.device))
+            checksum = self.dataset_checksum
+            if checksum and ckpt.dataset_checksum and ckpt.dataset_checksum != checksum:
+                raise UsageError(
+                    f"{cfg.init_checkpoint}: NFPF checkpoint was trained on another dataset"
+                )
+            return nfpf
+        out = None if self.out is None else Path(self.out)
+        path = None if out is None else out.with_name(out.stem + ".nfpf" + out.suffix)
+        return train_nfpf(
+            self.train, self.val, cfg.nfpf_config(), out=path, resume=self.resume,
+            device=str(self.device), progress=self.progress,
+            dataset_checksum=self.dataset_checksum,
+        ).model  # fmt: skip
+
+    def build(self, checkpoint: Checkpoint | None) -> None:
+        """The model (a resumed run rebuilds it from its checkpoint) and Adam: the new modules at
+        lr, the used NFPF parts (flow, dynamics) at lr * model_lr."""
+        if checkpoint is not None:
+            model = build_cnfpf(checkpoint, Path(str(self.out)))
+            model.cfg = self.config
+        else:
+            model = CNFPFModel(self.config, self._nfpf())
+        self.model = model.to(self.device)
+        cfg = self.config
+        groups = [
+            {"params": [p for m in model.new_modules() for p in m.parameters()], "lr": cfg.lr}
+        ]
+        model.nfpf.requires_grad_(not cfg.freeze_model)
+        if not cfg.freeze_model and cfg.model_lr > 0:
+            used = list(model.nfpf.flow.parameters()) + list(model.nfpf.dynamics.parameters())
+            groups.append(
+                {"params": [p for p in used if p.requires_grad], "lr": cfg.lr * cfg.model_lr}
+            )
+        self.optimizer = torch.optim.Adam(groups)
+
+    def steps_per_epoch(self) -> int:
+        return math.ceil(len(self.train.window_starts(self.config.window)) / self.config.batch)
+
+    def batches(self, epoch: int, gens: Generators) -> Iterator[Observations]:
+        return self.train.windows(self.config.window, self.config.batch, generator=gens.data)
+
+    def loss(
+        self, batch: Observations, *, epoch: int, frac: float, gens: Generators
+    ) -> tuple[Tensor, dict[str, float]]:
+        """-PF bound with the learned proposal / (K D); logs train bits/dim."""
+        res = self.model.evidence(
+            batch, particles=self.config.train_particles, generator=gens.noise, differentiable=True
+        )
+        k, dims = batch.n_steps, self.model.nfpf.flow.n_dims
+        loss = -res.log_evidence.mean() / (k * dims)
+        return loss, {"train_bpd": evidence_bpd(res.log_evidence, k, dims)}
+
+    def clip_parameters(self) -> Iterable[Tensor]:
+        return [p for g in self.optimizer.param_groups for p in g["params"]]
+
+    def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:
+        return validate(self.model, self.val)
+
+    def checkpoint_config(self) -> dict[str, Any]:
+        return {
+            "method": asdict(self.config),
+            "nfpf": asdict(self.model.nfpf.cfg),
+            "image_shape": list(self.model.nfpf.image_shape),
+        }
+
+    def extra_state(self) -> dict[str, Any]:
+        return {"flow_active": self.model.nfpf.flow.active}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        self.model.nfpf.flow.active = bool(state["flow_active"])
+
+
+def train_cnfpf(
+    train: SplitData,
+    val: SplitData,
+    cfg: CNFPFConfig,
+    *,
+    out: Path | None = None,
+    resume: bool = False,
+    device: str = "cpu",
+    progress: bool = False,
+    dataset_checksum: str = "",
+) -> CNFPFTrainer:
+    """Train a CNFPF model with the shared loop; returns the trainer (`.model`, `.history`)."""
+    trainer = CNFPFTrainer(
+        train, val, cfg, device, out=out, resume=resume, progress=progress,
+        dataset_checksum=dataset_checksum,
+    )  # fmt: skip
+    fit(trainer, out=out, resume=resume, progress=progress, dataset_checksum=dataset_checksum)
+    return trainer
+
+
+def load_cnfpf(path: Path, device: str = "cpu") -> tuple[CNFPFModel, Checkpoint]:
+    """A trained CNFPF model from its checkpoint: (model in eval mode on `device`, checkpoint)."""
+    model, ckpt = load_trained(path, kind=KIND, build=lambda c: build_cnfpf(c, path), device=device)
+    assert isinstance(model, CNFPFModel)
+    model.nfpf.flow.active = bool(ckpt.state.get("flow_active", True))
+    return model, ckpt

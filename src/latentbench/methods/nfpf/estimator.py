@@ -1,0 +1,119 @@
+"""NFPF as an estimator: `fit` trains with `latentbench.methods.nfpf.train`, `filter` runs the
+bootstrap particle filter (`latentbench.filtering`) with the learned flow likelihood.
+
+The flow runs once per frame; only mu_phi runs per particle. The log-evidence is in nats of the
+dequantized image density on [0, 1]^D (uniform dequantization drawn from the filter's seed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from latentbench.config import ParamSpec, config_from_params, config_params
+from latentbench.datatypes import FilterOutput, Observations, SplitData
+from latentbench.errors import UsageError
+from latentbench.estimators.base import Estimator
+from latentbench.filtering import PFResult, chunked_filter
+from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.methods.nfpf.train import load_nfpf, train_nfpf
+from latentbench.torch_settings import flush_denormal
+
+__all__ = ["NFPFEstimator"]
+
+
+class NFPFEstimator(Estimator):
+    """Normalizing-flow particle filter (the NFPF report's method)."""
+
+    name: ClassVar[str] = "nfpf"
+    description: ClassVar[str] = (
+        "Glow image flow with a state-conditioned Gaussian base and linear latent dynamics, "
+        "trained with a differentiable PF bound, filtered by a bootstrap PF"
+    )
+    flush_denormal: ClassVar[bool] = True
+    params: ClassVar[dict[str, ParamSpec]] = {
+        "particles": ParamSpec(1000, "particles of the bootstrap filter at test time"),
+        "filter_proposal": ParamSpec(
+            "bootstrap", "test-time proposal (encoder: diagnostic only)", ("bootstrap", "encoder")
+        ),
+        **config_params(NFPFConfig),
+    }
+
+    def __init__(self, **params: Any) -> None:
+        super().__init__(**params)
+        self.model: Any = None  # NFPFModel here, CNFPFModel in the subclass
+        self.history: list[dict[str, float]] = []
+
+    #: the config dataclass, its train and load functions (CNFPF sets its own)
+    config_class: ClassVar[type] = NFPFConfig
+    train_fn: ClassVar[Callable[..., Any]] = staticmethod(train_nfpf)
+    load_fn: ClassVar[Callable[..., Any]] = staticmethod(load_nfpf)
+    #: (CSV column, history key) of the last epoch's numbers reported in extra_columns
+    extra_keys: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("nfpf_val_bpd", "val_bpd"),
+        ("nfpf_train_frames_per_s", "frames_per_s"),
+    )
+
+    def config(self, seed: int) -> Any:
+        """The training config these parameters describe."""
+        return config_from_params(self.config_class, self.hparams, seed=seed)
+
+    def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
+        """Train from train windows (images and controls only); val for diagnostics."""
+        self.device = torch.device(device)
+        trainer = self.train_fn(train.without_states(), val, self.config(seed), device=device)
+        self.model, self.history = trainer.model, trainer.history
+
+    def load_checkpoint(self, path: Path, *, device: str) -> None:
+        """Load a model written by `latentbench train` onto `device` instead of fitting."""
+        self.device = torch.device(device)
+        self.model, ckpt = self.load_fn(Path(path), device)
+        self.history = list(ckpt.state.get("history", []))
+
+    def _require(self) -> Any:
+        if self.model is None:
+            raise UsageError(f"{self.name}: fit or load_checkpoint before filter")
+        return self.model
+
+    def flow_model(self) -> NFPFModel:
+        """The NFPF model whose flow and linear dynamics the filter uses."""
+        return self._require()
+
+    def evidence(self, sub: Observations, gen: torch.Generator, particles: int) -> PFResult:
+        """The test-time particle filter on one chunk, particles kept."""
+        proposal = self.hparams["filter_proposal"] == "encoder"
+        return self._require().evidence(
+            sub, particles=particles, generator=gen, keep=True, proposal=proposal
+        )
+
+    @torch.no_grad()
+    def filter(self, obs: Observations, *, seed: int) -> FilterOutput:
+        """Particle filter over (N, T) trajectories with the learned flow likelihood."""
+        model = self._require().eval()
+        m = int(self.hparams["particles"])
+        with flush_denormal():
+            return chunked_filter(
+                lambda sub, gen: self.evidence(sub, gen, m),
+                obs,
+                particles=m,
+                n_dims=self.flow_model().flow.n_dims,
+                device=self.device,
+                seed=seed,
+                rollout=model.rollout,
+            )
+
+    def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(A (d, d), B (d, 1)) of the linear dynamics; state-dependent ones at x = mu_0."""
+        return self.flow_model().dynamics.numpy_matrices()
+
+    def extra_columns(self) -> dict[str, Any]:
+        """The last epoch's validation numbers (`extra_keys`) from the training history."""
+        if not self.history:
+            return {}
+        last = self.history[-1]
+        return {col: float(last.get(key, float("nan"))) for col, key in self.extra_keys}

@@ -1,0 +1,221 @@
+"""Training of the NFPF model: its `Trainer` for the shared loop (`latentbench.training.fit`).
+
+Each step draws windows of `window` frames across episodes and maximizes the differentiable
+particle-filter estimate of log p(y_k:k+K | u) (nats on [0, 1]^D, dequantized images), divided
+by K*D, minus `ctrb_weight` times the controllability penalty. Only images and controls are
+used; true states are read only by the validation probe, a diagnostic in the history.
+
+What makes it learn (docs/nfpf.md has the experiments):
+- ``proposal="encoder"`` (default): the PF bound is computed with an amortized proposal
+  q(x_t | y_t, x_{t-1}, u_{t-1}) (an MLP on the pre-scaled pixels and the particle). The weights
+  carry p(y|x) p(x|x_prev) / q, so this is still an unbiased estimate of p(y | u) and its log a
+  lower bound (FIVO / variational SMC). ``"bootstrap"`` uses the dynamics as proposal (the
+  naive variant). The estimator filters with the bootstrap PF either way.
+- curriculum: the first `flow_warmup` epochs hold the Glow blocks at identity (a Gaussian on
+  standardized pixels); then the blocks are released, starting from an exact identity.
+- tempering: the Gaussian term of log p(y|x) is scaled by beta, annealed linearly from
+  `beta_start` to 1 over the first `beta_epochs` epochs; a floor on the base sigma.
+- resampling gradient: ancestor indices are computed from detached weights and the gradient
+  flows through the resampled particle values only (see `latentbench.filtering`).
+- stability: actnorm / pre-scaling initialized on a real batch, gradient clipping; non-finite
+  steps are handled by the shared loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterator
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from latentbench.checkpoint import Checkpoint, config_from_dict
+from latentbench.datatypes import Observations, SplitData
+from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.metrics import STATE_NAMES, bits_per_dim, fit_probe, r2_per_dim
+from latentbench.models.flow import dequantize
+from latentbench.training import Generators, Trainer, fit, load_trained, seeded
+
+__all__ = ["KIND", "NFPFTrainer", "train_nfpf", "load_nfpf", "build_nfpf", "evidence_bpd"]
+
+KIND = "nfpf"
+LOG = logging.getLogger("latentbench.nfpf")
+_PROBE_BURN_IN = 5  # validation probe: steps left out at the start, as the harness's burn-in
+
+
+def evidence_bpd(log_evidence: Tensor, n_frames: int, n_dims: int) -> float:
+    """Bits per dimension of a PF log-evidence (N,) over `n_frames` frames of `n_dims` pixels."""
+    le = log_evidence.detach().double().cpu().numpy()
+    if not np.isfinite(le).all():  # a diverged step: the loop skips it
+        return math.nan
+    return bits_per_dim(le, n_steps=n_frames, n_dims=n_dims)
+
+
+def build_nfpf(config: Any, image_shape: Any, source: Path) -> NFPFModel:
+    """An untrained NFPF model from a stored config dict and image shape (C, H, W);
+    `source` names the checkpoint in errors."""
+    cfg = config_from_dict(NFPFConfig, config, source=source)
+    return NFPFModel(cfg, tuple(int(s) for s in image_shape))  # type: ignore[arg-type]
+
+
+@torch.no_grad()
+def validate(model: NFPFModel, val: SplitData, cfg: NFPFConfig, particles: int) -> dict[str, float]:
+    """Validation bits/dim of the bootstrap PF and of the PF with the learned proposal (M =
+    `particles`), and (diagnostic only, never a training signal) an in-sample probe R^2 of the
+    bootstrap means on val states, when the split has them."""
+    length = min(cfg.val_length, int(val.lengths.max()))
+    segs = val.segments(length)
+    idx = slice(0, cfg.val_segments)
+    dev = next(model.parameters()).device
+    obs = Observations(images=segs.images[idx].to(dev), controls=segs.controls[idx].to(dev))
+    gen = torch.Generator(device=dev).manual_seed(cfg.seed + 7)
+    res = model.evidence(obs, particles=cfg.val_particles, generator=gen, proposal=False)
+    enc = model.evidence(obs, particles=particles, generator=gen, proposal=True)
+    out = {
+        "val_bpd": evidence_bpd(res.log_evidence, length, model.flow.n_dims),
+        "val_bpd_encoder": evidence_bpd(enc.log_evidence, length, model.flow.n_dims),
+    }
+    if segs.states is not None and length > _PROBE_BURN_IN:
+        z = res.means[:, _PROBE_BURN_IN:].reshape(-1, cfg.latent_dim).double().cpu().numpy()
+        s = segs.states[idx][:, _PROBE_BURN_IN:].reshape(-1, 4).numpy()
+        r2 = r2_per_dim(fit_probe(z, s).apply(z), s)
+        out.update({f"val_probe_r2_{k}": float(v) for k, v in zip(STATE_NAMES, r2, strict=True)})
+    return out
+
+
+class NFPFTrainer(Trainer):
+    """NFPF's part of the shared training loop.
+
+    Arguments:
+        train, val: splits (val only for validation bits/dim and the diagnostic probe).
+        cfg: settings. device: torch device.
+    """
+
+    kind = KIND
+    flush_denormal = True
+
+    def __init__(self, train: SplitData, val: SplitData, cfg: NFPFConfig, device: str) -> None:
+        cfg.validate()
+        self.train, self.val, self.config = train.without_states(), val, cfg
+        self.device = torch.device(device)
+        self.noise_seed = self.data_seed = cfg.seed
+        self.image_shape = tuple(int(s) for s in train.images.shape[1:])
+        self.model: NFPFModel
+
+    def build(self, checkpoint: Checkpoint | None) -> None:
+        """The model (seeded by cfg.seed) and Adam with three learning-rate groups."""
+        with seeded(self.config.seed):
+            self.model = NFPFModel(self.config, self.image_shape).to(self.device)  # type: ignore[arg-type]
+        model, cfg = self.model, self.config
+        flow = list(model.flow.blocks.parameters())
+        scales = [model.flow.base.sigma_raw, model.dynamics.q_raw, model.dynamics.s0_raw]
+        special = {id(p) for p in flow + scales}
+        rest = [p for p in model.parameters() if id(p) not in special]
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": rest, "lr": cfg.lr},
+                {"params": flow, "lr": cfg.lr * cfg.flow_lr},
+                {"params": [p for p in scales if p.requires_grad], "lr": cfg.lr * cfg.scale_lr},
+            ]
+        )
+
+    def initialize(self, gens: Generators) -> None:
+        """Actnorm and pre-scaling from 64 fixed train windows."""
+        first = next(
+            self.train.windows(self.config.window, 64, generator=torch.Generator().manual_seed(0))
+        )
+        images = dequantize(first.images.to(self.device), gens.noise)
+        self.model.flow.initialize(images.flatten(0, 1))
+
+    def steps_per_epoch(self) -> int:
+        return math.ceil(len(self.train.window_starts(self.config.window)) / self.config.batch)
+
+    def batches(self, epoch: int, gens: Generators) -> Iterator[Observations]:
+        return self.train.windows(self.config.window, self.config.batch, generator=gens.data)
+
+    def start_epoch(self, epoch: int) -> None:
+        """Release the Glow blocks once the curriculum warm-up is over."""
+        if not self.model.flow.active and epoch >= self.config.flow_warmup:
+            self.model.flow.active = True
+            LOG.info("nfpf: epoch %d: Glow blocks released (starting from identity)", epoch + 1)
+
+    def beta(self, epoch: int, frac: float) -> float:
+        """Likelihood temperature at (fractional) epoch `epoch + frac`."""
+        cfg = self.config
+        if cfg.beta_epochs <= 0:
+            return 1.0
+        return min(1.0, cfg.beta_start + (1 - cfg.beta_start) * (epoch + frac) / cfg.beta_epochs)
+
+    def loss(
+        self, batch: Observations, *, epoch: int, frac: float, gens: Generators
+    ) -> tuple[Tensor, dict[str, float]]:
+        """-PF bound / (K D) (+ controllability penalty); logs train bits/dim and beta."""
+        cfg, model = self.config, self.model
+        beta = self.beta(epoch, frac)
+        res = model.evidence(
+            batch,
+            particles=cfg.train_particles,
+            generator=gens.noise,
+            beta=beta,
+            proposal=cfg.proposal == "encoder",
+            differentiable=True,
+        )
+        k, dims = batch.n_steps, model.flow.n_dims
+        loss = -res.log_evidence.mean() / (k * dims)
+        if cfg.ctrb_weight > 0:
+            loss = loss + cfg.ctrb_weight * model.dynamics.controllability_penalty()
+        return loss, {"train_bpd": evidence_bpd(res.log_evidence, k, dims), "beta": beta}
+
+    def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:
+        return {
+            **validate(self.model, self.val, self.config, self.config.train_particles),
+            **self.model.dynamics.diagnostics(),
+        }
+
+    def checkpoint_config(self) -> dict[str, Any]:
+        return {"method": asdict(self.config), "image_shape": list(self.image_shape)}
+
+    def extra_state(self) -> dict[str, Any]:
+        return {"flow_active": self.model.flow.active}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        self.model.flow.active = bool(state["flow_active"])
+
+
+def train_nfpf(
+    train: SplitData,
+    val: SplitData,
+    cfg: NFPFConfig,
+    *,
+    out: Path | None = None,
+    resume: bool = False,
+    device: str = "cpu",
+    progress: bool = False,
+    dataset_checksum: str = "",
+) -> NFPFTrainer:
+    """Train an NFPF model with the shared loop; returns the trained trainer (`.model`, `.history`).
+
+    See `latentbench.training.fit` for `out`, `resume`, `progress` and `dataset_checksum`.
+    """
+    trainer = NFPFTrainer(train, val, cfg, device)
+    fit(trainer, out=out, resume=resume, progress=progress, dataset_checksum=dataset_checksum)
+    return trainer
+
+
+def load_nfpf(path: Path, device: str = "cpu") -> tuple[NFPFModel, Checkpoint]:
+    """A trained NFPF model from its checkpoint: (model in eval mode on `device`, checkpoint)."""
+    model, ckpt = load_trained(
+        path,
+        kind=KIND,
+        build=lambda c: build_nfpf(c.config["method"], c.config["image_shape"], path),
+        device=device,
+    )
+    assert isinstance(model, NFPFModel)
+    model.flow.active = bool(ckpt.state.get("flow_active", True))
+    return model, ckpt

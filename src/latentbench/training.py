@@ -1,0 +1,338 @@
+"""The one training loop of the learned methods (`latentbench train METHOD` and `fit`).
+
+A method supplies a `Trainer`: its model and optimizer, its batches, its loss on one batch and
+its per-epoch validation. `fit` owns everything else, the same way for every method:
+
+- seeding and random state: two generators, `noise` on the model's device (dequantization,
+  particle-filter noise) and `data` on the CPU (window cuts and order), seeded from the trainer
+  (one CPU generator serves both where the trainer says `shared_generator`); their states are
+  saved in every checkpoint and restored on resume, so a resumed run continues the same streams;
+- device placement: batches are moved to the trainer's device before its loss sees them;
+- non-finite steps, one policy: a step whose loss or gradient norm is not finite, or whose loss
+  raises `WorkError` (a particle filter with zero weight everywhere), is skipped with a warning;
+  `max_bad_steps` consecutive skipped steps (across epochs) stop the run with a `WorkError`;
+- gradient clipping at `grad_clip` (0: none; the norm is still checked);
+- a checkpoint after every epoch (`latentbench.checkpoint`, atomic), `resume` from it (same
+  settings but `epochs`, same dataset), and a final one marked done after `Trainer.finish`;
+- progress (`latentbench.progress.Bar`), a log line and a history record per epoch.
+
+`load_trained` rebuilds a trained model from its checkpoint for filtering.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import warnings
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from latentbench.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from latentbench.datatypes import Observations
+from latentbench.errors import UsageError, WorkError
+from latentbench.progress import Bar
+from latentbench.torch_settings import flush_denormal, seeded
+
+__all__ = ["Generators", "Trainer", "fit", "load_trained", "seeded"]
+
+
+@dataclass
+class Generators:
+    """The random streams of one training run.
+
+    Attributes:
+        noise: on the model's device: dequantization and particle noise.
+        data: on the CPU: window cuts and order (the same object as `noise` when shared).
+    """
+
+    noise: torch.Generator
+    data: torch.Generator
+
+    def states(self) -> list[Tensor]:
+        """Generator states to checkpoint (one when shared)."""
+        if self.noise is self.data:
+            return [self.noise.get_state()]
+        return [self.noise.get_state(), self.data.get_state()]
+
+    def set_states(self, states: list[Tensor]) -> None:
+        """Restore what `states` saved."""
+        if len(states) != len(self.states()):
+            raise UsageError("checkpoint holds another number of generator states")
+        for gen, state in zip((self.noise, self.data), states, strict=False):
+            gen.set_state(state)
+
+
+class Trainer:
+    """One method's part of training; `fit` runs it. Subclasses set the attributes and override
+    `build`, `batches` and `loss`; the other hooks have no-op defaults.
+
+    Attributes:
+        kind: checkpoint kind and progress label (e.g. "nfpf").
+        config: the method's config dataclass (fields epochs, seed, max_bad_steps, grad_clip).
+        device: torch device of the model.
+        model, optimizer: set by `build`. history: set by `fit`, one record per epoch.
+        noise_seed, data_seed: seeds of `Generators`; shared_generator: one CPU stream for both
+            (only on the CPU; on a GPU the noise stream lives on the device).
+        flush_denormal: train with denormal floats flushed to zero (`latentbench.torch_settings`).
+    """
+
+    kind: str = ""
+    config: Any
+    device: torch.device
+    model: nn.Module
+    optimizer: torch.optim.Optimizer
+    history: list[dict[str, float]]
+    noise_seed: int = 0
+    data_seed: int = 0
+    shared_generator: bool = False
+    flush_denormal: bool = False
+
+    def build(self, checkpoint: Checkpoint | None) -> None:
+        """Create `model` and `optimizer` (from `checkpoint`'s config when resuming it)."""
+        raise NotImplementedError
+
+    def initialize(self, gens: Generators) -> None:
+        """Data-dependent set-up of a fresh (not resumed) run, e.g. actnorm on a real batch."""
+
+    def steps_per_epoch(self) -> int:
+        """Number of batches one epoch yields (for the progress bar)."""
+        raise NotImplementedError
+
+    def batches(self, epoch: int, gens: Generators) -> Iterator[Observations]:
+        """The CPU batches of one epoch."""
+        raise NotImplementedError
+
+    def start_epoch(self, epoch: int) -> None:
+        """Before epoch `epoch` (0-based): curricula, schedules."""
+
+    def loss(
+        self, batch: Observations, *, epoch: int, frac: float, gens: Generators
+    ) -> tuple[Tensor, dict[str, float]]:
+        """Scalar loss of one batch (on the device) and numbers to log; may raise WorkError."""
+        raise NotImplementedError
+
+    def after_step(self) -> None:
+        """After each optimizer step (e.g. re-apply a sparsity mask)."""
+
+    def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:
+        """After epoch `epoch`, model in eval mode: validation and diagnostics to record."""
+        return {}
+
+    def clip_parameters(self) -> Iterable[Tensor]:
+        """The parameters whose gradient norm is clipped and checked."""
+        return self.model.parameters()
+
+    def checkpoint_config(self) -> dict[str, Any]:
+        """Plain config the model is rebuilt from; "method" must be `asdict(config)`."""
+        return {"method": asdict(self.config)}
+
+    def extra_state(self) -> dict[str, Any]:
+        """Method state to checkpoint besides weights, optimizer and generators."""
+        return {}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        """Restore what `extra_state` saved."""
+
+    def finish(self, gens: Generators) -> None:
+        """After the last epoch (e.g. a refit); the final checkpoint is written after it."""
+
+    def summary(self) -> str:
+        """What `latentbench train` prints after training (e.g. discovered equations)."""
+        return ""
+
+
+def _resumable(config: dict[str, Any]) -> dict[str, Any]:
+    """The settings a resumed run must share with its checkpoint: all but `epochs`."""
+    return {k: v for k, v in config.items() if k != "epochs"}
+
+
+def _generators(trainer: Trainer) -> Generators:
+    data = torch.Generator().manual_seed(trainer.data_seed)
+    if trainer.shared_generator and trainer.device.type == "cpu":
+        return Generators(noise=data, data=data)
+    noise = torch.Generator(device=trainer.device).manual_seed(trainer.noise_seed)
+    return Generators(noise=noise, data=data)
+
+
+def _to(batch: Observations, device: torch.device) -> Observations:
+    return Observations(images=batch.images.to(device), controls=batch.controls.to(device))
+
+
+def _step(
+    trainer: Trainer, batch: Observations, epoch: int, frac: float, gens: Generators
+) -> dict[str, float] | None:
+    """One gradient step; the logged numbers, or None when it was skipped (non-finite)."""
+    opt = trainer.optimizer
+    opt.zero_grad(set_to_none=True)
+    try:
+        loss, logged = trainer.loss(batch, epoch=epoch, frac=frac, gens=gens)
+    except WorkError:
+        return None
+    if not torch.isfinite(loss):
+        return None
+    loss.backward()
+    clip = float(trainer.config.grad_clip)
+    norm = nn.utils.clip_grad_norm_(list(trainer.clip_parameters()), clip if clip > 0 else math.inf)
+    if not torch.isfinite(norm):
+        opt.zero_grad(set_to_none=True)
+        return None
+    opt.step()
+    trainer.after_step()
+    return {"loss": float(loss.detach()), **logged}
+
+
+def _save(trainer: Trainer, path: Path, state: dict[str, Any], checksum: str) -> None:
+    save_checkpoint(
+        path,
+        kind=trainer.kind,
+        tensors=dict(trainer.model.state_dict()),
+        config=trainer.checkpoint_config(),
+        dataset_checksum=checksum,
+        state={**state, "optimizer": trainer.optimizer.state_dict(), **trainer.extra_state()},
+    )
+
+
+def fit(
+    trainer: Trainer,
+    *,
+    out: Path | None = None,
+    resume: bool = False,
+    progress: bool = False,
+    dataset_checksum: str = "",
+) -> list[dict[str, float]]:
+    """Train `trainer` for `trainer.config.epochs` epochs; checkpoint to `out` after each.
+
+    Arguments:
+        trainer: the method's trainer (not yet built).
+        out: checkpoint file, or None. resume: continue from `out` when it exists.
+        progress: draw a progress bar.
+        dataset_checksum: sha256 of the dataset, recorded in (and checked against) `out`.
+
+    Returns:
+        the history: one dict per epoch (epoch, loss and the method's logged numbers averaged
+        over the epoch's steps, frames_per_s, seconds, skipped, and `end_epoch`'s numbers).
+
+    Raises:
+        WorkError: `max_bad_steps` consecutive skipped steps. UsageError: a checkpoint with
+        other settings or another dataset.
+    """
+    with flush_denormal(trainer.flush_denormal):
+        return _fit(trainer, out, resume, progress, dataset_checksum)
+
+
+def _fit(
+    trainer: Trainer, out: Path | None, resume: bool, progress: bool, dataset_checksum: str
+) -> list[dict[str, float]]:
+    cfg = trainer.config
+    log = logging.getLogger(f"latentbench.{trainer.kind}")
+    ckpt = None
+    if resume and out is not None and Path(out).exists():
+        ckpt = load_checkpoint(out, kind=trainer.kind)
+        stored = ckpt.config.get("method", {})
+        if _resumable(stored) != _resumable(asdict(cfg)):
+            raise UsageError(f"{out}: checkpoint was trained with other settings; cannot resume")
+        if ckpt.dataset_checksum != dataset_checksum:
+            raise UsageError(f"{out}: checkpoint was trained on another dataset; cannot resume")
+    trainer.build(ckpt)
+    gens = _generators(trainer)
+    start, history = 0, []
+    if ckpt is not None:
+        trainer.model.load_state_dict(ckpt.tensors)
+        trainer.optimizer.load_state_dict(ckpt.state["optimizer"])
+        gens.set_states(list(ckpt.state["generators"]))
+        trainer.load_extra_state(ckpt.state)
+        start, history = int(ckpt.state["epoch"]), list(ckpt.state["history"])
+    else:
+        trainer.initialize(gens)
+    n_steps = trainer.steps_per_epoch()
+    bad = 0  # consecutive skipped steps, across epochs
+    with Bar(
+        trainer.kind, cfg.epochs * n_steps, completed=start * n_steps, enabled=progress
+    ) as bar:
+        for epoch in range(start, cfg.epochs):
+            trainer.model.train()
+            trainer.start_epoch(epoch)
+            logged: dict[str, list[float]] = {}
+            skipped, frames, t0 = 0, 0, time.perf_counter()
+            for i, cpu_batch in enumerate(trainer.batches(epoch, gens)):
+                got = _step(trainer, _to(cpu_batch, trainer.device), epoch, i / n_steps, gens)
+                if got is None:
+                    skipped, bad = skipped + 1, bad + 1
+                    warnings.warn(
+                        f"{trainer.kind}: epoch {epoch + 1} step {i + 1}: non-finite loss or "
+                        "gradient, step skipped",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
+                    if bad >= cfg.max_bad_steps:
+                        raise WorkError(
+                            f"{trainer.kind}: training diverged: {bad} consecutive non-finite "
+                            f"steps at epoch {epoch + 1}; try a lower lr"
+                        )
+                    continue
+                bad = 0
+                for k, v in got.items():
+                    logged.setdefault(k, []).append(v)
+                frames += cpu_batch.n_traj * cpu_batch.n_steps
+                fps = frames / (time.perf_counter() - t0)
+                info = " ".join(f"{k} {v:.4g}" for k, v in got.items())
+                bar.advance(info=f"epoch {epoch + 1} {info} {fps:.0f} frames/s")
+            seconds = time.perf_counter() - t0
+            trainer.model.eval()
+            rec: dict[str, float] = {
+                "epoch": epoch + 1,
+                **{k: float(np.mean(v)) for k, v in logged.items()},
+                "frames_per_s": frames / seconds,
+                "seconds": seconds,
+                "skipped": skipped,
+                **trainer.end_epoch(epoch, gens),
+            }
+            history.append(rec)
+            trainer.history = history
+            log.info(f"{trainer.kind}: " + " ".join(f"{k} {v:.4g}" for k, v in rec.items()))
+            if out is not None:
+                state = {"epoch": epoch + 1, "history": history, "done": False}
+                _save(trainer, Path(out), {**state, "generators": gens.states()}, dataset_checksum)
+    trainer.history = history
+    trainer.finish(gens)
+    trainer.model.eval()
+    if out is not None:
+        state = {"epoch": cfg.epochs, "history": history, "done": True}
+        _save(trainer, Path(out), {**state, "generators": gens.states()}, dataset_checksum)
+    return history
+
+
+def load_trained(
+    path: Path, *, kind: str, build: Callable[[Checkpoint], nn.Module], device: str
+) -> tuple[nn.Module, Checkpoint]:
+    """A trained model from its checkpoint, in eval mode on `device`.
+
+    Arguments:
+        path: the checkpoint. kind: the method that must have written it.
+        build: an untrained model from the checkpoint's config (it may raise UsageError).
+        device: where the model goes.
+
+    Returns:
+        (model, checkpoint); `checkpoint.state` has the history and the method's extra state.
+
+    Raises:
+        UsageError: a missing, foreign, tampered or mismatching checkpoint, or one whose
+        training did not finish.
+    """
+    ckpt = load_checkpoint(path, kind=kind)
+    try:
+        model = build(ckpt)
+        model.load_state_dict(ckpt.tensors)
+    except (KeyError, TypeError, RuntimeError, ValueError) as exc:
+        msg = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
+        raise UsageError(f"{path}: checkpoint does not match the {kind} model ({msg})") from None
+    if not ckpt.state.get("done", False):
+        raise UsageError(f"{path}: training did not finish; resume it first")
+    return model.to(device).eval(), ckpt
