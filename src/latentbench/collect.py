@@ -12,15 +12,16 @@ import datetime as _dt
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from latentbench import __version__
-from latentbench.data import SPLITS, write_dataset
+from latentbench.data import SPLITS, checksum, write_dataset
 from latentbench.envs.cartpole import ENV_ID, PARAMS, make_env
 from latentbench.presets import CollectConfig
 
-__all__ = ["CollectResult", "rollout", "assign_splits", "collect"]
+__all__ = ["CollectResult", "rollout", "assign_splits", "build", "collect", "collect_or_reuse"]
 
 ProgressFn = Callable[[str, int, int], None]
 
@@ -35,6 +36,7 @@ class CollectResult:
     n_episodes: int
     split_episodes: dict[str, int]
     policy: dict[str, str | int | float]
+    reused: bool = False  #: an existing file already held this dataset and was kept
 
 
 def rollout(
@@ -119,8 +121,13 @@ def assign_splits(n_episodes: int, cfg: CollectConfig) -> np.ndarray:
     return codes[rng.permutation(n_episodes)]
 
 
-def collect(cfg: CollectConfig, out: Path, *, progress: ProgressFn | None = None) -> CollectResult:
-    """Collect, render and write the dataset of `cfg` to `out` (atomically)."""
+def build(
+    cfg: CollectConfig, out: Path, *, progress: ProgressFn | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Collect and render the dataset of `cfg` in memory: its arrays and attributes.
+
+    `out` is where it will be written; the dqn policy's agent is cached beside it.
+    """
     import gymnasium
 
     from latentbench.render import VIEWS, render
@@ -165,13 +172,79 @@ def collect(cfg: CollectConfig, out: Path, *, progress: ProgressFn | None = None
         "dt": PARAMS.tau,
         "state_names": "x,x_dot,theta,theta_dot",
     }
-    digest = write_dataset(out, arrays, attrs)
-    codes = arrays["episode_split"]
+    return arrays, attrs
+
+
+def _result(
+    out: Path, digest: str, arrays: dict[str, np.ndarray], policy: Any, *, reused: bool
+) -> CollectResult:
+    codes = np.asarray(arrays["episode_split"])
     return CollectResult(
         path=out,
         checksum=digest,
-        n_frames=n,
+        n_frames=len(arrays["states"]),
         n_episodes=len(codes),
         split_episodes={s: int((codes == i).sum()) for i, s in enumerate(SPLITS)},
-        policy=policy,
+        policy=policy if isinstance(policy, dict) else {},
+        reused=reused,
     )
+
+
+def collect(cfg: CollectConfig, out: Path, *, progress: ProgressFn | None = None) -> CollectResult:
+    """Collect, render and write the dataset of `cfg` to `out` (atomically)."""
+    arrays, attrs = build(cfg, out, progress=progress)
+    digest = write_dataset(out, arrays, attrs)
+    return _result(out, digest, arrays, attrs["policy"], reused=False)
+
+
+def collect_or_reuse(
+    cfg: CollectConfig, out: Path, *, force: bool = False, progress: ProgressFn | None = None
+) -> CollectResult:
+    """`collect`, except that an existing `out` holding this very dataset is kept as it is.
+
+    Collecting is deterministic, so "this very dataset" is decided by content: an existing file
+    is loaded (its stored checksum verified against its content); if its `collect_config`
+    attribute differs from `cfg` it is refused at once (naming the first differing setting),
+    otherwise the dataset is collected again in memory and its content checksum compared with
+    the file's. Equal: the file is left untouched and the result has `reused=True`. Any other
+    existing file (unreadable, another dataset, another checksum) raises UsageError unless
+    `force`, which rewrites it.
+    """
+    from latentbench.data import load_dataset
+    from latentbench.errors import DatasetError, UsageError
+
+    if force or not out.exists():
+        return collect(cfg, out, progress=progress)
+    hint = "pass --force to replace it"
+    if not out.is_file():
+        raise UsageError(f"{out} exists and is not a file; choose another --out")
+    try:
+        old = load_dataset(out)
+    except DatasetError as exc:
+        raise UsageError(f"{out} exists and is not a usable dataset ({exc}); {hint}") from None
+    stored = old.attrs.get("collect_config")
+    if not isinstance(stored, dict) or stored != asdict(cfg):
+        diff = _first_difference(stored, asdict(cfg))
+        raise UsageError(f"{out} exists and holds another dataset ({diff}); {hint}")
+    policy, old_digest = old.attrs.get("policy"), old.checksum
+    del old
+    arrays, _ = build(cfg, out, progress=progress)
+    digest = checksum(arrays)
+    if digest != old_digest:
+        raise UsageError(
+            f"{out} exists with the same settings but content checksum {old_digest[:12]}, and "
+            f"this collect gives {digest[:12]} (another latentbench or gymnasium version?); "
+            f"{hint}"
+        )
+    return _result(out, digest, arrays, policy, reused=True)
+
+
+def _first_difference(stored: Any, wanted: dict[str, Any]) -> str:
+    """`episodes 300 in the file, 40 asked` for the first setting that differs."""
+    if not isinstance(stored, dict):
+        return "it has no collect_config attribute"
+    for key, value in wanted.items():
+        if stored.get(key) != value:
+            return f"{key} {stored.get(key)!r} in the file, {value!r} asked"
+    extra = sorted(set(stored) - set(wanted))
+    return f"the file has settings this latentbench does not know: {', '.join(extra)}"
