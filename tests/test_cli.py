@@ -141,7 +141,7 @@ def test_list_shows_methods_and_presets() -> None:
     ("args", "needle"),
     [
         (["info", "--bogus"], "No such option: --bogus"),
-        (["compare", "--data", "x.h5"], "Missing option '--out'"),
+        (["compare", "--jobs", "many"], "Invalid value for '--jobs'"),
         (["nosuchcmd"], "No such command 'nosuchcmd'"),
         (["collect", "--channels", "abc"], "Invalid value for '--channels'"),
     ],

@@ -38,6 +38,22 @@ def _root(
         os.environ["LATENTBENCH_DEBUG"] = "1"
 
 
+def _say(text: str) -> None:
+    """One line on stdout (the terminal may wrap it; a log keeps it whole)."""
+    console.print(text, markup=False, highlight=False, soft_wrap=True)
+
+
+def _say_defaults(command: str, explicit: str) -> None:
+    """One line naming the defaults a bare command used, in the explicit form."""
+    console.print(
+        f"defaults: latentbench {command} {explicit}",
+        style="dim",
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
+    )
+
+
 def _progress_collect() -> tuple[Any, Any]:
     from rich.progress import (
         BarColumn,
@@ -66,7 +82,14 @@ def _progress_collect() -> tuple[Any, Any]:
 
 @app.command()
 def collect(
-    out: Annotated[Path, typer.Option("--out", help="Dataset file to write (HDF5).")],
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            help="Dataset file to write (HDF5); an existing one with the same content is reused.",
+            show_default="data/<preset>.h5",
+        ),
+    ] = None,
     preset: Annotated[str, typer.Option(help="quick or standard; flags override it.")] = "quick",
     seed: Annotated[int | None, typer.Option(help="Base seed.")] = None,
     episodes: Annotated[int | None, typer.Option(help="Number of episodes.")] = None,
@@ -82,10 +105,16 @@ def collect(
     val_frac: Annotated[float | None, typer.Option(help="Validation fraction.")] = None,
     test_frac: Annotated[float | None, typer.Option(help="Test fraction.")] = None,
     dqn_timesteps: Annotated[int | None, typer.Option(help="DQN training budget.")] = None,
-    force: Annotated[bool, typer.Option("--force", help="Replace an existing file.")] = False,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace an existing file, even the same dataset.")
+    ] = False,
 ) -> None:
-    """Roll out CartPole-v1 under a policy, render frames and write a dataset file."""
-    from latentbench.collect import collect as do_collect
+    """Roll out CartPole-v1 under a policy, render frames and write a dataset file.
+
+    Bare `latentbench collect` writes the quick preset to data/quick.h5.
+    """
+    from latentbench.collect import collect_or_reuse
+    from latentbench.defaults import default_data_path, describe_collect
     from latentbench.policies import POLICIES
     from latentbench.presets import get_preset, with_overrides
     from latentbench.render import RENDERERS
@@ -114,16 +143,13 @@ def collect(
         raise UsageError(
             f"unknown renderer {cfg.renderer!r}; known renderers: {', '.join(RENDERERS)}"
         )
-    if out.exists() and not force:
-        raise UsageError(f"{out} exists; pass --force to replace it")
+    if out is None:
+        out = default_data_path(preset)
+        _say_defaults("collect", f"--preset {preset} --out {out}")
     prog, update = _progress_collect()
     with prog:
-        res = do_collect(cfg, out, progress=update)
-    console.print(
-        f"wrote [bold]{res.path}[/bold]: {res.n_frames} frames, {res.n_episodes} episodes "
-        f"({', '.join(f'{k} {v}' for k, v in res.split_episodes.items())}), policy "
-        f"{res.policy.get('policy')}, checksum {res.checksum[:12]}"
-    )
+        res = collect_or_reuse(cfg, out, force=force, progress=update)
+    _say(describe_collect(res))
 
 
 @app.command()
@@ -219,24 +245,72 @@ def _parse_checkpoints(items: list[str], methods: set[str]) -> dict[str, str]:
     return out
 
 
-def _print_summary(summary: Any) -> None:
-    from latentbench.results import headline_rows
+WIDE_HELP = "Print every column of the table, however wide the terminal."
 
+
+def _print_summary(
+    summary: Any, *, folder: Path, wide: bool = False, to: Console | None = None
+) -> None:
+    """The headline table, mean across seeds, with whole numbers only.
+
+    At the console's width it shows the columns that fit whole (method, R^2 per dimension and
+    a cost column at least; see `results.terminal_columns`) and one line naming the others and
+    where they are; `wide` shows every column and lets the terminal wrap the lines.
+    """
+    from latentbench.results import headline_rows, table_width, terminal_columns
+
+    out = to or console
     header, rows = headline_rows(summary, with_std=False)
+    keep, method_width = terminal_columns(header, rows, None if wide else out.width)
     table = Table(
-        *header,
-        title="mean across seeds (test split, probe fitted on train); summary.md has the std",
+        title=f"mean across seeds (test split, probe fitted on train); {folder}/summary.md "
+        "has the std",
         title_justify="left",
     )
+    widths = [method_width] + [max(len(r[i]) for r in [header, *rows]) for i in keep[1:]]
+    for i, w in zip(keep, widths, strict=True):
+        if i == 0:
+            table.add_column(header[i], width=w, overflow="fold")
+        else:
+            table.add_column(header[i], width=w, no_wrap=True, justify="right")
     for r in rows:
-        table.add_row(*r)
-    console.print(table)
+        table.add_row(*(r[i] for i in keep))
+    shown_at = out.width
+    if table_width(widths) <= shown_at:
+        out.print(table)
+    else:  # --wide, or too narrow even for the required columns: long lines, no number cut
+        saved = out._width  # rich caps print(width=) at the console's width; lift it for now
+        out.width = table_width(widths)
+        try:
+            out.print(table, crop=False)
+        finally:
+            out._width = saved
+    left = [header[i] for i in range(len(header)) if i not in keep]
+    if left:
+        out.print(
+            f"not shown at {shown_at} columns: {', '.join(left)}; see {folder}/summary.md "
+            "or pass --wide",
+            style="dim",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
 
 
 @app.command()
 def compare(
-    data: Annotated[Path, typer.Option("--data", help="Dataset file.")],
-    out: Annotated[Path, typer.Option("--out", help="Results folder.")],
+    data: Annotated[
+        Path | None,
+        typer.Option(
+            "--data",
+            help="Dataset file; the default is collected first if it does not exist.",
+            show_default="data/<preset>.h5",
+        ),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Results folder.", show_default="results/<dataset name>"),
+    ] = None,
     methods: Annotated[
         str | None,
         typer.Option(help=r"all, or run labels: 'ekf\[measure=full],nfpf\[particles=100|1000]'."),
@@ -264,9 +338,15 @@ def compare(
     resume: Annotated[bool, typer.Option("--resume", help="Redo only missing runs.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Replace the folder's results.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress display.")] = False,
+    wide: Annotated[bool, typer.Option("--wide", help=WIDE_HELP)] = False,
 ) -> None:
-    """Run methods x parameters x seeds on a dataset; write runs.csv, summary and plots."""
+    """Run methods x parameters x seeds on a dataset; write runs.csv, summary and plots.
+
+    Bare `latentbench compare --methods all` reads data/quick.h5 (collecting it first if it is
+    missing) and writes results/quick/.
+    """
     from latentbench.compare import run_compare
+    from latentbench.defaults import default_results_dir, ensure_dataset
     from latentbench.presets import get_preset
     from latentbench.registry import load_grid_toml, parse_methods
 
@@ -281,6 +361,12 @@ def compare(
     if config is not None and methods is not None:
         raise UsageError("give either --methods or --config, not both")
     specs = load_grid_toml(config) if config is not None else parse_methods(methods or "all")
+    checkpoints = _parse_checkpoints(checkpoint or [], {s.name for s in specs})
+    defaulted = [name for name, value in (("--data", data), ("--out", out)) if value is None]
+    data = ensure_dataset(data, say=_say, preset=p.name)
+    out = out if out is not None else default_results_dir(data)
+    if defaulted:
+        _say_defaults("compare", f"--data {data} --out {out}")
     res = run_compare(
         data=data,
         specs=specs,
@@ -293,11 +379,11 @@ def compare(
         address=address,
         resume=resume,
         force=force,
-        checkpoints=_parse_checkpoints(checkpoint or [], {s.name for s in specs}),
+        checkpoints=checkpoints,
         threads=threads,
         progress=not quiet,
     )
-    _print_summary(res.summary)
+    _print_summary(res.summary, folder=out, wide=wide)
     console.print(
         f"wrote {out}/runs.csv, summary.csv, summary.md, plots/ "
         f"({res.n_computed} runs computed, {res.n_reused} reused)"
@@ -312,12 +398,15 @@ def compare(
 @app.command()
 def report(
     csv: Annotated[Path, typer.Argument(help="A runs.csv written by compare.")],
-    out: Annotated[Path | None, typer.Option(help="Folder for the outputs.")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Folder for the outputs.", show_default="the CSV's folder")
+    ] = None,
+    wide: Annotated[bool, typer.Option("--wide", help=WIDE_HELP)] = False,
 ) -> None:
     """Re-render summary.csv, summary.md and plots from a results CSV."""
     from latentbench.compare import report as do_report
 
-    _print_summary(do_report(csv, out))
+    _print_summary(do_report(csv, out), folder=out or csv.parent, wide=wide)
 
 
 def _error_line(text: str) -> None:

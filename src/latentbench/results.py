@@ -26,6 +26,8 @@ __all__ = [
     "write_runs_csv",
     "read_runs_csv",
     "aggregate",
+    "headline_rows",
+    "terminal_columns",
     "markdown_table",
 ]
 
@@ -173,6 +175,55 @@ def headline_rows(
         ]
         rows.append([str(r["method_label"]), runs, *cells])
     return header, rows
+
+
+#: headers the terminal table always shows (method, R^2 per dimension, one cost column), then
+#: the others in the order they are added as the width allows
+TERMINAL_REQUIRED = ["method", "R2 x", "R2 xdot", "R2 th", "R2 thdot", "fit s"]
+TERMINAL_PRIORITY = ["ms/step", "runs", "bits/dim", "pred k10", "ESS", "nRMSE", "NLL", "cov90"]
+
+
+def table_width(widths: list[int]) -> int:
+    """Characters a rich table with these column widths takes (borders and padding of 1)."""
+    return sum(widths) + 3 * len(widths) + 1
+
+
+def terminal_columns(
+    header: list[str], rows: list[list[str]], width: int | None
+) -> tuple[list[int], int]:
+    """Which headline columns a terminal `width` characters wide shows whole, and how wide.
+
+    The method, R^2 per dimension and one cost column are always kept (the first of `fit s`,
+    `ms/step` present); the others are added in TERMINAL_PRIORITY order while the table fits.
+    Numbers are never shortened: only the method column may be narrower than its longest label
+    (its labels then wrap), never below its header or below 12 characters.
+
+    Arguments:
+        header, rows: from `headline_rows`.
+        width: the terminal's width in characters; None shows every column.
+
+    Returns:
+        the kept column indices in table order, and the method column's width (which is the
+        longest label unless the labels wrap).
+    """
+    cells = [header, *rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    if width is None:
+        return list(range(len(header))), widths[0]
+    cost = next((h for h in ("fit s", "ms/step") if h in header), None)
+    required = [h for h in TERMINAL_REQUIRED[:-1] if h in header] + ([cost] if cost else [])
+    keep = [header.index(h) for h in required]
+    method_min = min(widths[0], max(len(header[0]), 12))
+
+    def fits(idx: list[int]) -> bool:
+        return table_width([method_min if i == 0 else widths[i] for i in idx]) <= width
+
+    for h in TERMINAL_PRIORITY + [h for h in header if h not in TERMINAL_PRIORITY]:
+        if h in header and header.index(h) not in keep and fits(keep + [header.index(h)]):
+            keep.append(header.index(h))
+    keep.sort()
+    spare = width - table_width([0 if i == 0 else widths[i] for i in keep])
+    return keep, max(method_min, min(widths[0], spare))
 
 
 def markdown_table(summary: pd.DataFrame) -> str:
