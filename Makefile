@@ -7,7 +7,7 @@ PIP := $(PY) -m pip
 TORCH_SPEC ?= torch==2.13.0
 EXTRAS ?= dev,dask
 
-.PHONY: install demo test lint format type bench results clean
+.PHONY: install demo test lint format type bench results publish-quick clean
 
 $(VENV)/bin/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -20,11 +20,12 @@ $(VENV)/.installed: $(VENV)/bin/activate pyproject.toml
 
 install: $(VENV)/.installed
 
+# The bare commands: data/quick.h5 (kept when it already holds this dataset), then every
+# estimator into the untracked results/quick/ (never the published results/published/).
 demo: install
-	$(VENV)/bin/latentbench collect --preset quick --out data/quick.h5 --force
+	$(VENV)/bin/latentbench collect
 	$(VENV)/bin/latentbench info data/quick.h5
-	$(VENV)/bin/latentbench compare --data data/quick.h5 --preset quick --methods all --seeds 0 \
-		--jobs 2 --out results/quick --force
+	$(VENV)/bin/latentbench compare --methods all --jobs 2 --force
 
 test: install
 	$(VENV)/bin/pytest
@@ -45,9 +46,16 @@ bench: install
 	$(PY) bench/filter.py
 	$(PY) bench/compare_scale.py
 
+# Only these two targets rewrite the published reference results (tracked in git).
 results: install
-	$(VENV)/bin/latentbench collect --preset standard --out data/standard.h5 --force
-	$(VENV)/bin/latentbench compare --data data/standard.h5 --preset standard --methods all --seeds 0,1,2 --jobs 2 --out results/standard --resume
+	$(VENV)/bin/latentbench collect --preset standard --out data/standard.h5
+	$(VENV)/bin/latentbench compare --data data/standard.h5 --preset standard --methods all \
+		--seeds 0,1,2 --jobs 2 --out results/published/standard --resume
+
+publish-quick: install
+	$(VENV)/bin/latentbench collect --preset quick --out data/quick.h5
+	$(VENV)/bin/latentbench compare --data data/quick.h5 --preset quick --methods all --seeds 0 \
+		--jobs 2 --out results/published/quick --force
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -1,4 +1,8 @@
-"""The committed reference results: schema, and `latentbench report` reproduces the table."""
+"""The published reference results (results/published/): schema, and `report` reproduces them.
+
+Only `make results` and `make publish-quick` write there; `make demo` and a bare `compare` write
+the untracked results/quick/, which these tests never read.
+"""
 
 from __future__ import annotations
 
@@ -12,12 +16,13 @@ from latentbench.compare import report
 from latentbench.results import ID_COLUMNS, METRIC_COLUMNS, TAIL_ID, aggregate, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMITTED = sorted(p.parent for p in (ROOT / "results").glob("*/runs.csv"))
+PUBLISHED = ROOT / "results" / "published"
+COMMITTED = sorted(p.parent for p in PUBLISHED.glob("*/runs.csv"))
 
 
 def test_there_are_committed_results() -> None:
-    assert (ROOT / "results" / "quick" / "runs.csv").exists()
-    std = pd.read_csv(ROOT / "results" / "standard" / "runs.csv")
+    assert (PUBLISHED / "quick" / "runs.csv").exists()
+    std = pd.read_csv(PUBLISHED / "standard" / "runs.csv")
     per_method = std[std["status"] == "ok"].groupby("method")["seed"].apply(set)
     assert set(per_method.index) >= {"ekf", "pca", "nfpf", "sindy-ae", "cnfpf"}
     assert all(seeds == {0, 1, 2} for seeds in per_method), per_method
@@ -27,8 +32,10 @@ def test_there_are_committed_results() -> None:
 def test_readme_shows_the_committed_tables(name: str) -> None:
     """The README's results tables are the committed summary.md tables, verbatim."""
     readme = (ROOT / "README.md").read_text()
-    table = (ROOT / "results" / name / "summary.md").read_text().strip()
-    assert table in readme, f"README's {name} table differs from results/{name}/summary.md"
+    table = (PUBLISHED / name / "summary.md").read_text().strip()
+    assert table in readme, (
+        f"README's {name} table differs from results/published/{name}/summary.md"
+    )
 
 
 @pytest.mark.parametrize("folder", COMMITTED, ids=[p.name for p in COMMITTED])
