@@ -14,6 +14,7 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 from latentbench.errors import LatentbenchError, UsageError
 
@@ -273,8 +274,8 @@ def _print_summary(
             table.add_column(header[i], width=w, overflow="fold")
         else:
             table.add_column(header[i], width=w, no_wrap=True, justify="right")
-    for r in rows:
-        table.add_row(*(r[i] for i in keep))
+    for r in rows:  # Text, not markup: a label such as `pca[components=8]` is not a style tag
+        table.add_row(*(Text(r[i]) for i in keep))
     shown_at = out.width
     if table_width(widths) <= shown_at:
         out.print(table)

@@ -195,6 +195,7 @@ def terminal_columns(
 
     The method, R^2 per dimension and one cost column are always kept (the first of `fit s`,
     `ms/step` present); the others are added in TERMINAL_PRIORITY order while the table fits.
+    An optional column is added only if the method labels keep up to 30 characters on a line.
     Numbers are never shortened: only the method column may be narrower than its longest label
     (its labels then wrap), never below its header or below 12 characters.
 
@@ -214,9 +215,10 @@ def terminal_columns(
     required = [h for h in TERMINAL_REQUIRED[:-1] if h in header] + ([cost] if cost else [])
     keep = [header.index(h) for h in required]
     method_min = min(widths[0], max(len(header[0]), 12))
+    method_pref = min(widths[0], max(method_min, 30))  # labels this long stay on one line
 
     def fits(idx: list[int]) -> bool:
-        return table_width([method_min if i == 0 else widths[i] for i in idx]) <= width
+        return table_width([method_pref if i == 0 else widths[i] for i in idx]) <= width
 
     for h in TERMINAL_PRIORITY + [h for h in header if h not in TERMINAL_PRIORITY]:
         if h in header and header.index(h) not in keep and fits(keep + [header.index(h)]):
