@@ -363,6 +363,7 @@ def compare(
         raise UsageError("give either --methods or --config, not both")
     specs = load_grid_toml(config) if config is not None else parse_methods(methods or "all")
     checkpoints = _parse_checkpoints(checkpoint or [], {s.name for s in specs})
+    seed_list = _parse_seeds(seeds)  # bad options fail before a default dataset is collected
     defaulted = [name for name, value in (("--data", data), ("--out", out)) if value is None]
     data = ensure_dataset(data, say=_say, preset=p.name)
     out = out if out is not None else default_results_dir(data)
@@ -371,7 +372,7 @@ def compare(
     res = run_compare(
         data=data,
         specs=specs,
-        seeds=_parse_seeds(seeds),
+        seeds=seed_list,
         out=out,
         preset=p,
         device=device,
