@@ -188,3 +188,32 @@ def test_summary_table_never_cuts_a_number(name: str, width: int) -> None:
         assert "see results/x/summary.md or pass --wide" in text
     if width >= 80:
         assert all(len(line) <= width for line in table_lines(text)), text
+
+
+def test_bare_train_collects_the_default_dataset_and_writes_models(tmp_path: Path) -> None:
+    tiny = [
+        "--epochs",
+        "2",
+        "--threshold-start",
+        "1",
+        "--threshold-every",
+        "1",
+        "--refine-epochs",
+        "1",
+    ]
+    res = bare(tmp_path, "train", "sindy-ae", *tiny)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert (tmp_path / "data" / "quick.h5").is_file()
+    assert (tmp_path / "models" / "sindy-ae.pt").is_file()
+    assert (
+        "defaults: latentbench train sindy-ae --data data/quick.h5 --out models/sindy-ae.pt"
+        in res.stdout
+    )
+    assert "wrote checkpoint models/sindy-ae.pt" in res.stdout
+    again = bare(tmp_path, "train", "sindy-ae", *tiny)
+    assert again.returncode == 2 and "pass --resume" in again.stderr
+    missing = bare(tmp_path, "train", "nfpf", "--data", "none.h5", "--out", "m.pt")
+    assert missing.returncode == 2 and "no such dataset file" in missing.stderr
+    assert not (tmp_path / "m.pt").exists()
+    helped = bare(tmp_path, "train", "nfpf", "--help", columns=200)
+    assert "data/quick.h5" in helped.stdout and "models/nfpf.pt" in helped.stdout

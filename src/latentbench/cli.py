@@ -17,6 +17,7 @@ from rich.table import Table
 from rich.text import Text
 
 from latentbench.errors import LatentbenchError, UsageError
+from latentbench.progress import Stages
 from latentbench.train_cli import build_train_app, check_device
 
 __all__ = ["app", "main"]
@@ -46,32 +47,6 @@ def _say_defaults(command: str, explicit: str) -> None:
         highlight=False,
         soft_wrap=True,
     )
-
-
-def _progress_collect() -> tuple[Any, Any]:
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeRemainingColumn,
-    )
-
-    prog = Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        console=console,
-    )
-    tasks: dict[str, Any] = {}
-
-    def update(what: str, done: int, total: int) -> None:
-        if what not in tasks:
-            tasks[what] = prog.add_task(f"{what:>8}", total=total)
-        prog.update(tasks[what], completed=done)
-
-    return prog, update
 
 
 @app.command()
@@ -140,9 +115,8 @@ def collect(
     if out is None:
         out = default_data_path(preset)
         _say_defaults("collect", f"--preset {preset} --out {out}")
-    prog, update = _progress_collect()
-    with prog:
-        res = collect_or_reuse(cfg, out, force=force, progress=update)
+    with Stages() as stages:
+        res = collect_or_reuse(cfg, out, force=force, progress=stages.update)
     _say(describe_collect(res))
 
 

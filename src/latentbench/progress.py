@@ -8,7 +8,30 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["Bar"]
+__all__ = ["Bar", "Stages"]
+
+
+def _progress() -> Any:
+    """The rich display every bar uses: label, bar, done/total, free text, elapsed, left."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        TextColumn("left"),
+        TimeRemainingColumn(),
+        transient=False,
+    )
 
 
 class Bar:
@@ -23,25 +46,7 @@ class Bar:
     def __init__(self, label: str, total: int, *, completed: int = 0, enabled: bool = True) -> None:
         self._progress: Any = None
         if enabled:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            self._progress = Progress(
-                TextColumn("[bold]{task.description}"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("{task.fields[info]}"),
-                TimeElapsedColumn(),
-                TextColumn("left"),
-                TimeRemainingColumn(),
-                transient=False,
-            )
+            self._progress = _progress()
             self._task = self._progress.add_task(label, total=total, completed=completed, info="")
 
     def __enter__(self) -> Bar:
@@ -74,3 +79,33 @@ class Bar:
         """A line above the bar (nothing when disabled)."""
         if self._progress is not None:
             self._progress.console.print(text)
+
+
+class Stages:
+    """One bar per stage, each added when it first reports; `update` is a progress callback
+    `(what, done, total)`, e.g. for `collect` (episodes, then frames).
+
+    Arguments:
+        enabled: draw them (False: `update` is a no-op).
+    """
+
+    def __init__(self, *, enabled: bool = True) -> None:
+        self._progress: Any = _progress() if enabled else None
+        self._tasks: dict[str, Any] = {}
+
+    def __enter__(self) -> Stages:
+        if self._progress is not None:
+            self._progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+    def update(self, what: str, done: int, total: int) -> None:
+        """Stage `what` has `done` of `total` steps."""
+        if self._progress is None:
+            return
+        if what not in self._tasks:
+            self._tasks[what] = self._progress.add_task(f"{what:>8}", total=total, info="")
+        self._progress.update(self._tasks[what], completed=done)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import inspect
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -72,23 +73,45 @@ def check_device(device: str) -> None:
 
 
 def run_training(
-    method: str, data: Path, out: Path, resume: bool, device: str, overrides: dict[str, Any]
-) -> Any:
-    """Load `data`, build the method's config with `overrides`, train, save to `out`.
+    method: str,
+    data: Path | None,
+    out: Path | None,
+    resume: bool,
+    device: str,
+    overrides: dict[str, Any],
+    *,
+    say: Callable[[str], None] = print,
+) -> tuple[Any, Path]:
+    """Build the method's config with `overrides`, load `data`, train, save to `out`.
+
+    `data` None is the default dataset (`data/quick.h5`, collected first when missing); `out`
+    None is `models/<method>.pt`; `say` prints the explicit form of the defaults used.
 
     Returns:
-        the trained `latentbench.training.Trainer` (`.model`, `.history`, `.summary()`).
+        the trained `latentbench.training.Trainer` (`.model`, `.history`, `.summary()`) and
+        the checkpoint written.
     """
     from latentbench.data import load_dataset
+    from latentbench.defaults import default_model_path, ensure_dataset
 
     entry = TRAINERS[method]
     check_device(device)
-    if out.exists() and not resume:
-        raise UsageError(f"{out} exists; pass --resume to continue it, or choose another --out")
     cfg = entry.load_config()(**{k: v for k, v in overrides.items() if v is not None})
     cfg.validate()
+    explicit = []
+    if out is None:
+        out = default_model_path(method)
+        explicit.append(f"--out {out}")
+    if out.exists() and not resume:
+        raise UsageError(f"{out} exists; pass --resume to continue it, or choose another --out")
+    if data is None:
+        data = ensure_dataset(None, say=say)
+        explicit.insert(0, f"--data {data}")
+    data = ensure_dataset(data, say=say)  # an explicit path that does not exist is an error
+    if explicit:
+        say(f"defaults: latentbench train {method} {' '.join(explicit)}")
     ds = load_dataset(data)
-    return entry.load_train()(
+    trainer = entry.load_train()(
         ds.split("train").without_states(),
         ds.split("val").without_states(),
         cfg,
@@ -98,6 +121,7 @@ def run_training(
         progress=True,
         dataset_checksum=ds.checksum,
     )
+    return trainer, out
 
 
 def _option(name: str, annotation: Any, default: Any = None) -> inspect.Parameter:
@@ -110,8 +134,26 @@ def _command(method: str, console: Console) -> Any:
     """The typer command function of `latentbench train METHOD`."""
     cfg_cls = TRAINERS[method].load_config()
     params = [
-        _option("data", Annotated[Path, typer.Option("--data", help="Dataset file.")]),
-        _option("out", Annotated[Path, typer.Option("--out", help="Checkpoint to write (.pt).")]),
+        _option(
+            "data",
+            Annotated[
+                Path | None,
+                typer.Option(
+                    "--data",
+                    help="Dataset file (collected first when the default is missing).",
+                    show_default="data/quick.h5",
+                ),
+            ],
+        ),
+        _option(
+            "out",
+            Annotated[
+                Path | None,
+                typer.Option(
+                    "--out", help="Checkpoint to write (.pt).", show_default=f"models/{method}.pt"
+                ),
+            ],
+        ),
         _option(
             "resume",
             Annotated[
@@ -135,8 +177,18 @@ def _command(method: str, console: Console) -> Any:
 
     def command(**kwargs: Any) -> None:
         overrides = {k: kwargs[k] for k in names}
-        trainer = run_training(
-            method, kwargs["data"], kwargs["out"], kwargs["resume"], kwargs["device"], overrides
+
+        def say(text: str) -> None:
+            console.print(text, markup=False, highlight=False, soft_wrap=True)
+
+        trainer, out = run_training(
+            method,
+            kwargs["data"],
+            kwargs["out"],
+            kwargs["resume"],
+            kwargs["device"],
+            overrides,
+            say=say,
         )
         text = trainer.summary()
         if text:
@@ -145,7 +197,7 @@ def _command(method: str, console: Console) -> Any:
             last = trainer.history[-1]
             shown = ", ".join(f"{k} {v:.4g}" for k, v in last.items() if isinstance(v, float))
             console.print(f"last epoch: {shown}", markup=False, highlight=False)
-        console.print(f"wrote checkpoint {kwargs['out']}")
+        console.print(f"wrote checkpoint {out}", markup=False, highlight=False)
 
     command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     command.__annotations__ = {p.name: p.annotation for p in params}
