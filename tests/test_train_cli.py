@@ -43,7 +43,7 @@ def test_train_writes_a_loadable_checkpoint(
     assert res.returncode == 0, res.stderr[-2000:]
     assert "wrote checkpoint" in res.stdout
     if method == "sindy-ae":  # the discovered equations are printed
-        assert "discovered equations" in res.stdout and "z0' =" in res.stdout
+        assert "discovered equations" in res.stdout and "(z0)' =" in res.stdout
     ckpt = load_checkpoint(out)
     from latentbench.data import load_dataset
 

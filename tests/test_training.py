@@ -70,7 +70,7 @@ class ToyTrainer(Trainer):
         return loss, {"mse": float(loss.detach())}
 
     def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:
-        return {"weight": float(self.model.weight)}
+        return {"weight": float(self.model.weight.detach())}
 
 
 def test_resume_continues_the_same_random_streams(tmp_path: Path) -> None:

@@ -192,12 +192,12 @@ def _command(method: str, console: Console) -> Any:
         )
         text = trainer.summary()
         if text:
-            console.print(text, markup=False, highlight=False)
+            say(text)
         if trainer.history:
             last = trainer.history[-1]
             shown = ", ".join(f"{k} {v:.4g}" for k, v in last.items() if isinstance(v, float))
-            console.print(f"last epoch: {shown}", markup=False, highlight=False)
-        console.print(f"wrote checkpoint {out}", markup=False, highlight=False)
+            say(f"last epoch: {shown}")
+        say(f"wrote checkpoint {out}")
 
     command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     command.__annotations__ = {p.name: p.annotation for p in params}
