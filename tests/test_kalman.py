@@ -49,7 +49,7 @@ def simulate(params: K.LGSSMParams, u: np.ndarray, rng: np.random.Generator) -> 
 def dense_joint(params: K.LGSSMParams, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean (T d + T p,) and covariance of the stacked (x_0..x_T-1, y_0..y_T-1) of one sequence."""
     t_total = u.shape[0]
-    d, p = params.latent_dim, params.obs_dim
+    d = params.latent_dim
     mx = np.zeros((t_total, d))
     mx[0] = params.mu0
     var = [params.P0]
