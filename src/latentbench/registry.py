@@ -42,6 +42,8 @@ BUILTIN: dict[str, str] = {
     "nfpf": "latentbench.estimators.nfpf:NFPFEstimator",
     "sindy-ae": "latentbench.estimators.sindy_ae:SindyAEEstimator",
     "cnfpf": "latentbench.estimators.cnfpf:CNFPFEstimator",
+    "lgssm": "latentbench.estimators.lgssm:LGSSMEstimator",
+    "readout": "latentbench.estimators.readout:ReadoutEstimator",
 }
 
 

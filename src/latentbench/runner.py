@@ -294,7 +294,9 @@ def _run_body(
     test_states = test_obs.states.numpy()
     probe_states = probe_obs.states.numpy()
     if not cls.needs_states:  # the harness enforces: estimators see images and controls only
-        train, val = train.without_states(), val.without_states()
+        if not cls.needs_train_states:  # a supervised readout keeps the train split's states
+            train = train.without_states()
+        val = val.without_states()
         test_obs, probe_obs = test_obs.without_states(), probe_obs.without_states()
 
     _seed_all(spec.seed)

@@ -1,8 +1,9 @@
 """The estimator plug-in interface (DESIGN.md section 4).
 
 An estimator owns only `fit` and `filter`. It sees images and controls; true states are given
-only to an estimator whose class sets `needs_states = True` (the oracle), and the harness
-enforces that by stripping them from everything else. Scoring, timing and seeding belong to the
+only to an estimator whose class sets `needs_states = True` (the oracle), and the train split's
+states (never val, probe or test states) to one that sets `needs_train_states = True` (a
+supervised readout); the harness enforces that by stripping them from everything else. Scoring, timing and seeding belong to the
 harness (`latentbench.runner`).
 
 Shapes: N trajectories, T steps, C x H x W images, d the method's own latent dimension,
@@ -149,6 +150,9 @@ class Estimator(abc.ABC):
     description: ClassVar[str] = ""
     params: ClassVar[dict[str, ParamSpec]] = {}
     needs_states: ClassVar[bool] = False
+    #: a supervised oracle: the harness gives it the TRAIN split with states, but val, the
+    #: probe segments and the test segments without (ignored when needs_states is True)
+    needs_train_states: ClassVar[bool] = False
 
     def __init__(self, **params: ParamValue) -> None:
         unknown = sorted(set(params) - set(self.params))

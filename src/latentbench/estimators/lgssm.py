@@ -1,0 +1,305 @@
+"""Reference: the linear-Gaussian state-space model of the frames (classical counterpart of NFPF).
+
+    x_0 ~ N(mu0, P0),  x_t = A x_{t-1} + B u_{t-1} + b + q_t,  q_t ~ N(0, Q)
+    y_t = C x_t + c + e_t,  e_t ~ N(0, R),  R diagonal (noise=diag) or r I (noise=isotropic)
+
+in pixel space: y_t is the frame as D = C * H * W floats, C (D x latent_dim) is low rank. The
+whole model has a closed-form exact filter and evidence, so it is the bar for what a learned
+nonlinear state-space model (NFPF) adds.
+
+`fit` dequantizes the train frames ((pixel + U) / 256, U uniform from a generator seeded by
+`seed`, the same convention as NFPF's evidence), starts from PCA (`randomized_pca` of the frames;
+C the principal directions, c the mean frame, R the residual variance per pixel) and a
+least-squares fit of (A, B, b, Q) on the PCA codes inside episodes, then runs `em_iters` EM
+iterations (exact Kalman filter + RTS smoother on every train episode, closed-form M-step:
+`latentbench.kalman`). Only d x d matrices and (d, D) sums are ever formed. Noise variances are
+floored at a tenth of the dequantization noise variance (1 / (12 * 256^2)), which the fit
+stays above on dequantized data, so the floor never binds and EM stays monotone.
+
+`filter` dequantizes with its own `seed`, runs the exact Kalman filter and returns means
+(N, T, d), covariances (N, T, d, d) and the exact log-evidence in nats of the dequantized pixel
+density on [0, 1]^D (so bits/dim is real). `predict(k)` rolls the mean dynamics open loop with
+the recorded controls. The latent has no fixed basis (EM leaves it free up to an invertible
+linear map); the harness's affine probe takes care of that.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from latentbench import kalman
+from latentbench.errors import UsageError, WorkError
+from latentbench.estimators.base import (
+    Estimator,
+    FilterOutput,
+    Observations,
+    ParamSpec,
+    ParamValue,
+)
+from latentbench.estimators.pca import column_mean, randomized_pca, roll_linear
+from latentbench.models.flow import dequantize
+
+if TYPE_CHECKING:
+    from latentbench.data import SplitData
+
+__all__ = ["LGSSMEstimator", "R_FLOOR", "lift_to_pixels"]
+
+#: floor on the pixel noise variances: a tenth of the dequantization noise's variance
+R_FLOOR = 0.1 / (12 * 256.0**2)
+_CHUNK = 4096
+
+
+class LGSSMEstimator(Estimator):
+    """Linear-Gaussian state-space model of the pixels, fitted by EM; exact Kalman filter."""
+
+    name: ClassVar[str] = "lgssm"
+    description: ClassVar[str] = (
+        "reference: linear-Gaussian state-space model of the pixels (PCA start, EM), exact "
+        "Kalman filter and evidence"
+    )
+    params: ClassVar[dict[str, ParamSpec]] = {
+        "latent_dim": ParamSpec(
+            16, "state dimension d (even: PCA(d/2) codes and their differences start EM)"
+        ),
+        "em_iters": ParamSpec(20, "EM iterations after the least-squares start"),
+        "space": ParamSpec(
+            "codes",
+            "where EM runs: codes = on the PCA(d/2) codes, then lifted to an exact pixel model; "
+            "pixels = on the pixels themselves",
+            choices=("codes", "pixels"),
+        ),
+        "noise": ParamSpec(
+            "isotropic",
+            "pixel noise: diag = one variance per pixel, isotropic = one for all (with "
+            "space=codes: for the residual outside the PCA subspace)",
+            choices=("diag", "isotropic"),
+        ),
+    }
+
+    def __init__(self, **params: ParamValue) -> None:
+        super().__init__(**params)
+        d = int(self.hparams["latent_dim"])
+        if d < 2 or d % 2:
+            raise UsageError("parameter latent_dim of method 'lgssm' must be even and >= 2")
+        if int(self.hparams["em_iters"]) < 0:
+            raise UsageError("parameter em_iters of method 'lgssm' must be >= 0")
+        self.model: kalman.LGSSMParams | None = None  # the pixel model the filter runs
+        self.dynamics: kalman.LGSSMParams | None = None  # its d-dim dynamic part
+        self.history: list[float] = []
+        self._pca: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 0)), np.zeros(0))
+        self._r_perp = 1.0
+        self._n_pixels_fit = 0
+        self._train_ll = float("nan")
+        self._n_pixels = 0
+        self._train_frames = 0
+        self._em_s = float("nan")
+
+    def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
+        """PCA start and EM on the dequantized train episodes (numpy float64 on the CPU).
+
+        Arguments:
+            train: the train split (images (F, C, H, W) uint8, controls (F, 1), lengths (E,)).
+            val: unused.
+            seed: seeds the dequantization noise and the randomized SVD.
+            device: unused (the EM runs in numpy).
+        """
+        d = int(self.hparams["latent_dim"])
+        k = d // 2
+        n_frames = train.n_frames
+        dim = int(train.images[0].numel())
+        if k > min(n_frames, dim):
+            raise UsageError(
+                f"lgssm latent_dim={d} needs d/2 <= min(train frames {n_frames}, pixels {dim})"
+            )
+        gen = torch.Generator().manual_seed(int(seed))
+        y = torch.cat(
+            [dequantize(train.images[s].flatten(1), gen) for s in _slices(n_frames)]
+        )  # (F, D) float32
+        mean = column_mean(lambda s: y[s], n_frames)
+        basis, _, _ = randomized_pca(lambda s: y[s] - mean, n_frames, k, generator=gen)
+        codes = torch.cat([(y[s] - mean) @ basis for s in _slices(n_frames)]).double().numpy()
+        # second-order start: state [z_t, z_t - z_t-1], an episode's first difference 0
+        prev = np.arange(n_frames) - 1
+        prev[train.starts.numpy()] = train.starts.numpy()
+        z = np.concatenate((codes, codes - codes[prev]), 1)
+        yn = y.numpy()
+        u = train.controls.double().numpy()
+        lengths = train.lengths.numpy()
+        iters, noise = int(self.hparams["em_iters"]), str(self.hparams["noise"])
+        t0 = time.perf_counter()
+        if self.hparams["space"] == "pixels":
+            start = kalman.init_params(z, yn, u, lengths, r_floor=R_FLOOR)
+            if noise == "isotropic":
+                start = replace(start, R_diag=np.full_like(start.R_diag, start.R_diag.mean()))
+            self.model, self.history = kalman.em_fit(
+                start, yn, u, lengths, iters=iters, noise=noise, r_floor=R_FLOOR
+            )
+            self.dynamics = self.model
+        else:
+            start = kalman.init_params(z, codes, u, lengths)
+            # the codes are exact functions of the state at the start: give them a noise of a
+            # hundredth of their variance for EM to adjust
+            start = replace(start, R_diag=np.maximum(1e-2 * codes.var(0), R_FLOOR))
+            self.dynamics, self.history = kalman.em_fit(
+                start, codes, u, lengths, iters=iters, r_floor=R_FLOOR
+            )
+            basis64, mean64 = basis.double().numpy(), mean.double().numpy()
+            self._pca = (basis64, mean64)
+            resid = _residual_variance(yn, mean64, basis64)
+            if noise == "isotropic":  # isotropic in the complement of the PCA subspace
+                self._r_perp = max(float(resid.sum()) / (dim - k), R_FLOOR) if dim > k else 1.0
+            else:
+                self.model = lift_to_pixels(
+                    self.dynamics, basis64, mean64, np.maximum(resid, R_FLOOR)
+                )
+        self._em_s = time.perf_counter() - t0
+        if not np.isfinite(self.history[-1]):
+            raise WorkError("lgssm EM produced a non-finite log-likelihood")
+        self._n_pixels, self._train_frames = dim, n_frames
+        self._n_pixels_fit = dim
+        if self.model is not None:
+            self._train_ll = float(kalman.log_likelihood(self.model, yn, u, lengths).sum())
+        else:
+            codes_ll = float(kalman.log_likelihood(self.dynamics, codes, u, lengths).sum())
+            sq = float(((yn.astype(np.float64) - mean64) ** 2).sum() - (codes**2).sum())
+            self._train_ll = codes_ll + self._complement_ll(sq, n_frames)
+
+    def _complement_ll(self, sq: float | np.ndarray, steps: int) -> float | np.ndarray:
+        """Log-density of the PCA residuals (sum of squares sq over `steps` frames) under the
+        isotropic complement noise r_perp (I - V V^T): (D - k) dims per frame."""
+        _, dyn = self._model_parts()
+        dim_perp = self._n_pixels_fit - dyn.obs_dim
+        r = self._r_perp
+        return -0.5 * (steps * dim_perp * np.log(2 * np.pi * r) + sq / r)
+
+    def _model(self) -> kalman.LGSSMParams:
+        if self.model is None:
+            raise WorkError("method 'lgssm' used before fit")
+        return self.model
+
+    def filter(self, obs: Observations, *, seed: int) -> FilterOutput:
+        """Exact Kalman filter on the dequantized frames (noise seeded by `seed`).
+
+        Returns:
+            FilterOutput with means (N, T, d), covariances (N, T, d, d) (the dynamic part of the
+            state) and log_evidence (N,) (nats of the dequantized pixel density on [0, 1]^D),
+            float64; predict(k) (N, T - k, d).
+        """
+        model, dyn = self._model_parts()
+        dim = int(np.prod(obs.images.shape[2:]))
+        if dim != self._n_pixels_fit:
+            raise UsageError(f"lgssm was fitted on {self._n_pixels_fit}-pixel frames, got {dim}")
+        gen = torch.Generator().manual_seed(int(seed))
+        y = dequantize(obs.images.flatten(2), gen).double().numpy()  # (N, T, D)
+        u = obs.controls.detach().cpu().double().numpy()
+        if model is not None:
+            res = kalman.kalman_filter(model, y, u)
+            log_lik = res.log_lik
+        else:  # codes + isotropic complement: the pixel density factorizes exactly
+            basis, mean = self._pca
+            yc = y - mean
+            z = yc @ basis
+            res = kalman.kalman_filter(dyn, z, u)
+            sq = (yc**2).sum((1, 2)) - (z**2).sum((1, 2))
+            log_lik = res.log_lik + self._complement_ll(sq, obs.n_steps)
+        d = dyn.latent_dim
+        means = torch.from_numpy(np.ascontiguousarray(res.means[..., :d]))
+        a, b = (torch.from_numpy(m) for m in (dyn.A, dyn.B))
+        drift = torch.from_numpy(dyn.drift_or_zero())
+        controls = torch.from_numpy(u)
+
+        def predict(k: int) -> Tensor:
+            """(N, T - k, d) open-loop mean prediction with the fitted dynamics."""
+            return roll_linear(means, controls, a, b, drift, k)
+
+        return FilterOutput(
+            means=means,
+            covariances=torch.from_numpy(np.ascontiguousarray(res.covs[..., :d, :d])),
+            log_evidence=torch.from_numpy(np.asarray(log_lik, dtype=np.float64)),
+            predict=predict,
+        )
+
+    def _model_parts(self) -> tuple[kalman.LGSSMParams | None, kalman.LGSSMParams]:
+        """(the pixel model the filter runs, or None for the factorized codes model; the
+        d-dim dynamic model)."""
+        if self.dynamics is None:
+            raise WorkError("method 'lgssm' used before fit")
+        return self.model, self.dynamics
+
+    def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """A (d, d) and B (d, 1) of the fitted dynamics, float64."""
+        _, dyn = self._model_parts()
+        return dyn.A.copy(), dyn.B.copy()
+
+    def extra_columns(self) -> dict[str, ParamValue]:
+        """lgssm_train_bpd: bits/dim of the train episodes under the final pixel model;
+        lgssm_em_gain: EM's log-likelihood gain per frame (nats, in the space it ran in);
+        lgssm_em_s: EM seconds."""
+        if not self.history or self._train_frames == 0:
+            return {}
+        per = self._train_frames * self._n_pixels
+        return {
+            "lgssm_train_bpd": float(-(self._train_ll / per - np.log(256.0)) / np.log(2.0)),
+            "lgssm_em_gain": (self.history[-1] - self.history[0]) / self._train_frames,
+            "lgssm_em_s": self._em_s,
+        }
+
+
+def lift_to_pixels(
+    dyn: kalman.LGSSMParams, basis: np.ndarray, mean: np.ndarray, resid_var: np.ndarray
+) -> kalman.LGSSMParams:
+    """The exact pixel model of a model of PCA codes z = V^T (y - mean).
+
+    The codes' noise w_t ~ N(0, diag(R_z)) becomes k extra white latent dims (no dynamics), so
+    y_t = V (C_z x_t + c_z + w_t) + mean + e_t, e_t ~ N(0, diag(resid_var)): a pixel LGSSM with
+    state [x_t, w_t] (d + k) and diagonal pixel noise, whose Kalman filter and evidence are exact.
+
+    Arguments:
+        dyn: the code model (d-dim state, k-dim observation).
+        basis: V (D, k) orthonormal PCA directions; mean: (D,) mean frame.
+        resid_var: (D,) pixel noise variances (the PCA residual's).
+    """
+    d, k = dyn.latent_dim, dyn.obs_dim
+    n = d + k
+    a = np.zeros((n, n))
+    a[:d, :d] = dyn.A
+    b = np.zeros((n, dyn.B.shape[1]))
+    b[:d] = dyn.B
+    q = np.zeros((n, n))
+    q[:d, :d] = dyn.Q
+    q[d:, d:] = np.diag(dyn.R_diag)
+    p0 = q.copy()
+    p0[:d, :d] = dyn.P0
+    drift = np.zeros(n)
+    drift[:d] = dyn.drift_or_zero()
+    return kalman.LGSSMParams(
+        A=a,
+        B=b,
+        Q=q,
+        C=np.concatenate((basis @ dyn.C, basis), 1),
+        c=mean + basis @ dyn.c,
+        R_diag=resid_var,
+        mu0=np.concatenate((dyn.mu0, np.zeros(k))),
+        P0=p0,
+        drift=drift,
+    )
+
+
+def _residual_variance(y: np.ndarray, mean: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """(D,) mean squared residual of the frames y (F, D) after projecting on the PCA basis."""
+    total = np.zeros(y.shape[1])
+    for s in _slices(y.shape[0]):
+        yc = y[s].astype(np.float64) - mean
+        r = yc - (yc @ basis) @ basis.T
+        total += (r * r).sum(0)
+    return total / y.shape[0]
+
+
+def _slices(n: int) -> list[slice]:
+    return [slice(a, min(a + _CHUNK, n)) for a in range(0, n, _CHUNK)]

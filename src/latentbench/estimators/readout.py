@@ -1,0 +1,310 @@
+"""The supervised image ceiling: the true state read out of a few frames by regression.
+
+An oracle of a new kind: it is fitted on the TRAIN split's true states (the harness gives it
+those and nothing else: `needs_train_states = True`; val, probe and test states are withheld) and
+outputs its predicted 4-d state as its latent. What it scores is what the frames themselves show
+about the state, with no dynamics and no filtering: a learned filter that integrates the known
+controls should beat it on the velocities.
+
+Features of frame t (`frames` = 1, 2 or 3): y_t, then y_t - y_{t-1}, then y_{t-1} - y_{t-2}
+(floats in [0, 1]); at the start of an episode or trajectory the first frame stands in for its
+missing predecessors. Each feature group is divided by its root-mean-square over the train
+frames so that `ridge` penalizes frames and differences alike.
+
+- `model=ridge`: ridge regression on the flattened features in closed form (float64 normal
+  equations, D * frames <= 3072 unknowns per state), penalty `ridge` relative to the mean
+  feature variance; the intercept is not penalized.
+- `model=cnn` (default): three stride-2 4x4 convolutions (32, 64, 64 channels, ELU) and an MLP
+  (128 hidden, ELU) on the feature groups as channels, trained with MSE on standardized states,
+  Adam, for `epochs` epochs or `max_steps` gradient steps, whichever comes first.
+
+No dynamics (predict None, dynamics_matrices None) and no covariances (a residual covariance
+measured on the train frames it was fitted to would be overconfident on test).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
+
+import torch
+from torch import Tensor, nn
+
+from latentbench.errors import UsageError, WorkError
+from latentbench.estimators.base import (
+    Estimator,
+    FilterOutput,
+    Observations,
+    ParamSpec,
+    ParamValue,
+)
+
+if TYPE_CHECKING:
+    from latentbench.data import SplitData
+
+__all__ = ["ReadoutEstimator", "ReadoutCNN", "CNNConfig", "frame_features", "fit_ridge"]
+
+_CHUNK = 2048
+
+
+def frame_features(images: Tensor, prev: Tensor, frames: int) -> Tensor:
+    """Feature groups of every frame: (F, frames, C, H, W) float32.
+
+    Arguments:
+        images: (F, C, H, W) uint8 frames.
+        prev: (F,) index of each frame's predecessor (a first frame is its own).
+        frames: 1 (y_t), 2 (+ y_t - y_t-1) or 3 (+ y_t-1 - y_t-2).
+    """
+    y = images.float().div_(255.0)
+    groups = [y]
+    if frames >= 2:
+        y1 = y[prev]
+        groups.append(y - y1)
+        if frames >= 3:
+            groups.append(y1 - y[prev[prev]])
+    return torch.stack(groups, 1)
+
+
+def _prev_in_split(split: SplitData) -> Tensor:
+    prev = torch.arange(split.n_frames) - 1
+    prev[split.starts] = split.starts
+    return prev
+
+
+def _prev_in_grid(n: int, t: int) -> Tensor:
+    grid = torch.arange(n * t).view(n, t)
+    return torch.cat((grid[:, :1], grid[:, :-1]), 1).flatten()
+
+
+def fit_ridge(x: Tensor, y: Tensor, ridge: float) -> tuple[Tensor, Tensor]:
+    """Ridge least squares y ~ x W + b in float64 via the normal equations.
+
+    Minimizes mean |y - x W - b|^2 + ridge * v |W|^2, v the mean variance of the columns of x
+    (so `ridge` is relative to the feature scale); b is not penalized.
+
+    Arguments:
+        x: (F, p) features (any float dtype); y: (F, k) targets.
+
+    Returns:
+        W (p, k) and b (k,), float64.
+    """
+    n = x.shape[0]
+    x_mean = torch.zeros(x.shape[1], dtype=torch.float64)
+    for a in range(0, n, _CHUNK):
+        x_mean += x[a : a + _CHUNK].double().sum(0)
+    x_mean /= n
+    y64 = y.double()
+    y_mean = y64.mean(0)
+    gram = torch.zeros(x.shape[1], x.shape[1], dtype=torch.float64)
+    xty = torch.zeros(x.shape[1], y.shape[1], dtype=torch.float64)
+    for a in range(0, n, _CHUNK):
+        xc = x[a : a + _CHUNK].double() - x_mean
+        gram += xc.T @ xc
+        xty += xc.T @ (y64[a : a + _CHUNK] - y_mean)
+    gram /= n
+    xty /= n
+    pen = float(ridge) * float(torch.diagonal(gram).mean())
+    w = torch.linalg.solve(gram + pen * torch.eye(x.shape[1], dtype=torch.float64), xty)
+    return w, y_mean - x_mean @ w
+
+
+class ReadoutCNN(nn.Module):
+    """Three stride-2 convolutions (ELU) and an MLP: (B, G, H, W) -> (B, 4)."""
+
+    def __init__(self, in_channels: int, size: tuple[int, int], out: int = 4) -> None:
+        super().__init__()
+        self.conv = nn.Sequential(
+            nn.Conv2d(in_channels, 32, 4, 2, 1),
+            nn.ELU(),
+            nn.Conv2d(32, 64, 4, 2, 1),
+            nn.ELU(),
+            nn.Conv2d(64, 64, 4, 2, 1),
+            nn.ELU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            flat = self.conv(torch.zeros(1, in_channels, *size)).shape[1]
+        self.head = nn.Sequential(nn.Linear(flat, 128), nn.ELU(), nn.Linear(128, out))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.head(self.conv(x))
+
+
+@dataclass(frozen=True)
+class CNNConfig:
+    """Training budget of the readout CNN."""
+
+    epochs: int  #: passes over the train frames
+    max_steps: int  #: cap on gradient steps (0 = none)
+    lr: float  #: Adam learning rate
+
+
+def _train_cnn(
+    model: nn.Module,
+    batches: Callable[[torch.Generator], Iterator[tuple[Tensor, Tensor]]],
+    cfg: CNNConfig,
+    device: torch.device,
+    generator: torch.Generator,
+) -> Iterator[float]:
+    """Adam on the MSE between model(x) and the standardized targets; yields each epoch's mean
+    loss. `batches(generator)` serves one shuffled epoch of (x, target) CPU batches.
+    Stops after cfg.epochs epochs or cfg.max_steps steps (a partial last epoch is yielded)."""
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    steps = 0
+    model.train()
+    for _ in range(cfg.epochs):
+        total, count = 0.0, 0
+        for x, target in batches(generator):
+            loss = nn.functional.mse_loss(model(x.to(device)), target.to(device))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss) * len(x)
+            count += len(x)
+            steps += 1
+            if cfg.max_steps and steps >= cfg.max_steps:
+                break
+        yield total / max(count, 1)
+        if cfg.max_steps and steps >= cfg.max_steps:
+            return
+
+
+class ReadoutEstimator(Estimator):
+    """Supervised regression of the true state from frames (fitted on train states only)."""
+
+    name: ClassVar[str] = "readout"
+    description: ClassVar[str] = (
+        "oracle: supervised readout of the state from 1-3 frames (ridge or CNN), fitted on the "
+        "train split's true states"
+    )
+    needs_train_states: ClassVar[bool] = True
+    params: ClassVar[dict[str, ParamSpec]] = {
+        "model": ParamSpec("cnn", "regressor: cnn or ridge", choices=("cnn", "ridge")),
+        "frames": ParamSpec(
+            3, "1 = y_t; 2 = + y_t - y_t-1; 3 = + y_t-1 - y_t-2", choices=(1, 2, 3)
+        ),
+        "ridge": ParamSpec(1e-3, "ridge penalty relative to the mean feature variance (ridge)"),
+        "epochs": ParamSpec(40, "CNN epochs over the train frames (cnn)"),
+        "max_steps": ParamSpec(1500, "cap on CNN gradient steps, 0 = none (cnn)"),
+        "lr": ParamSpec(1e-3, "CNN Adam learning rate (cnn)"),
+        "batch": ParamSpec(128, "CNN batch size (cnn)"),
+    }
+
+    def __init__(self, **params: ParamValue) -> None:
+        super().__init__(**params)
+        for key in ("epochs", "batch"):
+            if int(self.hparams[key]) < 1:
+                raise UsageError(f"parameter {key} of method 'readout' must be at least 1")
+        if int(self.hparams["max_steps"]) < 0:
+            raise UsageError("parameter max_steps of method 'readout' must be >= 0")
+        if not float(self.hparams["ridge"]) >= 0:
+            raise UsageError("parameter ridge of method 'readout' must be >= 0")
+        if not float(self.hparams["lr"]) > 0:
+            raise UsageError("parameter lr of method 'readout' must be positive")
+        self._scale: Tensor | None = None  # (frames,) RMS of each feature group
+        self._fit_shape = torch.Size(())  # (frames, C, H, W) of the fit features
+        self._ridge: tuple[Tensor, Tensor] | None = None
+        self._cnn: ReadoutCNN | None = None
+        self._target: tuple[Tensor, Tensor] | None = None  # state mean, std
+        self._feat_mean: Tensor | None = None  # (frames, C) for the CNN input
+        self.losses: list[float] = []
+
+    @property
+    def _frames(self) -> int:
+        return int(self.hparams["frames"])
+
+    def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
+        """Regress the train split's true states on the train frames' features.
+
+        Arguments:
+            train: the train split WITH states (F, 4).
+            val: unused (its states are withheld).
+            seed: seeds the CNN's initialization and batch order.
+            device: where the CNN trains.
+        """
+        if train.states is None:
+            raise UsageError("method 'readout' needs the train split's true states")
+        self.device = torch.device(device)
+        feats = frame_features(train.images, _prev_in_split(train), self._frames)
+        rms = feats.pow(2).mean((0, 2, 3, 4)).sqrt().clamp_min(1e-8)  # (frames,)
+        self._scale, self._fit_shape = rms, feats.shape[1:]
+        feats = feats / rms.view(1, -1, 1, 1, 1)
+        states = train.states.double()
+        if self.hparams["model"] == "ridge":
+            self._ridge = fit_ridge(feats.flatten(1), states, float(self.hparams["ridge"]))
+        else:
+            self._fit_cnn(feats, states, int(seed))
+
+    def _fit_cnn(self, feats: Tensor, states: Tensor, seed: int) -> None:
+        f, g, c, h, w = feats.shape
+        x = feats.reshape(f, g * c, h, w)
+        self._feat_mean = x.mean((0, 2, 3)).view(1, -1, 1, 1)
+        x = x - self._feat_mean
+        mean, std = states.mean(0), states.std(0).clamp_min(1e-8)
+        self._target = (mean, std)
+        target = ((states - mean) / std).float()
+        batch = int(self.hparams["batch"])
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            model = ReadoutCNN(g * c, (h, w)).to(self.device)
+        gen = torch.Generator().manual_seed(seed)
+
+        def batches(generator: torch.Generator) -> Iterator[tuple[Tensor, Tensor]]:
+            order = torch.randperm(f, generator=generator)
+            for a in range(0, f, batch):
+                idx = order[a : a + batch]
+                yield x[idx], target[idx]
+
+        cfg = CNNConfig(
+            epochs=int(self.hparams["epochs"]),
+            max_steps=int(self.hparams["max_steps"]),
+            lr=float(self.hparams["lr"]),
+        )
+        self.losses = list(_train_cnn(model, batches, cfg, self.device, gen))
+        if not all(math.isfinite(v) for v in self.losses):
+            raise WorkError("readout CNN training diverged (non-finite loss)")
+        model.eval()
+        self._cnn = model
+
+    def filter(self, obs: Observations, *, seed: int) -> FilterOutput:
+        """Predicted states as the latent: means (N, T, 4) float64; nothing else.
+
+        The first frame of each trajectory stands in for its missing predecessors.
+        """
+        if self._scale is None:
+            raise WorkError("method 'readout' used before fit")
+        n, t_total = obs.n_traj, obs.n_steps
+        images = obs.images.flatten(0, 1)
+        feats = frame_features(images, _prev_in_grid(n, t_total), self._frames)
+        if feats.shape[1:] != self._fit_shape:
+            raise UsageError(
+                f"readout was fitted on frames {tuple(self._fit_shape[1:])}, got "
+                f"{tuple(feats.shape[2:])}"
+            )
+        feats = feats / self._scale.view(1, -1, 1, 1, 1)
+        if self._ridge is not None:
+            w, b = self._ridge
+            out = torch.cat([feats[s].flatten(1).double() @ w + b for s in _slices(feats.shape[0])])
+        else:
+            out = self._predict_cnn(feats)
+        return FilterOutput(means=out.view(n, t_total, -1))
+
+    @torch.no_grad()
+    def _predict_cnn(self, feats: Tensor) -> Tensor:
+        if self._cnn is None or self._target is None or self._feat_mean is None:
+            raise WorkError("method 'readout' used before fit")
+        f, g, c, h, w = feats.shape
+        x = feats.reshape(f, g * c, h, w) - self._feat_mean
+        mean, std = self._target
+        outs = [self._cnn(x[s].to(self.device)).cpu().double() for s in _slices(f)]
+        return (torch.cat(outs) if outs else torch.zeros(0, 4, dtype=torch.float64)) * std + mean
+
+    def extra_columns(self) -> dict[str, ParamValue]:
+        """readout_train_loss: the CNN's last-epoch train MSE (standardized states)."""
+        return {"readout_train_loss": self.losses[-1]} if self.losses else {}
+
+
+def _slices(n: int) -> list[slice]:
+    return [slice(a, min(a + _CHUNK, n)) for a in range(0, n, _CHUNK)]
