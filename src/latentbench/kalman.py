@@ -198,6 +198,10 @@ def filter_projected(
 ) -> FilterResult:
     """`kalman_filter` from projected observations (to stream large p without holding y).
 
+    The model is time-invariant and every trajectory starts from (mu0, P0), so the covariance
+    sequence is the same for all of them: it is computed once, (T, d, d), and the returned
+    covariances are read-only broadcast views of it. Only the means are per trajectory.
+
     Arguments:
         h: (N, T, d) C^T R^-1 (y_t - c); s: (N, T) (y_t - c)^T R^-1 (y_t - c); u, lengths as in
         `kalman_filter`.
@@ -213,37 +217,77 @@ def filter_projected(
     jmat = _sym(params.C.T @ (params.C / params.R_diag[:, None]))  # (d, d)
     const = params.obs_dim * _LOG2PI + float(np.log(params.R_diag).sum())
     eye = np.eye(d)
+    covs = np.zeros((t_total, d, d))
+    pcovs = np.zeros((t_total, d, d))
+    logdets = np.zeros(t_total)
+    cov = params.P0
+    for t in range(t_total):  # the shared covariance sequence
+        if t > 0:
+            cov = _sym(a @ covs[t - 1] @ a.T + q)
+        pcovs[t] = cov
+        big = eye + cov @ jmat  # I + P J
+        covs[t] = _sym(np.linalg.solve(big, cov))  # (P^-1 + J)^-1
+        logdets[t] = np.linalg.slogdet(big)[1]
     means = np.zeros((n, t_total, d))
-    covs = np.zeros((n, t_total, d, d))
     pmeans = np.zeros((n, t_total, d))
-    pcovs = np.zeros((n, t_total, d, d))
     log_lik = np.zeros(n)
     mu = np.broadcast_to(params.mu0, (n, d)).copy()
-    cov = np.broadcast_to(params.P0, (n, d, d)).copy()
+    drive = u @ b.T + drift  # (N, T, d)
     for t in range(t_total):
         if t > 0:
-            mu_prev, cov_prev = means[:, t - 1], covs[:, t - 1]
-            mu = mu_prev @ a.T + u[:, t - 1] @ b.T + drift
-            cov = _sym(a @ cov_prev @ a.T + q)
-        pmeans[:, t], pcovs[:, t] = mu, cov
+            mu = means[:, t - 1] @ a.T + drive[:, t - 1]
+        pmeans[:, t] = mu
         m = mask[:, t]
-        big = eye + cov @ jmat  # I + P J
-        post = _sym(np.linalg.solve(big, cov))  # (P^-1 + J)^-1
-        g = h[:, t] - mu @ jmat
-        post_mu = mu + np.einsum("nij,nj->ni", post, g)
-        _, logdet = np.linalg.slogdet(big)
-        quad = (
-            s[:, t]
-            - 2.0 * np.einsum("ni,ni->n", mu, h[:, t])
-            + np.einsum("ni,ij,nj->n", mu, jmat, mu)
-            - np.einsum("ni,nij,nj->n", g, post, g)
-        )
-        log_lik += np.where(m, -0.5 * (const + logdet + quad), 0.0)
-        if t > 0:  # padding keeps the last valid step
+        ht = h[:, t]
+        g = ht - mu @ jmat
+        gp = g @ covs[t]
+        post_mu = mu + gp
+        quad = s[:, t] - 2.0 * (mu * ht).sum(1) + ((mu @ jmat) * mu).sum(1) - (g * gp).sum(1)
+        log_lik += np.where(m, -0.5 * (const + logdets[t] + quad), 0.0)
+        if t > 0:  # padding keeps the last valid mean
             post_mu = np.where(m[:, None], post_mu, means[:, t - 1])
-            post = np.where(m[:, None, None], post, covs[:, t - 1])
-        means[:, t], covs[:, t] = post_mu, post
-    return FilterResult(means, covs, log_lik, pmeans, pcovs)
+        means[:, t] = post_mu
+    return FilterResult(
+        means,
+        np.broadcast_to(covs, (n, t_total, d, d)),
+        log_lik,
+        pmeans,
+        np.broadcast_to(pcovs, (n, t_total, d, d)),
+    )
+
+
+def _gains(params: LGSSMParams, filtered: FilterResult) -> np.ndarray:
+    """(T - 1, d, d) smoother gains G_t = P_t|t A^T P_t+1|t^-1 of the shared covariances."""
+    pf, pp = filtered.covs[0], filtered.pred_covs[0]
+    return np.swapaxes(np.linalg.solve(pp[1:], params.A @ pf[:-1]), -1, -2)
+
+
+def _smoothed_covs(
+    filtered: FilterResult, gains: np.ndarray, lengths: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Smoothed covariances and cross-covariances per distinct length L, (U, T, d, d) each:
+    entry [j, t] is for a trajectory of length lengths[j] (valid for t < L)."""
+    pf, pp = filtered.covs[0], filtered.pred_covs[0]
+    t_total, d = pf.shape[0], pf.shape[1]
+    u_n = len(lengths)
+    ps = np.broadcast_to(pf, (u_n, t_total, d, d)).copy()
+    cross = np.zeros((u_n, t_total, d, d))
+    for t in range(t_total - 2, -1, -1):
+        g = gains[t]
+        sc = _sym(pf[t] + g @ (ps[:, t + 1] - pp[t + 1]) @ g.T)
+        nxt = (lengths > t + 1)[:, None, None]
+        ps[:, t] = np.where(nxt, sc, pf[t])
+        cross[:, t + 1] = np.where(nxt, ps[:, t + 1] @ g.T, 0.0)
+    return ps, cross
+
+
+def _smoothed_means(filtered: FilterResult, gains: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    mf, mp = filtered.means, filtered.pred_means
+    ms = mf.copy()
+    for t in range(mf.shape[1] - 2, -1, -1):
+        sm = mf[:, t] + (ms[:, t + 1] - mp[:, t + 1]) @ gains[t].T
+        ms[:, t] = np.where(mask[:, t + 1, None], sm, mf[:, t])
+    return ms
 
 
 def rts_smoother(
@@ -257,26 +301,16 @@ def rts_smoother(
         lengths: the same lengths given to the filter, or None.
 
     Returns:
-        SmootherResult (means (N, T, d), covs (N, T, d, d), cross_covs (N, T, d, d)).
+        SmootherResult (means (N, T, d), covs (N, T, d, d), cross_covs (N, T, d, d)); the
+        covariances depend only on each trajectory's length and are shared between equal ones.
     """
-    mf, pf, mp, pp = filtered.means, filtered.covs, filtered.pred_means, filtered.pred_covs
-    n, t_total, d = mf.shape
+    n, t_total, _ = filtered.means.shape
     mask = _mask(n, t_total, lengths)
-    ms, ps = mf.copy(), pf.copy()
-    cross = np.zeros((n, t_total, d, d))
-    a = params.A
-    for t in range(t_total - 2, -1, -1):
-        # gain G_t = P_t|t A^T P_t+1|t^-1, computed as solve(P_t+1|t, A P_t|t)^T
-        gain = np.swapaxes(np.linalg.solve(pp[:, t + 1], a @ pf[:, t]), -1, -2)
-        sm = mf[:, t] + np.einsum("nij,nj->ni", gain, ms[:, t + 1] - mp[:, t + 1])
-        sc = _sym(pf[:, t] + gain @ (ps[:, t + 1] - pp[:, t + 1]) @ np.swapaxes(gain, -1, -2))
-        nxt = mask[:, t + 1]
-        ms[:, t] = np.where(nxt[:, None], sm, mf[:, t])
-        ps[:, t] = np.where(nxt[:, None, None], sc, pf[:, t])
-        cross[:, t + 1] = np.where(
-            nxt[:, None, None], ps[:, t + 1] @ np.swapaxes(gain, -1, -2), 0.0
-        )
-    return SmootherResult(ms, ps, cross)
+    lens = mask.sum(1)
+    gains = _gains(params, filtered)
+    uniq, inv = np.unique(lens, return_inverse=True)
+    ps, cross = _smoothed_covs(filtered, gains, uniq)
+    return SmootherResult(_smoothed_means(filtered, gains, mask), ps[inv], cross[inv])
 
 
 def pad(flat: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -309,35 +343,51 @@ class _Stats(NamedTuple):
 
 
 def _expectations(
-    sm: SmootherResult, u: np.ndarray, mask: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Latent statistics of the smoother except those involving y (computed by the caller)."""
-    ms, ps, cross = sm.means, sm.covs, sm.cross_covs
-    n, t_total, d = ms.shape
+    params: LGSSMParams, filtered: FilterResult, u: np.ndarray, lengths: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Smoother statistics except those involving y (the caller adds sum E[x] y^T).
+
+    Returns:
+        smoothed means (N, T, d), the smoothed covariances at t = 0 (N, d, d), Sxx, Szz, Sxz,
+        Sxx_dyn (see _Stats) and the pair mask (N, T - 1).
+    """
+    n, t_total, d = filtered.means.shape
+    mask = _mask(n, t_total, lengths)
+    gains = _gains(params, filtered)
+    ms = _smoothed_means(filtered, gains, mask)
+    uniq, inv, counts = np.unique(lengths, return_inverse=True, return_counts=True)
+    ps, cross = _smoothed_covs(filtered, gains, uniq)
     w = mask.astype(np.float64)
-    exx = ps + ms[..., :, None] * ms[..., None, :]  # (N, T, d, d)
-    sxx = np.zeros((d + 1, d + 1))
-    sxx[:d, :d] = np.einsum("nt,ntij->ij", w, exx)
-    sxx[:d, d] = sxx[d, :d] = np.einsum("nt,nti->i", w, ms)
-    sxx[d, d] = w.sum()
     pair = (mask[:, 1:] & mask[:, :-1]).astype(np.float64)  # (N, T - 1)
-    mp, up = ms[:, :-1], u[:, :-1]  # previous state mean and control
+    valid_u = (np.arange(t_total)[None, :] < uniq[:, None]).astype(np.float64)  # (U, T)
+    pair_u = valid_u[:, 1:] * valid_u[:, :-1]
+    cov_all = np.einsum("j,jt,jtab->ab", counts, valid_u, ps)
+    cov_prev = np.einsum("j,jt,jtab->ab", counts, pair_u, ps[:, :-1])
+    cov_next = np.einsum("j,jt,jtab->ab", counts, pair_u, ps[:, 1:])
+    cross_sum = np.einsum("j,jt,jtab->ab", counts, pair_u, cross[:, 1:])
+    mp, up, mn = ms[:, :-1], u[:, :-1], ms[:, 1:]
+    wm = ms * w[..., None]
     k = u.shape[2]
+    sxx = np.zeros((d + 1, d + 1))
+    sxx[:d, :d] = cov_all + np.einsum("nta,ntb->ab", wm, ms)
+    sxx[:d, d] = sxx[d, :d] = wm.sum((0, 1))
+    sxx[d, d] = w.sum()
+    pm, pu = mp * pair[..., None], up * pair[..., None]
     szz = np.zeros((d + k + 1, d + k + 1))
-    szz[:d, :d] = np.einsum("nt,ntij->ij", pair, exx[:, :-1])
-    szz[:d, d : d + k] = np.einsum("nt,nti,ntj->ij", pair, mp, up)
-    szz[:d, d + k] = np.einsum("nt,nti->i", pair, mp)
-    szz[d : d + k, d : d + k] = np.einsum("nt,nti,ntj->ij", pair, up, up)
-    szz[d : d + k, d + k] = np.einsum("nt,nti->i", pair, up)
+    szz[:d, :d] = cov_prev + np.einsum("nta,ntb->ab", pm, mp)
+    szz[:d, d : d + k] = np.einsum("nta,ntb->ab", pm, up)
+    szz[:d, d + k] = pm.sum((0, 1))
+    szz[d : d + k, d : d + k] = np.einsum("nta,ntb->ab", pu, up)
+    szz[d : d + k, d + k] = pu.sum((0, 1))
     szz[d + k, d + k] = pair.sum()
     szz = np.triu(szz) + np.triu(szz, 1).T
-    exy = cross[:, 1:] + ms[:, 1:, :, None] * mp[:, :, None, :]  # E[x_t x_t-1^T]
+    pn = mn * pair[..., None]
     sxz = np.zeros((d, d + k + 1))
-    sxz[:, :d] = np.einsum("nt,ntij->ij", pair, exy)
-    sxz[:, d : d + k] = np.einsum("nt,nti,ntj->ij", pair, ms[:, 1:], up)
-    sxz[:, d + k] = np.einsum("nt,nti->i", pair, ms[:, 1:])
-    sxx_dyn = np.einsum("nt,ntij->ij", pair, exx[:, 1:])
-    return sxx, szz, sxz, sxx_dyn, pair
+    sxz[:, :d] = cross_sum + np.einsum("nta,ntb->ab", pn, mp)
+    sxz[:, d : d + k] = np.einsum("nta,ntb->ab", pn, up)
+    sxz[:, d + k] = pn.sum((0, 1))
+    sxx_dyn = cov_next + np.einsum("nta,ntb->ab", pn, mn)
+    return ms, ps[inv, 0], sxx, szz, sxz, sxx_dyn, pair
 
 
 def _m_step(
@@ -431,19 +481,15 @@ def em_step(
         raise ValueError(f"noise must be 'diag' or 'isotropic', got {noise!r}")
     filt, u_pad, lengths = _filter_flat(params, y, u, lengths, chunk)
     n_frames = int(y.shape[0])
-    sm = rts_smoother(params, filt, lengths)
-    mask = _mask(len(lengths), u_pad.shape[1], lengths)
-    sxx, szz, sxz, sxx_dyn, pair = _expectations(sm, u_pad, mask)
-    ex = np.concatenate((unpad(sm.means, lengths), np.ones((n_frames, 1))), 1)  # (F, d + 1)
+    ms, p0s, sxx, szz, sxz, sxx_dyn, pair = _expectations(params, filt, u_pad, lengths)
+    ex = np.concatenate((unpad(ms, lengths), np.ones((n_frames, 1))), 1)  # (F, d + 1)
     sxy = np.zeros((params.latent_dim + 1, params.obs_dim))
     syy = np.zeros(params.obs_dim)
     for a in range(0, n_frames, chunk):
         yc = np.asarray(y[a : a + chunk], dtype=np.float64)
         sxy += ex[a : a + chunk].T @ yc
         syy += (yc * yc).sum(0)
-    st = _Stats(
-        sxy, sxx, szz, sxz, sxx_dyn, sm.means[:, 0], sm.covs[:, 0], n_frames, int(pair.sum())
-    )
+    st = _Stats(sxy, sxx, szz, sxz, sxx_dyn, ms[:, 0], p0s, n_frames, int(pair.sum()))
     return _m_step(params, st, syy, noise=noise, r_floor=r_floor), filt.log_lik
 
 

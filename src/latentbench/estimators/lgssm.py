@@ -65,7 +65,7 @@ class LGSSMEstimator(Estimator):
     )
     params: ClassVar[dict[str, ParamSpec]] = {
         "latent_dim": ParamSpec(
-            16, "state dimension d (even: PCA(d/2) codes and their differences start EM)"
+            32, "state dimension d (even: PCA(d/2) codes and their differences start EM)"
         ),
         "em_iters": ParamSpec(20, "EM iterations after the least-squares start"),
         "space": ParamSpec(

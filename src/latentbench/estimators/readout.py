@@ -14,7 +14,7 @@ frames so that `ridge` penalizes frames and differences alike.
 - `model=ridge`: ridge regression on the flattened features in closed form (float64 normal
   equations, D * frames <= 3072 unknowns per state), penalty `ridge` relative to the mean
   feature variance; the intercept is not penalized.
-- `model=cnn` (default): three stride-2 4x4 convolutions (32, 64, 64 channels, ELU) and an MLP
+- `model=cnn` (default): three stride-2 4x4 convolutions (16, 32, 32 channels, ELU) and an MLP
   (128 hidden, ELU) on the feature groups as channels, trained with MSE on standardized states,
   Adam, for `epochs` epochs or `max_steps` gradient steps, whichever comes first.
 
@@ -116,11 +116,11 @@ class ReadoutCNN(nn.Module):
     def __init__(self, in_channels: int, size: tuple[int, int], out: int = 4) -> None:
         super().__init__()
         self.conv = nn.Sequential(
-            nn.Conv2d(in_channels, 32, 4, 2, 1),
+            nn.Conv2d(in_channels, 16, 4, 2, 1),
             nn.ELU(),
-            nn.Conv2d(32, 64, 4, 2, 1),
+            nn.Conv2d(16, 32, 4, 2, 1),
             nn.ELU(),
-            nn.Conv2d(64, 64, 4, 2, 1),
+            nn.Conv2d(32, 32, 4, 2, 1),
             nn.ELU(),
             nn.Flatten(),
         )
@@ -187,9 +187,9 @@ class ReadoutEstimator(Estimator):
         ),
         "ridge": ParamSpec(1e-3, "ridge penalty relative to the mean feature variance (ridge)"),
         "epochs": ParamSpec(40, "CNN epochs over the train frames (cnn)"),
-        "max_steps": ParamSpec(1500, "cap on CNN gradient steps, 0 = none (cnn)"),
+        "max_steps": ParamSpec(6000, "cap on CNN gradient steps, 0 = none (cnn)"),
         "lr": ParamSpec(1e-3, "CNN Adam learning rate (cnn)"),
-        "batch": ParamSpec(128, "CNN batch size (cnn)"),
+        "batch": ParamSpec(64, "CNN batch size (cnn)"),
     }
 
     def __init__(self, **params: ParamValue) -> None:
