@@ -3,8 +3,8 @@
 An estimator owns only `fit` and `filter`. It sees images and controls; true states are given
 only to an estimator whose class sets `needs_states = True` (the oracle), and the train split's
 states (never val, probe or test states) to one that sets `needs_train_states = True` (a
-supervised readout); the harness enforces that by stripping them from everything else. Scoring, timing and seeding belong to the
-harness (`latentbench.runner`).
+supervised readout); the harness enforces that by stripping them from everything else.
+Scoring, timing and seeding belong to the harness (`latentbench.runner`).
 
 Shapes: N trajectories, T steps, C x H x W images, d the method's own latent dimension,
 M particles, S = 4 true-state dimensions.
