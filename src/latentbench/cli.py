@@ -176,7 +176,7 @@ def list_cmd() -> None:
             table.add_row(name, "", f"[red]{exc}[/red]")
             continue
         params = "\n".join(f"{k}={s.default!r}  {s.help}" for k, s in cls.params.items())
-        note = " (sees true states: oracle)" if cls.needs_states else ""
+        note = " (sees true states: oracle)" if cls.needs_states or cls.needs_train_states else ""
         table.add_row(name, params or "-", (cls.description or path) + note)
     console.print(table)
     ptable = Table("preset", "description", "episodes", "max steps", "image", "eval length")

@@ -161,7 +161,7 @@ def _train_cnn(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total += float(loss) * len(x)
+            total += float(loss.detach()) * len(x)
             count += len(x)
             steps += 1
             if cfg.max_steps and steps >= cfg.max_steps:
