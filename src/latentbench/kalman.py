@@ -8,8 +8,10 @@ The model, for trajectories of T steps with observations y_t (p,) and controls u
 
 u_t is the control applied after observation t (the dataset's convention), so u_{T-1} is unused.
 Everything is batched over N trajectories, (N, T, ...) arrays; `lengths` (N,) marks trailing
-padding: steps t >= lengths[i] are ignored (no update, no likelihood, no statistics) and their
-outputs are copies of the last valid step.
+padding: steps t >= lengths[i] are ignored (no update, no likelihood, no statistics); there the
+filtered means repeat the last valid one and the covariances are meaningless. The model is
+time-invariant and every trajectory starts from (mu0, P0), so the filter's covariance sequence
+is the same for every trajectory and is computed once.
 
 The observation noise is diagonal and the update is written in information form, so a
 D-dimensional observation (1024 pixels) never forms a D x D matrix: the filter needs only

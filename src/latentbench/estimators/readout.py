@@ -8,8 +8,9 @@ controls should beat it on the velocities.
 
 Features of frame t (`frames` = 1, 2 or 3): y_t, then y_t - y_{t-1}, then y_{t-1} - y_{t-2}
 (floats in [0, 1]); at the start of an episode or trajectory the first frame stands in for its
-missing predecessors. Each feature group is divided by its root-mean-square over the train
-frames so that `ridge` penalizes frames and differences alike.
+missing predecessors. Each feature group is divided by its pixel standard deviation (the root
+of its mean per-pixel variance) over the train frames, so that `ridge` penalizes frames and
+differences alike.
 
 - `model=ridge`: ridge regression on the flattened features in closed form (float64 normal
   equations, D * frames <= 3072 unknowns per state), penalty `ridge` relative to the mean
@@ -228,9 +229,10 @@ class ReadoutEstimator(Estimator):
             raise UsageError("method 'readout' needs the train split's true states")
         self.device = torch.device(device)
         feats = frame_features(train.images, _prev_in_split(train), self._frames)
-        rms = feats.pow(2).mean((0, 2, 3, 4)).sqrt().clamp_min(1e-8)  # (frames,)
-        self._scale, self._fit_shape = rms, feats.shape[1:]
-        feats = feats / rms.view(1, -1, 1, 1, 1)
+        # (frames,) each group's pixel std (root of the mean per-pixel variance)
+        scale = feats.var(0).mean((1, 2, 3)).sqrt().clamp_min(1e-8)
+        self._scale, self._fit_shape = scale, feats.shape[1:]
+        feats = feats / scale.view(1, -1, 1, 1, 1)
         states = train.states.double()
         if self.hparams["model"] == "ridge":
             self._ridge = fit_ridge(feats.flatten(1), states, float(self.hparams["ridge"]))
