@@ -132,16 +132,18 @@ def test_recovers_a_linear_gaussian_system_lifted_to_pixels(synthetic, kw, bpd_t
     np.testing.assert_allclose(ev, ev_true, atol=0.03)
 
 
-def test_default_isotropic_codes_model_has_an_exact_factorized_evidence(synthetic) -> None:
+def test_isotropic_codes_model_has_an_exact_factorized_evidence(synthetic) -> None:
     """space=codes, noise=isotropic: the evidence equals a dense pixel model's Kalman filter
-    (codes model lifted with noise V R_z V^T + r (I - V V^T), built here densely)."""
+    (codes model lifted with noise V R_z V^T + r (I - V V^T), built here densely), started from
+    the estimator's filtering prior."""
     _, train, test = synthetic
-    est = LGSSMEstimator(latent_dim=4, em_iters=5)
+    est = LGSSMEstimator(latent_dim=4, em_iters=5, noise="isotropic")
     est.fit(train, train, seed=0, device="cpu")
     sub = Observations(test.images[:3, :20], test.controls[:3, :20])
     out = est.filter(sub, seed=3)
     basis, mean = est._pca
-    dyn, r = est.dynamics, est._r_perp
+    mu0, p0 = est._prior
+    dyn, r = K.LGSSMParams(**{**est.dynamics.__dict__, "mu0": mu0, "P0": p0}), est._r_perp
     y = dequantize(sub.images.flatten(2), torch.Generator().manual_seed(3)).double().numpy()
     cov_noise = basis @ np.diag(dyn.R_diag) @ basis.T + r * (np.eye(64) - basis @ basis.T)
     # whiten the dense noise so that the reference filter has identity (diagonal) noise

@@ -32,6 +32,7 @@ Public API:
     em_step(params, y, u, lengths, *, noise="diag", r_floor=0.0) -> (LGSSMParams, log_lik)
     em_fit(params, y, u, lengths, *, iters, noise="diag", r_floor=0.0) -> (LGSSMParams, list)
     log_likelihood(params, y, u, lengths) -> (E,)
+    filter_flat(params, y, u, lengths) -> FilterResult  (y as (F, p) frames, padded outputs)
     filter_projected(params, h, s, u, lengths=None) -> FilterResult  (y pre-projected)
     init_params(z, y, u, lengths, *, r_floor=0.0) -> LGSSMParams
     pad(flat, lengths) -> (E, T_max, ...) / unpad(padded, lengths) -> (F, ...)
@@ -54,6 +55,7 @@ __all__ = [
     "em_step",
     "em_fit",
     "log_likelihood",
+    "filter_flat",
     "filter_projected",
     "init_params",
     "pad",
@@ -443,6 +445,22 @@ def _filter_flat(
     u_pad = pad(np.asarray(u, dtype=np.float64).reshape(n_frames, -1), lengths)
     filt = filter_projected(params, pad(h, lengths), pad(s, lengths), u_pad, lengths)
     return filt, u_pad, lengths
+
+
+def filter_flat(
+    params: LGSSMParams, y: np.ndarray, u: np.ndarray, lengths: np.ndarray, chunk: int = 4096
+) -> FilterResult:
+    """`kalman_filter` on frames concatenated episode after episode (the `SplitData` layout).
+
+    Arguments:
+        y: (F, p) observations (any float dtype, touched in chunks of rows); u: (F, m)
+            controls; lengths: (E,) episode lengths summing to F.
+
+    Returns:
+        FilterResult padded to (E, max(lengths), ...); `unpad(result.means, lengths)` gives the
+        (F, d) filtered means in frame order.
+    """
+    return _filter_flat(params, y, u, lengths, chunk)[0]
 
 
 def log_likelihood(

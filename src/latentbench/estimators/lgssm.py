@@ -75,7 +75,7 @@ class LGSSMEstimator(Estimator):
             choices=("codes", "pixels"),
         ),
         "noise": ParamSpec(
-            "isotropic",
+            "diag",
             "pixel noise: diag = one variance per pixel, isotropic = one for all (with "
             "space=codes: for the residual outside the PCA subspace)",
             choices=("diag", "isotropic"),
@@ -94,6 +94,7 @@ class LGSSMEstimator(Estimator):
         self.history: list[float] = []
         self._pca: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 0)), np.zeros(0))
         self._r_perp = 1.0
+        self._prior: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros((0, 0)))
         self._n_pixels_fit = 0
         self._train_ll = float("nan")
         self._n_pixels = 0
@@ -161,6 +162,8 @@ class LGSSMEstimator(Estimator):
         self._em_s = time.perf_counter() - t0
         if not np.isfinite(self.history[-1]):
             raise WorkError("lgssm EM produced a non-finite log-likelihood")
+        obs = yn if self.hparams["space"] == "pixels" else codes
+        self._prior = _stationary_prior(self.dynamics, obs, u, lengths)
         self._n_pixels, self._train_frames = dim, n_frames
         self._n_pixels_fit = dim
         if self.model is not None:
@@ -198,14 +201,20 @@ class LGSSMEstimator(Estimator):
         gen = torch.Generator().manual_seed(int(seed))
         y = dequantize(obs.images.flatten(2), gen).double().numpy()  # (N, T, D)
         u = obs.controls.detach().cpu().double().numpy()
+        mu0, p0 = self._prior
         if model is not None:
-            res = kalman.kalman_filter(model, y, u)
+            k = model.latent_dim - dyn.latent_dim
+            start_mu, start_p = model.mu0.copy(), model.P0.copy()
+            start_mu[: dyn.latent_dim], start_p[: dyn.latent_dim, : dyn.latent_dim] = mu0, p0
+            if k == 0:
+                start_mu, start_p = mu0, p0
+            res = kalman.kalman_filter(replace(model, mu0=start_mu, P0=start_p), y, u)
             log_lik = res.log_lik
         else:  # codes + isotropic complement: the pixel density factorizes exactly
             basis, mean = self._pca
             yc = y - mean
             z = yc @ basis
-            res = kalman.kalman_filter(dyn, z, u)
+            res = kalman.kalman_filter(replace(dyn, mu0=mu0, P0=p0), z, u)
             sq = (yc**2).sum((1, 2)) - (z**2).sum((1, 2))
             log_lik = res.log_lik + self._complement_ll(sq, obs.n_steps)
         d = dyn.latent_dim
@@ -299,6 +308,22 @@ def _residual_variance(y: np.ndarray, mean: np.ndarray, basis: np.ndarray) -> np
         r = yc - (yc @ basis) @ basis.T
         total += (r * r).sum(0)
     return total / y.shape[0]
+
+
+def _stationary_prior(
+    dyn: kalman.LGSSMParams, obs: np.ndarray, u: np.ndarray, lengths: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Initial mean and covariance for filtering segments that start anywhere in an episode.
+
+    EM's (mu0, P0) describe episode starts (CartPole starts near rest, so P0 is tiny), but the
+    harness filters segments cut from the middle of episodes too. This is the mean and
+    covariance of the filtered state over every train frame plus the filter's final
+    covariance: the state's spread over the data, not at the start.
+    """
+    filt = kalman.filter_flat(dyn, obs, u, lengths)
+    means = kalman.unpad(filt.means, lengths)
+    cov = np.atleast_2d(np.cov(means.T, bias=True)) + filt.covs[0, -1]
+    return means.mean(0), 0.5 * (cov + cov.T)
 
 
 def _slices(n: int) -> list[slice]:
