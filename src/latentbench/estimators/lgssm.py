@@ -1,26 +1,38 @@
 """Reference: the linear-Gaussian state-space model of the frames (classical counterpart of NFPF).
 
     x_0 ~ N(mu0, P0),  x_t = A x_{t-1} + B u_{t-1} + b + q_t,  q_t ~ N(0, Q)
-    y_t = C x_t + c + e_t,  e_t ~ N(0, R),  R diagonal (noise=diag) or r I (noise=isotropic)
+    y_t = C x_t + c + e_t,  e_t ~ N(0, R)
 
-in pixel space: y_t is the frame as D = C * H * W floats, C (D x latent_dim) is low rank. The
-whole model has a closed-form exact filter and evidence, so it is the bar for what a learned
-nonlinear state-space model (NFPF) adds.
+in pixel space: y_t is the frame as D = C * H * W floats, C (D x d) is low rank. The model has
+a closed-form exact filter and evidence, so it is the bar for what a learned nonlinear
+state-space model (NFPF) adds. Exact inference and EM are `latentbench.kalman`.
 
 `fit` dequantizes the train frames ((pixel + U) / 256, U uniform from a generator seeded by
-`seed`, the same convention as NFPF's evidence), starts from PCA (`randomized_pca` of the frames;
-C the principal directions, c the mean frame, R the residual variance per pixel) and a
-least-squares fit of (A, B, b, Q) on the PCA codes inside episodes, then runs `em_iters` EM
-iterations (exact Kalman filter + RTS smoother on every train episode, closed-form M-step:
-`latentbench.kalman`). Only d x d matrices and (d, D) sums are ever formed. Noise variances are
-floored at a tenth of the dequantization noise variance (1 / (12 * 256^2)), which the fit
-stays above on dequantized data, so the floor never binds and EM stays monotone.
+`seed`, NFPF's convention), takes the top k = d / 2 principal directions V (`randomized_pca`),
+and starts from a second-order model of the codes z_t = V^T (y_t - mean): state
+[z_t, z_t - z_t-1], (A, B, b, Q) by least squares inside episodes. Then `em_iters` EM
+iterations (exact Kalman filter + RTS smoother over every train episode, closed-form M-step):
 
-`filter` dequantizes with its own `seed`, runs the exact Kalman filter and returns means
-(N, T, d), covariances (N, T, d, d) and the exact log-evidence in nats of the dequantized pixel
-density on [0, 1]^D (so bits/dim is real). `predict(k)` rolls the mean dynamics open loop with
-the recorded controls. The latent has no fixed basis (EM leaves it free up to an invertible
-linear map); the harness's affine probe takes care of that.
+- `space=codes` (default): EM on the k codes, then the exact pixel model
+  y_t = mean + V (C_z x_t + c_z + w_t) + e_t. `noise=diag`: the code noise w_t becomes k white
+  latent dims and e_t has the PCA residual's per-pixel variance (`lift_to_pixels`, a pixel
+  LGSSM with d + k state dims and diagonal R). `noise=isotropic`: e_t ~ N(0, r (I - V V^T)),
+  the density factorizes into the codes' evidence and an isotropic residual term.
+- `space=pixels`: EM on the pixels with C = [V 0] to start and diagonal (or isotropic) R; only
+  d x d matrices and (d, D) sums are ever formed.
+
+Pixel noise variances are floored at a tenth of the dequantization noise variance
+(1 / (12 * 256^2)); the fit stays above it on dequantized data, so EM stays monotone.
+docs/lgssm.md says why EM runs on the codes by default (on the pixels the dynamics come out
+unstable and the velocities poor) with the measurements.
+
+`filter` dequantizes with its own `seed` and runs the exact Kalman filter from a stationary
+prior (the mean and covariance of the filtered train states: the harness cuts segments from the
+middle of episodes, where EM's episode-start prior is wrong), returning means (N, T, d),
+covariances (N, T, d, d) and the exact log-evidence in nats of the dequantized pixel density
+on [0, 1]^D (so bits/dim is real). `predict(k)` rolls the mean dynamics open loop with the
+recorded controls. The latent basis is free (EM identifies it up to an invertible linear map);
+the harness's affine probe takes care of that.
 """
 
 from __future__ import annotations
@@ -203,11 +215,8 @@ class LGSSMEstimator(Estimator):
         u = obs.controls.detach().cpu().double().numpy()
         mu0, p0 = self._prior
         if model is not None:
-            k = model.latent_dim - dyn.latent_dim
-            start_mu, start_p = model.mu0.copy(), model.P0.copy()
+            start_mu, start_p = model.mu0.copy(), model.P0.copy()  # the dynamic block
             start_mu[: dyn.latent_dim], start_p[: dyn.latent_dim, : dyn.latent_dim] = mu0, p0
-            if k == 0:
-                start_mu, start_p = mu0, p0
             res = kalman.kalman_filter(replace(model, mu0=start_mu, P0=start_p), y, u)
             log_lik = res.log_lik
         else:  # codes + isotropic complement: the pixel density factorizes exactly
