@@ -43,6 +43,8 @@ BUILTIN: dict[str, str] = {
     "nfpf": "latentbench.methods.nfpf.estimator:NFPFEstimator",
     "sindy-ae": "latentbench.methods.sindy_ae.estimator:SindyAEEstimator",
     "cnfpf": "latentbench.methods.cnfpf.estimator:CNFPFEstimator",
+    "lgssm": "latentbench.estimators.lgssm:LGSSMEstimator",
+    "readout": "latentbench.estimators.readout:ReadoutEstimator",
 }
 
 
