@@ -105,15 +105,25 @@ class Trainer:
         """Number of batches one epoch yields (for the progress bar)."""
         raise NotImplementedError
 
-    def batches(self, epoch: int, gens: Generators) -> Iterator[Observations]:
-        """The CPU batches of one epoch."""
+    def batches(self, epoch: int, gens: Generators) -> Iterator[Any]:
+        """The CPU batches of one epoch (`Observations` windows, or what `to_device` moves)."""
         raise NotImplementedError
+
+    def to_device(self, batch: Any) -> Any:
+        """A CPU batch on the trainer's device (default: an `Observations` window batch)."""
+        return Observations(
+            images=batch.images.to(self.device), controls=batch.controls.to(self.device)
+        )
+
+    def frames(self, batch: Any) -> int:
+        """Frames in a batch, for the frames/s figure (default: windows x window length)."""
+        return int(batch.n_traj * batch.n_steps)
 
     def start_epoch(self, epoch: int) -> None:
         """Before epoch `epoch` (0-based): curricula, schedules."""
 
     def loss(
-        self, batch: Observations, *, epoch: int, frac: float, gens: Generators
+        self, batch: Any, *, epoch: int, frac: float, gens: Generators
     ) -> tuple[Tensor, dict[str, float]]:
         """Scalar loss of one batch (on the device) and numbers to log; may raise WorkError."""
         raise NotImplementedError
@@ -161,12 +171,8 @@ def _generators(trainer: Trainer) -> Generators:
     return Generators(noise=noise, data=data)
 
 
-def _to(batch: Observations, device: torch.device) -> Observations:
-    return Observations(images=batch.images.to(device), controls=batch.controls.to(device))
-
-
 def _step(
-    trainer: Trainer, batch: Observations, epoch: int, frac: float, gens: Generators
+    trainer: Trainer, batch: Any, epoch: int, frac: float, gens: Generators
 ) -> dict[str, float] | None:
     """One gradient step; the logged numbers, or None when it was skipped (non-finite)."""
     opt = trainer.optimizer
@@ -262,7 +268,7 @@ def _fit(
             logged: dict[str, list[float]] = {}
             skipped, frames, t0 = 0, 0, time.perf_counter()
             for i, cpu_batch in enumerate(trainer.batches(epoch, gens)):
-                got = _step(trainer, _to(cpu_batch, trainer.device), epoch, i / n_steps, gens)
+                got = _step(trainer, trainer.to_device(cpu_batch), epoch, i / n_steps, gens)
                 if got is None:
                     skipped, bad = skipped + 1, bad + 1
                     warnings.warn(
@@ -280,7 +286,7 @@ def _fit(
                 bad = 0
                 for k, v in got.items():
                     logged.setdefault(k, []).append(v)
-                frames += cpu_batch.n_traj * cpu_batch.n_steps
+                frames += trainer.frames(cpu_batch)
                 fps = frames / (time.perf_counter() - t0)
                 info = " ".join(f"{k} {v:.4g}" for k, v in got.items())
                 bar.advance(info=f"epoch {epoch + 1} {info} {fps:.0f} frames/s")
@@ -289,7 +295,7 @@ def _fit(
             rec: dict[str, float] = {
                 "epoch": epoch + 1,
                 **{k: float(np.mean(v)) for k, v in logged.items()},
-                "frames_per_s": frames / seconds,
+                "frames_per_s": frames / max(seconds, 1e-9),
                 "seconds": seconds,
                 "skipped": skipped,
                 **trainer.end_epoch(epoch, gens),
