@@ -432,3 +432,46 @@ def test_burn_in_mask_counts() -> None:
         M.burn_in_mask(2, 5, 5)
     with pytest.raises(UsageError, match="burn_in"):
         M.burn_in_mask(2, 5, -1)
+
+
+# ------------------------------------------------------------------------- physics recovery
+
+
+def _true_dynamics() -> tuple[np.ndarray, np.ndarray]:
+    from latentbench.envs.cartpole import PARAMS, linearize_upright
+
+    a, b_force = linearize_upright()
+    return a, b_force * PARAMS.force_mag
+
+
+@pytest.mark.parametrize("d", [4, 6])
+def test_physics_error_is_zero_for_the_true_dynamics_in_other_coordinates(d: int) -> None:
+    """z = M s (+ offset), s = W z + b with W = M^+: the true (A, B) written in z coordinates
+    reads back exactly through the probe, whatever the (injective) change of coordinates."""
+    from latentbench.envs.cartpole import PARAMS
+
+    rng = np.random.default_rng(d)
+    a, b = _true_dynamics()
+    m = rng.normal(size=(d, 4))  # injective: rank 4
+    w = np.linalg.pinv(m)  # (4, d), W M = I
+    a_z, b_z = m @ a @ w, m @ b
+    probe = M.Probe(np.vstack([w.T, rng.normal(size=(1, 4))]))  # linear part (d, 4) = W^T
+    learned = M.physics_coefficients(a_z, b_z, probe.linear, PARAMS.tau)
+    true = M.true_physics()
+    assert M.physics_error(learned, true) < 1e-9
+    assert true["phys_xacc_theta"] == pytest.approx(-0.717, abs=1e-3)
+    assert true["phys_thacc_theta"] == pytest.approx(15.78, abs=1e-2)
+    assert true["phys_xacc_u"] == pytest.approx(9.756, abs=1e-3)
+    assert true["phys_thacc_u"] == pytest.approx(-14.63, abs=1e-2)
+
+
+def test_physics_error_is_large_for_random_dynamics() -> None:
+    from latentbench.envs.cartpole import PARAMS
+
+    rng = np.random.default_rng(0)
+    probe_linear = rng.normal(size=(4, 4))
+    a, b = np.eye(4) + 0.05 * rng.normal(size=(4, 4)), 0.1 * rng.normal(size=(4, 1))
+    learned = M.physics_coefficients(a, b, probe_linear, PARAMS.tau)
+    assert M.physics_error(learned, M.true_physics()) > 0.5
+    with pytest.raises(UsageError):
+        M.physics_coefficients(np.eye(3), np.ones((3, 1)), probe_linear, PARAMS.tau)

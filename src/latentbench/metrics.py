@@ -534,6 +534,59 @@ def spectral_radius(a: np.ndarray) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(m))))
 
 
+#: (column, state row, source) of the four physics-recovery coefficients: the continuous-time
+#: rate of x_dot (row 1) or theta_dot (row 3) per rad of theta (A column 2) or per unit of u (B)
+PHYSICS_COLUMNS = (
+    ("phys_xacc_theta", 1, "theta"),
+    ("phys_thacc_theta", 3, "theta"),
+    ("phys_xacc_u", 1, "u"),
+    ("phys_thacc_u", 3, "u"),
+)
+
+
+def physics_coefficients(a: np.ndarray, b: np.ndarray, linear: np.ndarray, dt: float) -> dict:
+    """A method's latent dynamics (A, B) read in physical units through the probe.
+
+    With the probe's linear part W = `linear`^T (S x d), the one-step physical dynamics are
+    A_phys = W A W^+ and B_phys = W B (u = +-1, force +-force_mag newtons), and the four numbers
+    that define CartPole near upright are the continuous-time rates A_phys[1, 2] / dt,
+    A_phys[3, 2] / dt, B_phys[1] / dt and B_phys[3] / dt (DESIGN.md section 10).
+
+    Arguments:
+        a: (d, d) and b: (d, 1) the learned one-step dynamics z' = A z + B u.
+        linear: (d, S) the probe's linear part (`Probe.linear`), S = 4.
+        dt: seconds per step.
+
+    Returns:
+        {column: value} for the four `PHYSICS_COLUMNS`.
+    """
+    m_a, m_b = _array("a", a, 2), _array("b", np.asarray(b).reshape(len(a), -1), 2)
+    w = _array("linear", linear, 2).T
+    if m_a.shape != (w.shape[1], w.shape[1]) or m_b.shape[0] != w.shape[1]:
+        raise UsageError(f"a {m_a.shape}, b {m_b.shape} do not match the probe {w.shape}")
+    a_phys = w @ m_a @ np.linalg.pinv(w)
+    b_phys = w @ m_b[:, :1]
+    out = {}
+    for col, row, src in PHYSICS_COLUMNS:
+        out[col] = float((a_phys[row, 2] if src == "theta" else b_phys[row, 0]) / dt)
+    return out
+
+
+def true_physics() -> dict:
+    """The four coefficients of CartPole-v1 linearized at upright (`physics_coefficients` of
+    the true dynamics in state coordinates: d x_dot/dt = -0.717 theta + 9.756 u, d theta_dot/dt
+    = 15.78 theta - 14.63 u)."""
+    from latentbench.envs.cartpole import PARAMS, linearize_upright
+
+    a, b_force = linearize_upright()
+    return physics_coefficients(a, b_force * PARAMS.force_mag, np.eye(4), PARAMS.tau)
+
+
+def physics_error(learned: dict, true: dict) -> float:
+    """`phys_err`: the largest relative error |learned - true| / |true| of the four."""
+    return max(abs(learned[c] - true[c]) / abs(true[c]) for c, _, _ in PHYSICS_COLUMNS)
+
+
 def controllability_rank(a: np.ndarray, b: np.ndarray, *, tol: float | None = None) -> int:
     """Numerical rank of the controllability matrix `[B, AB, ..., A^(d-1) B]`.
 

@@ -69,7 +69,16 @@ METRIC_COLUMNS = [
     "ctrb_rank",
 ]
 #: method-specific but common columns placed right after the schema
-EXTRA_COLUMNS = ["run_seed", "particles", "ess_mean"]
+EXTRA_COLUMNS = [
+    "run_seed",
+    "particles",
+    "ess_mean",
+    "phys_xacc_theta",
+    "phys_thacc_theta",
+    "phys_xacc_u",
+    "phys_thacc_u",
+    "phys_err",
+]
 #: (column, header, format) of the headline table
 HEADLINE = [
     ("r2_x", "R2 x", "{:.3f}"),
@@ -130,7 +139,8 @@ def aggregate(df: pd.DataFrame) -> pd.DataFrame:
         one row per method label: method, method_label, p_* values, n_ok, n_failed, then
         `<metric>_mean` and `<metric>_std` columns.
     """
-    metric_cols = [c for c in METRIC_COLUMNS + ["ess_mean", "particles"] if c in df.columns]
+    extra = ["ess_mean", "particles"] + [c for c in EXTRA_COLUMNS if c.startswith("phys_")]
+    metric_cols = [c for c in METRIC_COLUMNS + extra if c in df.columns]
     params = [c for c in df.columns if c.startswith("p_")]
     out = []
     for (method, label), g in df.groupby(["method", "method_label"], sort=True):

@@ -360,8 +360,18 @@ def _run_estimator(
         a, b = (np.asarray(m, dtype=np.float64) for m in ab)
         out["spectral_radius"] = spectral_radius(a)
         out["ctrb_rank"] = controllability_rank(a, b)
+        out.update(_physics(a, b, probe))
     out.update(est.extra_columns())
     return out
+
+
+def _physics(a: np.ndarray, b: np.ndarray, probe: Any) -> dict[str, float]:
+    """The physics-recovery columns: (A, B) read through the probe against the true ones."""
+    from latentbench.envs.cartpole import PARAMS
+    from latentbench.metrics import physics_coefficients, physics_error, true_physics
+
+    learned = physics_coefficients(a, b, probe.linear, PARAMS.tau)
+    return {**learned, "phys_err": physics_error(learned, true_physics())}
 
 
 def store_run(row: dict[str, Any], traj: dict[str, Any], out_dir: str | Path) -> None:
