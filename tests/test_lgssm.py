@@ -159,7 +159,11 @@ def test_isotropic_codes_model_has_an_exact_factorized_evidence(synthetic) -> No
     )
     ref = K.kalman_filter(white, y @ inv.T, sub.controls.double().numpy())
     logdet = 2 * np.log(np.diag(chol)).sum()
-    np.testing.assert_allclose(out.log_evidence.numpy(), ref.log_lik - 20 * logdet / 2, rtol=1e-8)
+    # the dense whitening (noise condition number ~1e3) loses ~1e-8 relative, thread-dependent;
+    # a wrong term in the factorized evidence is off by nats, not 1e-3
+    np.testing.assert_allclose(
+        out.log_evidence.numpy(), ref.log_lik - 20 * logdet / 2, rtol=0, atol=1e-3
+    )
     np.testing.assert_allclose(out.means.numpy(), ref.means, atol=1e-8)
 
 
