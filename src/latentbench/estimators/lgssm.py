@@ -183,7 +183,7 @@ class LGSSMEstimator(Estimator):
         else:
             codes_ll = float(kalman.log_likelihood(self.dynamics, codes, u, lengths).sum())
             sq = float(((yn.astype(np.float64) - mean64) ** 2).sum() - (codes**2).sum())
-            self._train_ll = codes_ll + self._complement_ll(sq, n_frames)
+            self._train_ll = codes_ll + float(self._complement_ll(sq, n_frames))
 
     def _complement_ll(self, sq: float | np.ndarray, steps: int) -> float | np.ndarray:
         """Log-density of the PCA residuals (sum of squares sq over `steps` frames) under the
