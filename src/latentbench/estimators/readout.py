@@ -26,13 +26,15 @@ measured on the train frames it was fitted to would be overconfident on test).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
 import torch
 from torch import Tensor, nn
 
+from latentbench.checkpoint import Checkpoint
+from latentbench.config import option
 from latentbench.errors import UsageError, WorkError
 from latentbench.estimators.base import (
     Estimator,
@@ -41,11 +43,14 @@ from latentbench.estimators.base import (
     ParamSpec,
     ParamValue,
 )
+from latentbench.models.encoders import FrameEncoder
+from latentbench.torch_settings import seeded
+from latentbench.training import Generators, Trainer, fit
 
 if TYPE_CHECKING:
     from latentbench.data import SplitData
 
-__all__ = ["ReadoutEstimator", "ReadoutCNN", "CNNConfig", "frame_features", "fit_ridge"]
+__all__ = ["ReadoutEstimator", "readout_cnn", "CNNConfig", "frame_features", "fit_ridge"]
 
 _CHUNK = 2048
 
@@ -111,65 +116,67 @@ def fit_ridge(x: Tensor, y: Tensor, ridge: float) -> tuple[Tensor, Tensor]:
     return w, y_mean - x_mean @ w
 
 
-class ReadoutCNN(nn.Module):
-    """Three stride-2 convolutions (ELU) and an MLP: (B, G, H, W) -> (B, 4)."""
-
-    def __init__(self, in_channels: int, size: tuple[int, int], out: int = 4) -> None:
-        super().__init__()
-        self.conv = nn.Sequential(
-            nn.Conv2d(in_channels, 16, 4, 2, 1),
-            nn.ELU(),
-            nn.Conv2d(16, 32, 4, 2, 1),
-            nn.ELU(),
-            nn.Conv2d(32, 32, 4, 2, 1),
-            nn.ELU(),
-            nn.Flatten(),
-        )
-        with torch.no_grad():
-            flat = self.conv(torch.zeros(1, in_channels, *size)).shape[1]
-        self.head = nn.Sequential(nn.Linear(flat, 128), nn.ELU(), nn.Linear(128, out))
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.head(self.conv(x))
-
-
-@dataclass(frozen=True)
+@dataclass
 class CNNConfig:
-    """Training budget of the readout CNN."""
+    """Training budget of the readout CNN (the fields the shared loop reads, too)."""
 
-    epochs: int  #: passes over the train frames
-    max_steps: int  #: cap on gradient steps (0 = none)
-    lr: float  #: Adam learning rate
+    epochs: int = option(40, "passes over the train frames")
+    max_steps: int = option(6000, "cap on gradient steps (0 = none)")
+    lr: float = option(1e-3, "Adam learning rate")
+    batch: int = option(64, "frames per step")
+    seed: int = option(0, "seed of initialization and batch order")
+    grad_clip: float = option(0.0, "max gradient norm (0: none)")
+    max_bad_steps: int = option(20, "consecutive non-finite steps before the run stops")
 
 
-def _train_cnn(
-    model: nn.Module,
-    batches: Callable[[torch.Generator], Iterator[tuple[Tensor, Tensor]]],
-    cfg: CNNConfig,
-    device: torch.device,
-    generator: torch.Generator,
-) -> Iterator[float]:
-    """Adam on the MSE between model(x) and the standardized targets; yields each epoch's mean
-    loss. `batches(generator)` serves one shuffled epoch of (x, target) CPU batches.
-    Stops after cfg.epochs epochs or cfg.max_steps steps (a partial last epoch is yielded)."""
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    steps = 0
-    model.train()
-    for _ in range(cfg.epochs):
-        total, count = 0.0, 0
-        for x, target in batches(generator):
-            loss = nn.functional.mse_loss(model(x.to(device)), target.to(device))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(x)
-            count += len(x)
-            steps += 1
-            if cfg.max_steps and steps >= cfg.max_steps:
-                break
-        yield total / max(count, 1)
-        if cfg.max_steps and steps >= cfg.max_steps:
-            return
+def readout_cnn(in_channels: int, size: tuple[int, int]) -> nn.Module:
+    """The shared frame encoder as the readout CNN: three stride-2 4x4 convolutions (16, 32, 32
+    channels, ELU) and an MLP (128) to the 4 state dimensions: (B, G, H, W) -> (B, 4)."""
+    return FrameEncoder(
+        (in_channels, *size), 4, conv=(16, 32, 32), kernel=4, hidden=(128,), activation="elu"
+    )
+
+
+class _CNNTrainer(Trainer):
+    """The readout CNN's part of the shared training loop: MSE on standardized states."""
+
+    kind = "readout"
+    shared_generator = True  # one CPU stream for the batch order
+
+    def __init__(self, x: Tensor, target: Tensor, cfg: CNNConfig, device: torch.device) -> None:
+        self.x, self.target, self.config, self.device = x, target, cfg, device
+        self.noise_seed = self.data_seed = cfg.seed
+        self._steps = 0
+
+    def build(self, checkpoint: Checkpoint | None) -> None:
+        with seeded(self.config.seed):
+            self.model = readout_cnn(self.x.shape[1], tuple(self.x.shape[2:])).to(self.device)  # type: ignore[arg-type]
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.config.lr)
+
+    def steps_per_epoch(self) -> int:
+        return math.ceil(len(self.x) / self.config.batch)
+
+    def batches(self, epoch: int, gens: Generators) -> Iterator[tuple[Tensor, Tensor]]:
+        """One shuffled epoch of (x, target), stopping at `max_steps` steps in all."""
+        order = torch.randperm(len(self.x), generator=gens.data)
+        cap = self.config.max_steps
+        for a in range(0, len(self.x), self.config.batch):
+            if cap and self._steps >= cap:
+                return
+            self._steps += 1
+            idx = order[a : a + self.config.batch]
+            yield self.x[idx], self.target[idx]
+
+    def to_device(self, batch: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        return batch[0].to(self.device), batch[1].to(self.device)
+
+    def frames(self, batch: tuple[Tensor, Tensor]) -> int:
+        return len(batch[0])
+
+    def loss(
+        self, batch: tuple[Tensor, Tensor], *, epoch: int, frac: float, gens: Generators
+    ) -> tuple[Tensor, dict[str, float]]:
+        return nn.functional.mse_loss(self.model(batch[0]), batch[1]), {}
 
 
 class ReadoutEstimator(Estimator):
@@ -207,7 +214,7 @@ class ReadoutEstimator(Estimator):
         self._scale: Tensor | None = None  # (frames,) RMS of each feature group
         self._fit_shape = torch.Size(())  # (frames, C, H, W) of the fit features
         self._ridge: tuple[Tensor, Tensor] | None = None
-        self._cnn: ReadoutCNN | None = None
+        self._cnn: nn.Module | None = None
         self._target: tuple[Tensor, Tensor] | None = None  # state mean, std
         self._feat_mean: Tensor | None = None  # (frames, C) for the CNN input
         self.losses: list[float] = []
@@ -247,28 +254,19 @@ class ReadoutEstimator(Estimator):
         mean, std = states.mean(0), states.std(0).clamp_min(1e-8)
         self._target = (mean, std)
         target = ((states - mean) / std).float()
-        batch = int(self.hparams["batch"])
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            model = ReadoutCNN(g * c, (h, w)).to(self.device)
-        gen = torch.Generator().manual_seed(seed)
-
-        def batches(generator: torch.Generator) -> Iterator[tuple[Tensor, Tensor]]:
-            order = torch.randperm(f, generator=generator)
-            for a in range(0, f, batch):
-                idx = order[a : a + batch]
-                yield x[idx], target[idx]
-
         cfg = CNNConfig(
             epochs=int(self.hparams["epochs"]),
             max_steps=int(self.hparams["max_steps"]),
             lr=float(self.hparams["lr"]),
+            batch=int(self.hparams["batch"]),
+            seed=seed,
         )
-        self.losses = list(_train_cnn(model, batches, cfg, self.device, gen))
-        if not all(math.isfinite(v) for v in self.losses):
+        trainer = _CNNTrainer(x, target, cfg, self.device)
+        fit(trainer)
+        self.losses = [h["loss"] for h in trainer.history if "loss" in h]
+        if not self.losses or not all(math.isfinite(v) for v in self.losses):
             raise WorkError("readout CNN training diverged (non-finite loss)")
-        model.eval()
-        self._cnn = model
+        self._cnn = trainer.model
 
     def filter(self, obs: Observations, *, seed: int) -> FilterOutput:
         """Predicted states as the latent: means (N, T, 4) float64; nothing else.
