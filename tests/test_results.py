@@ -28,7 +28,7 @@ def test_there_are_committed_results() -> None:
     assert all(seeds == {0, 1, 2} for seeds in per_method), per_method
 
 
-@pytest.mark.parametrize("name", ["standard", "quick"])
+@pytest.mark.parametrize("name", ["standard", "standard-references", "quick"])
 def test_readme_shows_the_committed_tables(name: str) -> None:
     """The README's results tables are the committed summary.md tables, verbatim."""
     readme = (ROOT / "README.md").read_text()
