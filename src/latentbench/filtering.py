@@ -34,6 +34,8 @@ __all__ = [
     "InitialProposal",
     "LogLikelihood",
     "PFResult",
+    "PFStep",
+    "ParticleFilterStep",
     "particle_filter",
     "systematic_resample",
     "effective_sample_size",
@@ -392,28 +394,30 @@ def _run(
 ) -> PFResult:
     """The loop over time of `particle_filter` (arguments as there; N from ``controls``)."""
     n = controls.shape[0]
-    x, log_incr = _first_step(log_likelihood, initial, initial_proposal, n, m, controls.device)
-    log_w = torch.full((n, m), -math.log(m), dtype=log_incr.dtype, device=x.device)
-    log_evidence = torch.zeros(n, dtype=log_incr.dtype, device=x.device)
+    pf = ParticleFilterStep(
+        log_likelihood=log_likelihood,
+        transition=transition,
+        initial=initial,
+        n_traj=n,
+        n_particles=m,
+        device=controls.device,
+        proposal=proposal,
+        initial_proposal=initial_proposal,
+        ess_threshold=ess_threshold,
+        generator=generator,
+    )
     means, parts, weights, esss, flags = [], [], [], [], []
-    no_flag = torch.zeros(n, dtype=torch.bool, device=x.device)
     for t in range(n_steps):
+        step = pf.step(_control_before(controls, t) if t > 0 else None)
         if t > 0:
-            u_prev = _control_before(controls, t)
-            x, log_incr = _next_step(log_likelihood, transition, proposal, x, u_prev, t)
-        log_w, log_z = _combine_weights(log_w, log_incr)
-        log_evidence = log_evidence + log_z
-        ess = effective_sample_size(log_w.detach())
-        means.append(_weighted_mean(x, log_w))
-        esss.append(ess)
+            flags.append(step.resampled_before)
+        means.append(step.mean)
+        esss.append(step.ess)
         if keep_particles:
-            parts.append(x)
-            weights.append(log_w)
-        if t < n_steps - 1 and ess_threshold > 0.0:
-            x, log_w, flag = _resample(x, log_w, ess, ess_threshold, generator)
-        else:
-            flag = no_flag
-        flags.append(flag)
+            parts.append(step.particles)
+            weights.append(step.log_weights)
+    flags.append(torch.zeros(n, dtype=torch.bool, device=controls.device))  # never after the last
+    log_evidence = pf.log_evidence
     if not torch.isfinite(log_evidence).all():
         bad = torch.nonzero(~torch.isfinite(log_evidence)).flatten().tolist()
         raise WorkError(f"particle filter: non-finite log evidence for trajectories {bad[:10]}")
@@ -425,6 +429,100 @@ def _run(
         ess=torch.stack(esss, 1),
         resampled=torch.stack(flags, 1),
     )
+
+
+@dataclass
+class PFStep:
+    """One step of `ParticleFilterStep`: the posterior at step t.
+
+    Fields: particles (N, M, d) after the weight update, log_weights (N, M) normalized,
+    mean (N, d), ess (N,), resampled_before (N,) bool: whether the particles of step t-1 were
+    resampled before this step's propagation (all False at t = 0).
+    """
+
+    particles: Tensor
+    log_weights: Tensor
+    mean: Tensor
+    ess: Tensor
+    resampled_before: Tensor
+
+
+class ParticleFilterStep:
+    """The particle filter one observation at a time: the body of `particle_filter`'s loop.
+
+    `particle_filter` runs exactly this (so both give bit-identical numbers for the same model
+    objects and generator), and an online filter (`latentbench.online`) calls `step` once per
+    frame, not knowing how many frames will come. To allow that, the resampling decided by the
+    weights of step t-1 happens at the start of step t, just before the propagation: the same
+    draws from the generator in the same order as resampling at the end of step t-1, and none
+    after the last step. The log-likelihood callable is called as ``log_likelihood(x, t)`` for
+    the step being produced; an online caller points it at the newest frame before `step`.
+
+    Arguments: as `particle_filter`; n_traj N and the device of the particles given directly.
+    """
+
+    def __init__(
+        self,
+        *,
+        log_likelihood: LogLikelihood,
+        transition: Transition,
+        initial: Initial,
+        n_traj: int,
+        n_particles: int,
+        device: torch.device,
+        proposal: Proposal | None = None,
+        initial_proposal: InitialProposal | None = None,
+        ess_threshold: float = 0.5,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if n_particles < 1:
+            raise UsageError(f"n_particles must be at least 1, got {n_particles}")
+        if not 0.0 <= ess_threshold <= 1.0:
+            raise UsageError(f"ess_threshold must be in [0, 1], got {ess_threshold}")
+        self.log_likelihood, self.transition, self.initial = log_likelihood, transition, initial
+        self.proposal, self.initial_proposal = proposal, initial_proposal
+        self.n, self.m, self.device = n_traj, n_particles, device
+        self.ess_threshold, self.generator = ess_threshold, generator
+        self.t = 0
+        self._x: Tensor | None = None
+        self._log_w: Tensor | None = None
+        self._ess: Tensor | None = None
+        self.log_evidence: Tensor = torch.zeros(0)
+
+    def step(self, u_prev: Tensor | None) -> PFStep:
+        """Produce the posterior at the next step t (0 on the first call).
+
+        Arguments:
+            u_prev: the control applied after step t-1, (N, c); ignored (may be None) at t = 0.
+        """
+        t, n = self.t, self.n
+        resampled = torch.zeros(n, dtype=torch.bool, device=self.device)
+        if t == 0:
+            x, log_incr = _first_step(
+                self.log_likelihood, self.initial, self.initial_proposal, n, self.m, self.device
+            )
+            log_w = torch.full(
+                (n, self.m), -math.log(self.m), dtype=log_incr.dtype, device=x.device
+            )
+            self.log_evidence = torch.zeros(n, dtype=log_incr.dtype, device=x.device)
+        else:
+            if u_prev is None:
+                raise UsageError(f"particle filter step {t} needs the previous control")
+            assert self._x is not None and self._log_w is not None and self._ess is not None
+            x, log_w = self._x, self._log_w
+            if self.ess_threshold > 0.0:  # the resampling after step t-1, deferred to here
+                x, log_w, resampled = _resample(
+                    x, log_w, self._ess, self.ess_threshold, self.generator
+                )
+            x, log_incr = _next_step(
+                self.log_likelihood, self.transition, self.proposal, x, u_prev, t
+            )
+        log_w, log_z = _combine_weights(log_w, log_incr)
+        self.log_evidence = self.log_evidence + log_z
+        ess = effective_sample_size(log_w.detach())
+        self._x, self._log_w, self._ess = x, log_w, ess
+        self.t = t + 1
+        return PFStep(x, log_w, _weighted_mean(x, log_w), ess, resampled)
 
 
 def _gaussian_log_prob(diff: Tensor, chol: Tensor) -> Tensor:
