@@ -647,7 +647,7 @@ CHUNK_FLOATS = 2**25  #: at most this many decoder outputs (N_chunk * M * D) per
 
 
 def chunked_filter(
-    run: Callable[[Observations, torch.Generator], Any],
+    run: Callable[[Observations, torch.Generator, torch.Generator], Any],
     obs: Observations,
     *,
     particles: int,
@@ -655,11 +655,15 @@ def chunked_filter(
     device: torch.device,
     seed: int,
     rollout: Callable[[Tensor, Tensor], Tensor],
+    dequant_offset: int = 1_000_003,
 ) -> FilterOutput:
     """Filter (N, T) trajectories in chunks that bound memory; shared by NFPF and CNFPF.
 
     Arguments:
-        run: `(sub-batch Observations on device, generator) -> PFResult` kept with particles.
+        run: `(sub-batch Observations on device, generator, dequantization generator) ->
+            PFResult` kept with particles. The generator is seeded `seed`, the dequantization
+            one `seed + dequant_offset`, so the dequantization noise has a stream of its own
+            (an online filter, which cannot draw it for all frames first, draws the same).
         particles, n_dims: M and D = C*H*W, to size chunks (at most CHUNK_FLOATS outputs).
         rollout: noise-free dynamics for the `predict(k)` hook.
 
@@ -667,6 +671,7 @@ def chunked_filter(
         FilterOutput with means, particles, log_weights, log_evidence (nats), ess, predict.
     """
     gen = torch.Generator(device=device).manual_seed(seed)
+    dequant = torch.Generator(device=device).manual_seed(seed + dequant_offset)
     chunk = max(1, CHUNK_FLOATS // (particles * n_dims))
     parts = []
     for a in range(0, obs.n_traj, chunk):
@@ -674,7 +679,7 @@ def chunked_filter(
             images=obs.images[a : a + chunk].to(device),
             controls=obs.controls[a : a + chunk].to(device),
         )
-        parts.append(run(sub, gen))
+        parts.append(run(sub, gen, dequant))
     cat = {
         f: torch.cat([getattr(p, f) for p in parts]).cpu()
         for f in ("means", "particles", "log_weights", "log_evidence", "ess")

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import abc
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
@@ -23,6 +23,9 @@ import torch
 from latentbench.config import ParamSpec, ParamValue
 from latentbench.datatypes import FilterOutput, Observations, SplitData
 from latentbench.errors import UsageError
+
+if TYPE_CHECKING:
+    from latentbench.online import OnlineFilter
 
 __all__ = [
     "Observations",
@@ -81,6 +84,15 @@ class Estimator(abc.ABC):
 
     def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(A (d, d), B (d, 1)) of the learned linear dynamics, where the method has them."""
+        return None
+
+    def online(self, seed: int) -> OnlineFilter | None:
+        """The test-time filter one frame at a time (`latentbench.online.OnlineFilter`), for
+        the closed-loop control experiment; None (the default) where the method has none.
+
+        Stepping it through a recorded trajectory must give the means `filter(obs, seed=seed)`
+        gives for that trajectory. It receives true states only if `needs_states` is set.
+        """
         return None
 
     def extra_columns(self) -> dict[str, ParamValue]:

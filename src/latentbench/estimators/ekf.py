@@ -164,6 +164,26 @@ class EKFEstimator(Estimator):
         q = np.eye(4) * float(self.hparams["process_noise"]) ** 2
         return CartPoleEKF(h, r, q)
 
+    def start_filter(self, z0: np.ndarray) -> CartPoleEKF:
+        """A CartPoleEKF holding the posterior at t = 0 given the first measurement z0 (m,).
+
+        Under a flat prior on the measured dims: x0 = z0 there (variance = measurement noise),
+        0 elsewhere (variance init_std^2).
+        """
+        rows = list(_MEASURED[str(self.hparams["measure"])])
+        p0 = np.full(4, float(self.hparams["init_std"]) ** 2)
+        p0[rows] = self.measurement_std() ** 2
+        ekf = self.make_filter()
+        ekf.x = np.zeros((4, 1))
+        ekf.x[rows, 0] = z0
+        ekf.P = np.diag(p0)
+        return ekf
+
+    def online(self, seed: int) -> _EKFOnline:
+        """The EKF one step at a time on the true state it is given (`state=`), measured
+        with the noise `filter(seed)` draws: the same means, to the last digit."""
+        return _EKFOnline(self, seed)
+
     def filter(self, obs: Observations, *, seed: int) -> FilterOutput:
         """Measure the true states with noise (numpy Generator seeded by `seed`) and filter.
 
@@ -197,18 +217,10 @@ class EKFEstimator(Estimator):
             means (N, T, 4) and covariances (N, T, 4, 4).
         """
         n, t_total, _ = z.shape
-        rows = list(_MEASURED[str(self.hparams["measure"])])
         means = np.zeros((n, t_total, 4))
         covs = np.zeros((n, t_total, 4, 4))
-        p0 = np.full(4, float(self.hparams["init_std"]) ** 2)
-        p0[rows] = self.measurement_std() ** 2
         for i in range(n):
-            ekf = self.make_filter()
-            # The first measurement is the posterior at t = 0 under a flat prior on the
-            # measured dims: x0 = z0 there (variance = measurement noise), 0 elsewhere.
-            ekf.x = np.zeros((4, 1))
-            ekf.x[rows, 0] = z[i, 0]
-            ekf.P = np.diag(p0)
+            ekf = self.start_filter(z[i, 0])
             means[i, 0], covs[i, 0] = ekf.x[:, 0], ekf.P
             for t in range(1, t_total):
                 ekf.predict(controls[i, t - 1])
@@ -229,3 +241,33 @@ class EKFEstimator(Estimator):
         B (4, 1) = d step / d u = force_mag * d step / d force, at state 0 and u = 0."""
         a, b_force = cartpole.linearize_upright()
         return a, b_force * cartpole.PARAMS.force_mag
+
+
+class _EKFOnline:
+    """`EKFEstimator.online`: measure the given true state with noise, predict, update."""
+
+    def __init__(self, est: EKFEstimator, seed: int) -> None:
+        self.est, self.seed = est, seed
+        self.h = measurement_matrix(str(est.hparams["measure"]))
+        self.std = est.measurement_std()
+        self.reset()
+
+    def reset(self) -> None:
+        self.rng = np.random.default_rng(self.seed)  # the stream `filter(seed)` draws from
+        self.ekf: CartPoleEKF | None = None
+
+    def step(
+        self, image: Tensor, u_prev: float | None, *, state: np.ndarray | None = None
+    ) -> Tensor:
+        if state is None:
+            raise UsageError("method 'ekf' needs the true state (it is the oracle)")
+        s = np.asarray(state, dtype=np.float64).reshape(4)
+        z = s @ self.h.T + self.rng.standard_normal(self.h.shape[0]) * self.std
+        if self.ekf is None:
+            self.ekf = self.est.start_filter(z)
+        else:
+            if u_prev is None:
+                raise UsageError("the EKF needs the previous control after the first step")
+            self.ekf.predict(float(u_prev))
+            self.ekf.update_z(z.reshape(-1, 1))
+        return torch.from_numpy(self.ekf.x[:, 0].copy())

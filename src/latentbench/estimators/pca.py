@@ -290,6 +290,10 @@ class PCAEstimator(Estimator):
 
         return FilterOutput(means=means, predict=predict)
 
+    def online(self, seed: int) -> _PCAOnline:
+        """Project each frame as it comes (with stack = 2, [frame, previous frame])."""
+        return _PCAOnline(self)
+
     def _dynamics(self) -> tuple[Tensor, Tensor, Tensor]:
         if self._dyn is None:
             raise WorkError("method 'pca' used before fit")
@@ -303,3 +307,29 @@ class PCAEstimator(Estimator):
     def extra_columns(self) -> dict[str, ParamValue]:
         """pca_explained_var: fraction of the fit frames' variance the components keep."""
         return {"pca_explained_var": self._explained}
+
+
+class _PCAOnline:
+    """`PCAEstimator.online`: the scores of one frame (and its predecessor) at a time."""
+
+    def __init__(self, est: PCAEstimator) -> None:
+        self.est = est
+        self.stack = int(est.hparams["stack"]) == 2
+        self.reset()
+
+    def reset(self) -> None:
+        self.prev: Tensor | None = None
+
+    def step(self, image: Tensor, u_prev: float | None, *, state: object = None) -> Tensor:
+        mean, basis = self.est._mean, self.est._basis
+        if mean is None or basis is None:
+            raise WorkError("method 'pca' used before fit")
+        img = image.to(self.est.device)[None]
+        first = torch.zeros(1, dtype=torch.long)
+        if self.stack:  # [frame, predecessor]; the first frame is its own predecessor
+            pair = torch.cat((img, img if self.prev is None else self.prev))
+            self.prev = img
+            x = stacked_features(pair, first, torch.ones(1, dtype=torch.long))
+        else:
+            x = stacked_features(img, first, None)
+        return ((x - mean) @ basis)[0].cpu()

@@ -46,9 +46,24 @@ class CNFPFEstimator(NFPFEstimator):
         """NFPF's model inside CNFPF (the flow likelihood and the linear dynamics)."""
         return self._require().nfpf
 
-    def evidence(self, sub: Observations, gen: torch.Generator, particles: int) -> PFResult:
+    def evidence(
+        self,
+        sub: Observations,
+        gen: torch.Generator,
+        particles: int,
+        dequant: torch.Generator | None = None,
+    ) -> PFResult:
         """The PF with the learned proposal (or the prior) on one chunk, particles kept."""
         use = self.hparams["filter_proposal"] == "flow"
         return self._require().evidence(
-            sub, particles=particles, generator=gen, proposal=use, keep=True
-        )
+            sub, particles=particles, generator=gen, proposal=use, keep=True,
+            dequant_generator=dequant,
+        )  # fmt: skip
+
+    def online_parts(
+        self,
+    ) -> tuple[Callable[[torch.Generator], Any], Callable[[torch.Generator], Any]]:
+        """CNFPF's transition and, unless ``filter_proposal=prior``, its learned proposal."""
+        model = self._require()
+        use = self.hparams["filter_proposal"] == "flow"
+        return model.transition, (model.proposal_parts if use else lambda _g: None)

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from latentbench.datatypes import Observations
 from latentbench.filtering import PFResult
 from latentbench.methods.cnfpf.config import CNFPFConfig
-from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.methods.nfpf.model import FlowProposals, NFPFModel
 from latentbench.models.proposal import FlowDynamics, FlowProposal
 from latentbench.torch_settings import seeded
 
@@ -69,30 +69,39 @@ class CNFPFModel(nn.Module):
         proposal: bool = True,
         differentiable: bool = False,
         keep: bool = False,
+        dequant_generator: torch.Generator | None = None,
     ) -> PFResult:
         """Particle filter over obs (images (N, T, C, H, W) uint8, controls (N, T, 1)).
 
         The image flow and the encoder run once per frame. ``proposal=False`` is the bootstrap
         filter on the same model. Returns the `PFResult` (log_evidence (N,) in nats on [0, 1]^D).
+        ``dequant_generator``: the dequantization noise's own stream (None: ``generator``).
         """
-
-        def proposals(y: Tensor, transition: Any, initial: Any) -> tuple[Any, Any]:
-            v, _ = self.nfpf.flow.prescale.inverse(y.flatten(0, 1))
-            feats = self.proposal.embed(v.reshape(y.shape))
-            return self.proposal.filtering(
-                feats, transition, initial, centre=self.step_mean,
-                initial_centre=self.nfpf.dynamics.mu0, generator=generator,
-            )  # fmt: skip
-
         return self.nfpf.flow_filter(
             obs,
             particles=particles,
             generator=generator,
             transition=self.transition(generator),
-            proposals=proposals if proposal else None,
+            proposals=self.proposal_parts(generator) if proposal else None,
             differentiable=differentiable,
             keep=keep,
+            dequant_generator=dequant_generator,
         )
+
+    def proposal_parts(self, generator: torch.Generator | None) -> FlowProposals:
+        """The learned proposal: frame embeddings (`FlowProposal.embed`), then its objects."""
+
+        def embed(y: Tensor) -> Tensor:
+            v, _ = self.nfpf.flow.prescale.inverse(y.flatten(0, 1))
+            return self.proposal.embed(v.reshape(y.shape))
+
+        def make(feats: Tensor, transition: Any, initial: Any) -> tuple[Any, Any]:
+            return self.proposal.filtering(
+                feats, transition, initial, centre=self.step_mean,
+                initial_centre=self.nfpf.dynamics.mu0, generator=generator,
+            )  # fmt: skip
+
+        return FlowProposals(embed, make)
 
     def new_modules(self) -> list[nn.Module]:
         """The modules CNFPF adds to NFPF."""

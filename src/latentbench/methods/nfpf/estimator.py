@@ -20,8 +20,9 @@ from latentbench.errors import UsageError
 from latentbench.estimators.base import Estimator
 from latentbench.filtering import PFResult, chunked_filter
 from latentbench.methods.nfpf.config import NFPFConfig
-from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.methods.nfpf.model import DEQUANT_SEED_OFFSET, FlowOnline, NFPFModel
 from latentbench.methods.nfpf.train import load_nfpf, train_nfpf
+from latentbench.online import OnlineFilter
 from latentbench.torch_settings import flush_denormal
 
 __all__ = ["NFPFEstimator"]
@@ -84,11 +85,43 @@ class NFPFEstimator(Estimator):
         """The NFPF model whose flow and linear dynamics the filter uses."""
         return self._require()
 
-    def evidence(self, sub: Observations, gen: torch.Generator, particles: int) -> PFResult:
+    def evidence(
+        self,
+        sub: Observations,
+        gen: torch.Generator,
+        particles: int,
+        dequant: torch.Generator | None = None,
+    ) -> PFResult:
         """The test-time particle filter on one chunk, particles kept."""
         proposal = self.hparams["filter_proposal"] == "encoder"
         return self._require().evidence(
-            sub, particles=particles, generator=gen, keep=True, proposal=proposal
+            sub,
+            particles=particles,
+            generator=gen,
+            keep=True,
+            proposal=proposal,
+            dequant_generator=dequant,
+        )
+
+    def online_parts(
+        self,
+    ) -> tuple[Callable[[torch.Generator], Any], Callable[[torch.Generator], Any]]:
+        """(generator -> transition, generator -> FlowProposals or None) of the test filter."""
+        model = self.flow_model()
+        use = self.hparams["filter_proposal"] == "encoder"
+        return model.dynamics.transition, (model.proposal_parts if use else lambda _g: None)
+
+    def online(self, seed: int) -> OnlineFilter:
+        """The test-time particle filter one frame at a time: `filter`'s means on CPU."""
+        self._require().eval()
+        transition, proposals = self.online_parts()
+        return FlowOnline(
+            self.flow_model(),
+            particles=int(self.hparams["particles"]),
+            seed=seed,
+            device=self.device,
+            transition=transition,
+            proposals=proposals,
         )
 
     @torch.no_grad()
@@ -98,13 +131,14 @@ class NFPFEstimator(Estimator):
         m = int(self.hparams["particles"])
         with flush_denormal():
             return chunked_filter(
-                lambda sub, gen: self.evidence(sub, gen, m),
+                lambda sub, gen, dequant: self.evidence(sub, gen, m, dequant),
                 obs,
                 particles=m,
                 n_dims=self.flow_model().flow.n_dims,
                 device=self.device,
                 seed=seed,
                 rollout=model.rollout,
+                dequant_offset=DEQUANT_SEED_OFFSET,
             )
 
     def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray] | None:

@@ -13,19 +13,38 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from latentbench.datatypes import Observations
-from latentbench.filtering import particle_filter
+from latentbench.errors import UsageError
+from latentbench.filtering import ParticleFilterStep, particle_filter
 from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.models.dynamics import LinearDynamics
 from latentbench.models.encoders import FrameEncoder
 from latentbench.models.flow import ImageFlow, dequantize
 
-__all__ = ["NFPFModel"]
+__all__ = ["NFPFModel", "FlowProposals", "FlowOnline", "DEQUANT_SEED_OFFSET"]
+
+DEQUANT_SEED_OFFSET = 1_000_003  #: test-time dequantization stream: seed + this
+
+
+@dataclass
+class FlowProposals:
+    """A flow filter's proposal in two parts, so that it can also run one frame at a time.
+
+    Attributes:
+        embed: dequantized frames y (N, T, C, H, W) -> features (N, T, E), once per frame;
+            frame t's feature may use frames t and t - 1 only (y_{-1} stands for y_0).
+        make: (features (N, T', E), transition, initial) -> (proposal, initial proposal), the
+            objects `particle_filter` takes; step t reads features[:, t].
+    """
+
+    embed: Callable[[Tensor], Tensor]
+    make: Callable[[Tensor, Any, Any], tuple[Any, Any]]
 
 
 class _Proposal:
@@ -127,6 +146,7 @@ class NFPFModel(nn.Module):
         beta: float = 1.0,
         differentiable: bool = False,
         keep: bool = False,
+        dequant_generator: torch.Generator | None = None,
     ) -> Any:
         """Particle-filter estimate of log p(y_0:T-1 | u) (nats on [0, 1]^D).
 
@@ -134,6 +154,7 @@ class NFPFModel(nn.Module):
             obs: images (N, T, C, H, W) uint8 and controls (N, T, 1).
             particles: M. proposal: use the learned proposal (else bootstrap).
             beta: tempering of the Gaussian term. differentiable: keep the autograd graph.
+            dequant_generator: the dequantization noise's own stream (None: `generator`).
 
         Returns:
             the `PFResult` (log_evidence (N,), means (N, T, d), ...).
@@ -143,20 +164,31 @@ class NFPFModel(nn.Module):
             particles=particles,
             generator=generator,
             transition=self.dynamics.transition(generator),
-            proposals=(lambda y, _t, _i: self._proposals(y, generator)) if proposal else None,
+            proposals=self.proposal_parts(generator) if proposal else None,
             beta=beta,
             differentiable=differentiable,
             keep=keep,
+            dequant_generator=dequant_generator,
         )
 
-    def _proposals(self, y: Tensor, generator: torch.Generator) -> tuple[Any, Any]:
-        """The training proposal's (step, initial) objects on dequantized frames y."""
-        v = self.flow.prescale.inverse(y.flatten(0, 1))[0].reshape(y.shape)
-        if self.cfg.proposal_frames == 2:  # the frame difference carries the velocities
-            diff = torch.cat([torch.zeros_like(v[:, :1]), v[:, 1:] - v[:, :-1]], 1)
-            v = torch.cat([v, diff], 2)
-        feats = self.features(v.flatten(0, 1)).reshape(*y.shape[:2], -1)
-        return _Proposal(self, feats, generator), _InitialProposal(self, feats, generator)
+    def proposal_parts(self, generator: torch.Generator) -> FlowProposals:
+        """The training proposal: frame features, then its (step, initial) objects."""
+
+        def embed(y: Tensor) -> Tensor:
+            v = self.flow.prescale.inverse(y.flatten(0, 1))[0].reshape(y.shape)
+            if self.cfg.proposal_frames == 2:  # the frame difference carries the velocities
+                diff = torch.cat([torch.zeros_like(v[:, :1]), v[:, 1:] - v[:, :-1]], 1)
+                v = torch.cat([v, diff], 2)
+            return self.features(v.flatten(0, 1)).reshape(*y.shape[:2], -1)
+
+        def make(feats: Tensor, _transition: Any, _initial: Any) -> tuple[Any, Any]:
+            return _Proposal(self, feats, generator), _InitialProposal(self, feats, generator)
+
+        return FlowProposals(embed, make)
+
+    def frame_log_lik(self, z: Tensor, log_det: Tensor, x: Tensor, beta: float) -> Tensor:
+        """log p(y_t | x_t) from the encoded frame: z (N, D), log_det (N,), x (N, M, d)."""
+        return beta * self.flow.base.log_prob(z, x) + log_det[:, None]
 
     def flow_filter(
         self,
@@ -165,10 +197,11 @@ class NFPFModel(nn.Module):
         particles: int,
         generator: torch.Generator,
         transition: Any,
-        proposals: Callable[[Tensor, Any, Any], tuple[Any, Any]] | None = None,
+        proposals: FlowProposals | None = None,
         beta: float = 1.0,
         differentiable: bool = False,
         keep: bool = False,
+        dequant_generator: torch.Generator | None = None,
     ) -> Any:
         """The particle filter with this model's flow likelihood, run once per frame.
 
@@ -178,25 +211,26 @@ class NFPFModel(nn.Module):
         Arguments:
             obs: images (N, T, C, H, W) uint8 and controls (N, T, 1). particles: M.
             generator: dequantization and PF noise. transition: the filtering `Transition`.
-            proposals: `(y (N, T, C, H, W) dequantized, transition, initial) -> (proposal,
-                initial proposal)`, or None for the bootstrap filter.
+            proposals: the proposal's parts (`FlowProposals`), or None for the bootstrap filter.
             beta: tempering of the Gaussian term. differentiable: keep the autograd graph.
             keep: keep the particles and weights.
+            dequant_generator: where the dequantization noise comes from (None: `generator`,
+                drawn for all frames before the filter starts; the test-time filter gives it a
+                stream of its own, so that `FlowOnline`, one frame at a time, draws the same).
 
         Returns:
             the `PFResult` (log_evidence (N,) in nats on [0, 1]^D, means (N, T, d), ...).
         """
-        y = dequantize(obs.images, generator)
+        y = dequantize(obs.images, generator if dequant_generator is None else dequant_generator)
         z, log_det = self.encode_frames(y)
-        base = self.flow.base
 
         def log_lik(x: Tensor, t: int) -> Tensor:
-            return beta * base.log_prob(z[:, t], x) + log_det[:, t, None]
+            return self.frame_log_lik(z[:, t], log_det[:, t], x, beta)
 
         initial = self.dynamics.initial(generator)
         prop = init = None
         if proposals is not None:
-            prop, init = proposals(y, transition, initial)
+            prop, init = proposals.make(proposals.embed(y), transition, initial)
         return particle_filter(
             log_likelihood=log_lik,
             transition=transition,
@@ -210,3 +244,81 @@ class NFPFModel(nn.Module):
             differentiable=differentiable,
             keep_particles=keep,
         )
+
+
+class FlowOnline:
+    """The test-time flow particle filter one frame at a time (`latentbench.online`).
+
+    Each `step` dequantizes and encodes the new frame once (the flow runs once per frame), adds
+    its proposal feature where there is a proposal, and advances a `ParticleFilterStep` over M
+    particles: the same model objects and the same code as `flow_filter`. Random streams are
+    those of the estimator's `filter(seed)`: the PF generator seeded `seed`, the dequantization
+    noise its own generator seeded `seed + DEQUANT_SEED_OFFSET`. On the CPU, stepping through
+    one trajectory draws exactly what `filter` draws for it as a batch of one (torch.rand fills
+    a tensor element after element, so T draws of one frame equal one draw of T frames).
+
+    Arguments:
+        model: the NFPF model (flow and dynamics). particles: M. seed: as `filter`.
+        transition: generator -> the filtering `Transition`.
+        proposals: generator -> `FlowProposals`, or None for the bootstrap filter.
+    """
+
+    def __init__(
+        self,
+        model: NFPFModel,
+        *,
+        particles: int,
+        seed: int,
+        device: torch.device,
+        transition: Callable[[torch.Generator], Any],
+        proposals: Callable[[torch.Generator], FlowProposals | None],
+    ) -> None:
+        self.model, self.particles, self.seed, self.device = model, particles, seed, device
+        self._transition, self._proposals = transition, proposals
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the trajectory: afterwards the filter is as just after construction."""
+        gen = torch.Generator(device=self.device).manual_seed(self.seed)
+        self._dequant = torch.Generator(device=self.device).manual_seed(
+            self.seed + DEQUANT_SEED_OFFSET
+        )
+        self._trans = self._transition(gen)
+        self._initial = self.model.dynamics.initial(gen)
+        self._parts = self._proposals(gen)
+        self._z: Tensor | None = None
+        self._log_det: Tensor | None = None
+        self._prev: Tensor | None = None
+        self._feats: list[Tensor] = []
+        self._pf = ParticleFilterStep(
+            log_likelihood=self._log_lik,
+            transition=self._trans,
+            initial=self._initial,
+            n_traj=1,
+            n_particles=self.particles,
+            device=self.device,
+            generator=gen,
+        )
+
+    def _log_lik(self, x: Tensor, t: int) -> Tensor:
+        assert self._z is not None and self._log_det is not None
+        return self.model.frame_log_lik(self._z, self._log_det, x, 1.0)
+
+    @torch.no_grad()
+    def step(self, image: Tensor, u_prev: float | None, *, state: Any = None) -> Tensor:
+        """One frame (C, H, W) uint8 and the control before it -> posterior mean (d,)."""
+        y = dequantize(image[None, None].to(self.device), self._dequant)  # (1, 1, C, H, W)
+        z, log_det = self.model.encode_frames(y)
+        self._z, self._log_det = z[:, 0], log_det[:, 0]
+        if self._parts is not None:
+            window = y if self._prev is None else torch.cat([self._prev, y], 1)
+            self._feats.append(self._parts.embed(window)[:, -1:])
+            prop, init = self._parts.make(torch.cat(self._feats, 1), self._trans, self._initial)
+            self._pf.proposal, self._pf.initial_proposal = prop, init
+        self._prev = y
+        u = None
+        if self._pf.t > 0:
+            if u_prev is None:
+                raise UsageError("the flow filter needs the previous control after frame 0")
+            u = torch.tensor([[float(u_prev)]], dtype=torch.float32, device=self.device)
+        return self._pf.step(u).mean[0].cpu()

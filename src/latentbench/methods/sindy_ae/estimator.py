@@ -111,6 +111,12 @@ class SindyAEEstimator(Estimator):
 
         return FilterOutput(means=means, predict=predict)
 
+    def online(self, seed: int) -> _SindyOnline:
+        """Encode each frame as it comes (blended with the one-step prediction if smooth > 0)."""
+        if self.model is None:
+            raise WorkError("method 'sindy-ae' used before fit")
+        return _SindyOnline(self)
+
     def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(A, B) = (I + dt dF/dz, dt dF/du) of the sparse model at z = 0 (the train latents'
         mean, by the standardization) and u = 0; None before fit."""
@@ -133,3 +139,28 @@ class SindyAEEstimator(Estimator):
             return {}
         dyn = self._dynamics()
         return {"sindy_equations": "; ".join(dyn.equations()), "sindy_active_terms": dyn.n_active}
+
+
+class _SindyOnline:
+    """`SindyAEEstimator.online`: z_t = enc(y_t), or the smoothed blend of `filter`."""
+
+    def __init__(self, est: SindyAEEstimator) -> None:
+        self.est = est
+        self.smooth = float(est.hparams["smooth"])
+        self.reset()
+
+    def reset(self) -> None:
+        self.z: Tensor | None = None
+
+    @torch.no_grad()
+    def step(self, image: Tensor, u_prev: float | None, *, state: object = None) -> Tensor:
+        est = self.est
+        assert est.model is not None
+        z = est.model.ae.encode(image.to(est.device)[None, None].float() / 255)[:, 0]  # (1, d)
+        if self.smooth > 0 and self.z is not None:
+            if u_prev is None:
+                raise UsageError("sindy-ae with smooth > 0 needs the previous control")
+            u = torch.tensor([[float(u_prev)]], dtype=torch.float32, device=est.device)
+            z = (1 - self.smooth) * z + self.smooth * est._dynamics().step(self.z, u)
+        self.z = z
+        return z[0].cpu()

@@ -1,0 +1,76 @@
+"""The optional online filter of an estimator (DESIGN.md section 10, "Online filter").
+
+`Estimator.online(seed)` returns an `OnlineFilter`, or None for a method without one. The
+closed-loop control experiment (`latentbench.control`) feeds it one rendered frame and the
+previous control at a time and reads the posterior mean; stepping it through a recorded
+trajectory gives the means `filter(obs, seed=seed)` gives for that trajectory alone
+(`step_through`, checked for every built-in method by tests/test_control.py).
+
+Adding one to a method is a small class with `reset` and `step`, for instance for a method whose
+latent is a per-frame encoding:
+
+    class _Online:
+        def __init__(self, est): self.est = est
+        def reset(self) -> None: pass
+        def step(self, image, u_prev, *, state=None):
+            return self.est.encode(image[None])[0]
+
+    def online(self, seed): return _Online(self)
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from latentbench.datatypes import Observations
+from latentbench.errors import UsageError
+
+__all__ = ["OnlineFilter", "step_through"]
+
+
+@runtime_checkable
+class OnlineFilter(Protocol):
+    """A filter that takes one frame at a time (a method's test-time filter, online)."""
+
+    def reset(self) -> None:
+        """Forget the trajectory: the next `step` is frame 0 of a new one, and the filter
+        behaves as just after `Estimator.online(seed)` (the same random streams)."""
+        ...
+
+    def step(
+        self, image: Tensor, u_prev: float | None, *, state: np.ndarray | None = None
+    ) -> Tensor:
+        """Take frame t and return the posterior mean of z_t.
+
+        Arguments:
+            image: (C, H, W) uint8 frame t.
+            u_prev: the control u_{t-1} applied after frame t-1 (-1 or +1); None at t = 0.
+            state: the true (4,) state at t, given only to an estimator with
+                `needs_states = True` (the oracle); None otherwise.
+
+        Returns:
+            (d,) the filtered posterior mean E[z_t | y_0:t, u_0:t-1].
+        """
+        ...
+
+
+def step_through(online: OnlineFilter, obs: Observations, i: int = 0) -> Tensor:
+    """Reset `online` and step it through trajectory i of `obs`: the means (T, d).
+
+    The true states are passed only when `obs` has them (the harness strips them for every
+    estimator that does not need them).
+    """
+    if not 0 <= i < obs.n_traj:
+        raise UsageError(f"trajectory {i} out of range 0..{obs.n_traj - 1}")
+    online.reset()
+    states = None if obs.states is None else obs.states[i].detach().cpu().numpy()
+    means = []
+    for t in range(obs.n_steps):
+        u = None if t == 0 else float(obs.controls[i, t - 1, 0])
+        s = None if states is None else states[t]
+        means.append(torch.as_tensor(online.step(obs.images[i, t], u, state=s)))
+    return torch.stack(means)
