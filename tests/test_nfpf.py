@@ -14,7 +14,7 @@ from latentbench.errors import UsageError, WorkError
 from latentbench.estimators.base import Observations
 from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.methods.nfpf.estimator import NFPFEstimator
-from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.methods.nfpf.model import DEQUANT_SEED_OFFSET, NFPFModel
 from latentbench.methods.nfpf.train import NFPFTrainer, evidence_bpd, load_nfpf, train_nfpf
 from latentbench.models.flow import dequantize
 
@@ -110,7 +110,8 @@ def test_log_evidence_is_the_dequantized_density(trained: NFPFModel) -> None:
     """With one particle the PF evidence is exactly sum_t log p(y_t | x_t) on [0, 1]^D."""
     obs = _split(1, 6, length=10).segments(10)
     out = _estimator(trained, 1).filter(obs, seed=4)
-    y = dequantize(obs.images, torch.Generator().manual_seed(4))  # the filter's first draw
+    # the test-time filter's dequantization stream (its own, so an online filter draws the same)
+    y = dequantize(obs.images, torch.Generator().manual_seed(4 + DEQUANT_SEED_OFFSET))
     assert out.particles is not None and out.log_evidence is not None
     with torch.no_grad():
         terms = [trained.flow.log_prob(y[:, t], out.particles[:, t]) for t in range(10)]

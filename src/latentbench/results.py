@@ -67,9 +67,13 @@ METRIC_COLUMNS = [
     "pred_rmse_k25",
     "spectral_radius",
     "ctrb_rank",
+    "ctrl_steps_mean",
+    "ctrl_steps_min",
+    "ctrl_success",
+    "ctrl_ms_per_step",
 ]
 #: method-specific but common columns placed right after the schema
-EXTRA_COLUMNS = ["run_seed", "particles", "ess_mean"]
+EXTRA_COLUMNS = ["run_seed", "particles", "ess_mean", "ctrl_reason"]
 #: (column, header, format) of the headline table
 HEADLINE = [
     ("r2_x", "R2 x", "{:.3f}"),

@@ -73,6 +73,7 @@ class CompareContext:
     device: str = "cpu"
     torch_threads: int = 0  # torch threads in each run; 0 = leave torch's setting
     checkpoints: dict[str, str] = field(default_factory=dict)
+    control_episodes: int = 0  # closed-loop control episodes per run after scoring; 0 = off
 
 
 def run_seed(base_seed: int, label: str, checksum: str, replicate: int) -> int:
@@ -278,12 +279,29 @@ def _reason(exc: BaseException) -> str:
 
 
 def _run_body(
-    spec: RunSpec, ctx: CompareContext, row: dict[str, Any], traj: dict[str, Any]
+    spec: RunSpec,
+    ctx: CompareContext,
+    row: dict[str, Any],
+    traj: dict[str, Any],
+    keep: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     ds = _dataset(ctx)
     cls = get_class(spec.method)
-    with flush_denormal(cls.flush_denormal):  # for fit, filter and the scoring's predict hook
-        return _run_estimator(cls, spec, ctx, ds, row, traj)
+    with flush_denormal(cls.flush_denormal):  # for fit, filter, scoring and control
+        return _run_estimator(cls, spec, ctx, ds, row, traj, keep)
+
+
+def run_one(
+    spec: RunSpec, ctx: CompareContext, keep: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """One run in this process, raising on failure (`latentbench control`).
+
+    Returns the metric columns; `keep` (if given) receives the fitted "estimator" and
+    "probe", and its "record" (a `control.EpisodeRecord`) the first control episode.
+    """
+    row = base_row(spec, ctx)
+    with isolated(ctx.torch_threads):
+        return _run_body(spec, ctx, row, {}, keep)
 
 
 def _run_estimator(
@@ -293,6 +311,7 @@ def _run_estimator(
     ds: Any,
     row: dict[str, Any],
     traj: dict[str, Any],
+    keep: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     from latentbench.scoring import score, trajectory_for_plot
 
@@ -358,6 +377,22 @@ def _run_estimator(
         a, b = (np.asarray(m, dtype=np.float64) for m in ab)
         out["spectral_radius"] = spectral_radius(a)
         out["ctrb_rank"] = controllability_rank(a, b)
+    if ctx.control_episodes > 0:  # after scoring, with its probe; not part of filter timing
+        from latentbench.control import control_columns
+
+        record = None if keep is None else keep.get("record")
+        out.update(
+            control_columns(
+                est,
+                probe,
+                dict(ds.attrs),
+                episodes=ctx.control_episodes,
+                seed=spec.seed + 3,
+                record=record,
+            )
+        )
+    if keep is not None:
+        keep.update(estimator=est, probe=probe)
     out.update(est.extra_columns())
     return out
 
