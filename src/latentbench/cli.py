@@ -305,6 +305,14 @@ def compare(
     ] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Redo only missing runs.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Replace the folder's results.")] = False,
+    control: Annotated[
+        int | None,
+        typer.Option(
+            "--control",
+            help="Closed-loop control episodes per run after scoring (0: off).",
+            show_default="the preset's: quick 5, standard 20",
+        ),
+    ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress display.")] = False,
     wide: Annotated[bool, typer.Option("--wide", help=WIDE_HELP)] = False,
 ) -> None:
@@ -345,6 +353,7 @@ def compare(
         checkpoints=checkpoints,
         threads=threads,
         progress=not quiet,
+        control_episodes=control,
     )
     _print_summary(res.summary, folder=out, wide=wide)
     console.print(
@@ -356,6 +365,105 @@ def compare(
         for _, r in failed.iterrows():
             _error_line(f"run failed: {r['method_label']} seed {r['seed']}: {r['reason']}")
         raise typer.Exit(1)
+
+
+@app.command("control")
+def control_cmd(
+    method: Annotated[
+        str, typer.Option("--method", help=r"One run label: 'pca', 'nfpf\[particles=100]'.")
+    ],
+    data: Annotated[
+        Path | None,
+        typer.Option(
+            "--data",
+            help="Dataset file; the default is collected first if it does not exist.",
+            show_default="data/<preset>.h5",
+        ),
+    ] = None,
+    checkpoint: Annotated[
+        Path | None,
+        typer.Option("--checkpoint", help="Use a trained checkpoint instead of fitting."),
+    ] = None,
+    episodes: Annotated[
+        int | None,
+        typer.Option(
+            help="Closed-loop episodes.", show_default="the preset's: quick 5, standard 20"
+        ),
+    ] = None,
+    video: Annotated[
+        Path | None, typer.Option("--video", help="Write the first episode as an animated GIF.")
+    ] = None,
+    preset: Annotated[
+        str, typer.Option(help="quick or standard: evaluation settings and training budgets.")
+    ] = "quick",
+    seed: Annotated[int, typer.Option(help="Replicate seed (as compare --seeds).")] = 0,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    threads: Annotated[int, typer.Option(help="Torch threads (0: torch's default).")] = 0,
+) -> None:
+    """Fit (or load) one method, fit the probe as compare does, and run closed-loop episodes.
+
+    Prints the control columns, the probe's R2 and the random-action reference on the same
+    initial states; --video writes the first episode (true state, probed estimate in red).
+    """
+    import math
+
+    from latentbench.control import CTRL_COLUMNS, EpisodeRecord, random_episodes, write_gif
+    from latentbench.data import load_dataset
+    from latentbench.defaults import ensure_dataset
+    from latentbench.presets import get_preset
+    from latentbench.registry import parse_methods
+    from latentbench.runner import CompareContext, build_grid, run_one
+
+    p = get_preset(preset)
+    check_device(device)
+    specs = parse_methods(method)
+    if len(specs) != 1:
+        raise UsageError(f"--method takes one run label, got {len(specs)}: {method!r}")
+    n = p.compare.control_episodes if episodes is None else episodes
+    if n < 1:
+        raise UsageError(f"--episodes must be at least 1, got {n}")
+    if checkpoint is not None and not checkpoint.is_file():
+        raise UsageError(f"--checkpoint: no such file {checkpoint}")
+    if data is None:
+        data = ensure_dataset(data, say=_say, preset=p.name)
+        _say_defaults("control", f"--data {data} --method {method} --episodes {n}")
+    ds = load_dataset(data)
+    spec = build_grid(specs, [seed], ds.checksum, p.compare.method_params)[0]
+    ctx = CompareContext(
+        dataset_path=str(Path(data).resolve()),
+        dataset_checksum=ds.checksum,
+        out_dir="",
+        eval_length=p.compare.eval_length,
+        burn_in=p.compare.burn_in,
+        probe_segments=p.compare.probe_segments,
+        device=device,
+        torch_threads=threads,
+        checkpoints={} if checkpoint is None else {spec.method: str(checkpoint.resolve())},
+        control_episodes=n,
+    )
+    keep: dict[str, Any] = {"record": EpisodeRecord()}
+    row = run_one(spec, ctx, keep)
+    if row.get("status") == "skipped":
+        raise UsageError(f"{spec.label} declines this dataset: {row.get('reason')}")
+
+    def fmt(v: Any) -> str:
+        return "nan" if isinstance(v, float) and math.isnan(v) else f"{v:.4g}"
+
+    _say(f"{spec.label} on {data}, {n} episodes (seed {seed}, run seed {spec.seed})")
+    _say("probe R2 (test): " + ", ".join(
+        f"{k[3:]} {fmt(row[k])}" for k in ("r2_x", "r2_x_dot", "r2_theta", "r2_theta_dot")
+    ))  # fmt: skip
+    _say("  ".join(f"{c} {fmt(row[c])}" for c in CTRL_COLUMNS))
+    if row.get("ctrl_reason"):
+        _say(f"ctrl_reason: {row['ctrl_reason']}")
+    ref = random_episodes(n, spec.seed + 3)
+    _say(f"random actions on the same initial states: mean {ref.mean():.1f} steps, min {ref.min()}")
+    if video is not None:
+        record = keep["record"]
+        if not record.states:
+            raise UsageError(f"no episode to write to {video}: {row.get('ctrl_reason')}")
+        frames = write_gif(record, dict(ds.attrs), video)
+        _say(f"wrote {video} ({frames} frames)")
 
 
 @app.command()

@@ -43,7 +43,12 @@ class CompareOutcome:
 
 
 def _manifest(
-    checksum: str, runs: list[RunSpec], preset: Preset, device: str, checkpoints: dict[str, str]
+    checksum: str,
+    runs: list[RunSpec],
+    preset: Preset,
+    device: str,
+    checkpoints: dict[str, str],
+    control_episodes: int,
 ) -> dict[str, Any]:
     """What makes two compares the same experiment (so --resume may mix their runs)."""
     return {
@@ -53,6 +58,7 @@ def _manifest(
         "preset": preset.name,
         "eval_length": preset.compare.eval_length,
         "burn_in": preset.compare.burn_in,
+        "control_episodes": control_episodes,
         "runs": sorted(r.run_id for r in runs),
     }
 
@@ -116,17 +122,22 @@ def run_compare(
     checkpoints: dict[str, str] | None = None,
     threads: int | None = None,
     progress: bool = True,
+    control_episodes: int | None = None,
 ) -> CompareOutcome:
     """Run the grid methods x seeds on `data` into `out` (see module docstring).
 
     `threads` is torch's thread count in each run (default: the cores divided by `jobs`).
     Torch's CPU kernels split reductions by thread count, so metrics agree bit for bit across
     backends when `threads` is the same, and to float rounding otherwise.
+    `control_episodes` closed-loop episodes per run (None: the preset's; 0: no control).
     """
     from latentbench.data import load_dataset
 
     if jobs < 1:
         raise UsageError(f"--jobs must be at least 1, got {jobs}")
+    control = preset.compare.control_episodes if control_episodes is None else control_episodes
+    if control < 0:
+        raise UsageError(f"--control must be 0 or more episodes, got {control}")
     if threads is not None and threads < 1:
         raise UsageError(f"--threads must be at least 1, got {threads}")
     if out.exists() and not out.is_dir():
@@ -152,7 +163,7 @@ def run_compare(
                 f"{data}: the {split} split has no episode of at least "
                 f"{preset.compare.eval_length} frames (the preset's eval_length)"
             )
-    manifest = _manifest(ds.checksum, runs, preset, device, dict(checkpoints or {}))
+    manifest = _manifest(ds.checksum, runs, preset, device, dict(checkpoints or {}), control)
     _prepare_out(out, manifest, resume=resume, force=force)
     stored: dict[str, dict[str, Any]] = {}
     for r in runs:
@@ -172,6 +183,7 @@ def run_compare(
         # remote workers: one thread per task unless told, the local core count means nothing
         torch_threads=threads or (1 if remote else threads_per_job(jobs)),
         checkpoints=dict(checkpoints or {}),
+        control_episodes=control,
     )
     del ds
     with _GridProgress(len(runs), len(stored), enabled=progress) as bar:

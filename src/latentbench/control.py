@@ -27,6 +27,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -50,6 +51,7 @@ __all__ = [
     "random_episodes",
     "control_columns",
     "EpisodeRecord",
+    "write_gif",
 ]
 
 CTRL_COLUMNS = ("ctrl_steps_mean", "ctrl_steps_min", "ctrl_success", "ctrl_ms_per_step")
@@ -270,3 +272,45 @@ def control_columns(
         row.update({c: math.nan for c in CTRL_COLUMNS})
         row["ctrl_reason"] = reason[:300]
     return row
+
+
+def write_gif(
+    record: EpisodeRecord,
+    attrs: dict[str, Any],
+    path: str | Path,
+    *,
+    size: int = 128,
+    fps: int = 50,
+) -> int:
+    """Write the recorded episode as an animated GIF; return the number of frames.
+
+    Each frame is the true state in the dataset's view at `size` pixels, with the probed
+    filtered estimate drawn over it as a faint ghost (a blend of the two renderings).
+    """
+    from PIL import Image
+
+    from latentbench.render import render
+
+    if not record.states:
+        raise ControlError("no recorded episode to write")
+    view = attrs.get("view", "crop")
+    kw: dict[str, Any] = {
+        "image_size": size,
+        "channels": 3,
+        "view": view.get("name", "crop") if isinstance(view, dict) else str(view),
+    }
+    true = render(np.stack(record.states), renderer=str(attrs.get("renderer", "raster")), **kw)
+    probed = np.stack(record.probed).astype(np.float64)
+    shown = np.isfinite(probed).all(1) & (np.abs(probed[:, 0]) < 10) & (np.abs(probed[:, 2]) < 10)
+    ghost = np.full_like(true, 255)
+    if shown.any():
+        ghost[shown] = render(probed[shown], **kw)
+    img = true.astype(np.float32)
+    dark = (255.0 - ghost.astype(np.float32).mean(-1, keepdims=True)) / 255.0
+    tint = np.array([255.0, 80.0, 80.0], dtype=np.float32)  # the estimate in red
+    img = img * (1 - 0.45 * dark) + tint * 0.45 * dark
+    frames = [Image.fromarray(f) for f in np.clip(img, 0, 255).astype(np.uint8)]
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(out, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
+    return len(frames)

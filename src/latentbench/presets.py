@@ -63,6 +63,8 @@ class CompareConfig:
     eval_length: int = 50  #: test trajectories are non-overlapping segments of this many frames
     burn_in: int = 5  #: first steps of each trajectory left out of probe fitting and scoring
     probe_segments: int = 40  #: at most this many train segments are filtered to fit the probe
+    #: closed-loop control episodes per run (`latentbench.control`; `compare --control` overrides)
+    control_episodes: int = 5
     #: per-method parameter defaults on this preset (flags and --methods override them)
     method_params: dict[str, dict[str, Any]] = field(default_factory=dict)
 
@@ -91,6 +93,7 @@ PRESETS: dict[str, Preset] = {
         compare=CompareConfig(
             eval_length=100,
             probe_segments=60,
+            control_episodes=20,
             # training budgets sized for the 2-hour standard run (about 15-20 min per seed)
             method_params={
                 "nfpf": {"epochs": 16, "flow_warmup": 6, "beta_epochs": 3},

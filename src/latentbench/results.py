@@ -86,6 +86,7 @@ HEADLINE = [
     ("bpd", "bits/dim", "{:.3f}"),
     ("pred_rmse_k10", "pred k10", "{:.3f}"),
     ("ess_mean", "ESS", "{:.1f}"),
+    ("ctrl_steps_mean", "ctrl steps", "{:.0f}"),
     ("fit_s", "fit s", "{:.1f}"),
     ("filter_ms_per_step", "ms/step", "{:.2f}"),
 ]
