@@ -22,6 +22,7 @@ VOLATILE = {
     "run_date",
     "fit_s",
     "filter_ms_per_step",
+    "ctrl_ms_per_step",
     "peak_mem_mb",
     "git_dirty",
     "git_commit",

@@ -3,10 +3,21 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 import torch
 
+from latentbench.control import (
+    CTRL_COLUMNS,
+    control_columns,
+    design_lqr,
+    random_episodes,
+    run_episodes,
+)
 from latentbench.datatypes import Observations, SplitData
 from latentbench.estimators.ekf import EKFEstimator
 from latentbench.estimators.pca import PCAEstimator
@@ -19,6 +30,7 @@ from latentbench.methods.nfpf.model import NFPFModel
 from latentbench.methods.sindy_ae.config import SindyAEConfig
 from latentbench.methods.sindy_ae.estimator import SindyAEEstimator
 from latentbench.methods.sindy_ae.model import SindyAE
+from latentbench.metrics import Probe
 from latentbench.online import OnlineFilter, step_through
 from latentbench.torch_settings import flush_denormal
 
@@ -120,3 +132,112 @@ def test_cnfpf_online_equals_filter(proposal: str) -> None:
     est.model = CNFPFModel(cfg, _nfpf_model()).eval()
     with flush_denormal():
         _check_online(est, _split(2, 7).segments(30).without_states())
+
+
+# --- the closed-loop control experiment ------------------------------------------------------
+
+ATTRS = {"image_size": 32, "channels": 1, "renderer": "raster", "view": {"name": "crop"}}
+
+
+def _identity_probe() -> Probe:
+    return Probe(np.vstack([np.eye(4), np.zeros((1, 4))]))
+
+
+def test_ekf_oracle_balances_the_pole() -> None:
+    """The oracle's own filter on the noisy true state, LQR on the true linearisation."""
+    est = EKFEstimator()
+    lqr = design_lqr(*est.dynamics_matrices(), _identity_probe())
+    row = run_episodes(est, lqr, ATTRS, episodes=3, seed=0)
+    assert row["ctrl_steps_mean"] >= 450
+    assert 0.0 <= row["ctrl_success"] <= 1.0 and row["ctrl_steps_min"] <= row["ctrl_steps_mean"]
+    assert row["ctrl_ms_per_step"] > 0
+
+
+def test_latent_lqr_pulls_the_cost_back_through_the_probe() -> None:
+    """A latent that is the state scaled and shifted gives the physical LQR's pushes."""
+    from latentbench.policies import lqr_gain
+
+    a, b = EKFEstimator().dynamics_matrices()
+    scale, shift = np.diag([2.0, 0.5, 4.0, 1.0]), np.array([0.1, -0.2, 0.3, 0.0])
+    # z = S x + c  =>  x = S^-1 (z - c): probe linear (d, S) = S^-T, bias = -S^-1 c
+    inv = np.linalg.inv(scale)
+    probe = Probe(np.vstack([inv.T, -(inv @ shift)[None]]))
+    lqr = design_lqr(scale @ a @ inv, scale @ b, probe)
+    np.testing.assert_allclose(lqr.z_star, shift, atol=1e-12)
+    k_phys = lqr_gain()[0]  # per newton, on the physical state
+    rng = np.random.default_rng(0)
+    for x in rng.normal(scale=0.05, size=(20, 4)):
+        want = -k_phys @ x
+        assert lqr.action(scale @ x + shift) == (1 if want > 0 else 0)
+
+
+def test_unstabilizable_model_gives_nan_and_a_reason() -> None:
+    class Unstable(EKFEstimator):
+        def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+            return 1.5 * np.eye(4), np.zeros((4, 1))  # unstable and uncontrollable
+
+    row = control_columns(Unstable(), _identity_probe(), ATTRS, episodes=2, seed=0)
+    assert all(math.isnan(row[c]) for c in CTRL_COLUMNS)
+    assert "LQR" in row["ctrl_reason"]
+
+
+def test_methods_without_dynamics_or_online_filter_get_a_reason() -> None:
+    class NoDynamics(EKFEstimator):
+        def dynamics_matrices(self) -> None:  # type: ignore[override]
+            return None
+
+    class NoOnline(EKFEstimator):
+        def online(self, seed: int) -> None:  # type: ignore[override]
+            return None
+
+    for cls, needle in ((NoDynamics, "no linear dynamics"), (NoOnline, "no online filter")):
+        row = control_columns(cls(), _identity_probe(), ATTRS, episodes=1, seed=0)
+        assert math.isnan(row["ctrl_steps_mean"]) and needle in row["ctrl_reason"]
+
+
+def test_random_reference_is_about_22_steps() -> None:
+    steps = random_episodes(100, 0)
+    assert steps.shape == (100,) and 15 <= steps.mean() <= 30
+
+
+def test_compare_control_columns(tmp_path: Path, tiny_dataset: Path) -> None:
+    from latentbench.compare import run_compare
+    from latentbench.presets import PRESETS
+    from latentbench.registry import parse_methods
+
+    def compare(out: Path, control: int) -> pd.DataFrame:
+        run_compare(
+            data=tiny_dataset,
+            specs=parse_methods("ekf,pca"),
+            seeds=[0],
+            out=out,
+            preset=PRESETS["quick"],
+            progress=False,
+            control_episodes=control,
+        )
+        return pd.read_csv(out / "runs.csv").set_index("method")
+
+    df = compare(tmp_path / "on", 2)
+    assert (df["status"] == "ok").all()
+    assert df.loc["ekf", "ctrl_steps_mean"] >= 450
+    assert df.loc["pca", "ctrl_steps_mean"] >= 1 or isinstance(df.loc["pca", "ctrl_reason"], str)
+    off = compare(tmp_path / "off", 0)
+    assert off[list(CTRL_COLUMNS)].isna().all().all()
+
+
+def test_control_command_writes_a_gif(tmp_path: Path, tiny_dataset: Path) -> None:
+    import subprocess
+    import sys
+
+    from PIL import Image
+
+    gif = tmp_path / "ekf.gif"
+    res = subprocess.run(
+        [sys.executable, "-m", "latentbench", "control", "--data", str(tiny_dataset),
+         "--method", "ekf", "--episodes", "1", "--video", str(gif)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "ctrl_steps_mean 500" in res.stdout and "random actions" in res.stdout
+    with Image.open(gif) as im:
+        assert im.n_frames == 500
