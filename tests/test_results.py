@@ -13,7 +13,14 @@ import pandas as pd
 import pytest
 
 from latentbench.compare import report
-from latentbench.results import ID_COLUMNS, METRIC_COLUMNS, TAIL_ID, aggregate, markdown_table
+from latentbench.results import (
+    ID_COLUMNS,
+    LATER_COLUMNS,
+    METRIC_COLUMNS,
+    TAIL_ID,
+    aggregate,
+    markdown_table,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 PUBLISHED = ROOT / "results" / "published"
@@ -44,7 +51,9 @@ def test_committed_csv_matches_schema(folder: Path) -> None:
     cols = list(df.columns)
     assert cols[: len(ID_COLUMNS)] == ID_COLUMNS
     i = cols.index("seed")
-    assert cols[i : i + len(TAIL_ID) + len(METRIC_COLUMNS)] == TAIL_ID + METRIC_COLUMNS
+    # results published before the control experiment have no LATER_COLUMNS (read as NaN)
+    metrics = [c for c in METRIC_COLUMNS if c in cols or c not in LATER_COLUMNS]
+    assert cols[i : i + len(TAIL_ID) + len(metrics)] == TAIL_ID + metrics
     assert all(c.startswith("p_") for c in cols[len(ID_COLUMNS) : i])
     assert set(df["status"]) <= {"ok", "error", "skipped"}
     assert df["run_id"].is_unique

@@ -72,6 +72,9 @@ METRIC_COLUMNS = [
     "ctrl_success",
     "ctrl_ms_per_step",
 ]
+#: metric columns added after the first published results (the control experiment, issue 17);
+#: `read_runs_csv` accepts an older CSV without them (its tables then have no such column)
+LATER_COLUMNS = ["ctrl_steps_mean", "ctrl_steps_min", "ctrl_success", "ctrl_ms_per_step"]
 #: method-specific but common columns placed right after the schema
 EXTRA_COLUMNS = ["run_seed", "particles", "ess_mean", "ctrl_reason"]
 #: (column, header, format) of the headline table
@@ -122,7 +125,8 @@ def read_runs_csv(path: Path) -> pd.DataFrame:
         df = pd.read_csv(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise UsageError(f"{path}: not a readable CSV ({str(exc).splitlines()[0]})") from None
-    missing = [c for c in ID_COLUMNS + TAIL_ID + METRIC_COLUMNS if c not in df.columns]
+    required = [c for c in ID_COLUMNS + TAIL_ID + METRIC_COLUMNS if c not in LATER_COLUMNS]
+    missing = [c for c in required if c not in df.columns]
     if missing:
         raise UsageError(f"{path}: not a latentbench runs CSV (missing {', '.join(missing[:5])})")
     return df
