@@ -67,7 +67,14 @@ METRIC_COLUMNS = [
     "pred_rmse_k25",
     "spectral_radius",
     "ctrb_rank",
+    "ctrl_steps_mean",
+    "ctrl_steps_min",
+    "ctrl_success",
+    "ctrl_ms_per_step",
 ]
+#: metric columns added after the first published results (the control experiment, issue 17);
+#: `read_runs_csv` accepts an older CSV without them (its tables then have no such column)
+LATER_COLUMNS = ["ctrl_steps_mean", "ctrl_steps_min", "ctrl_success", "ctrl_ms_per_step"]
 #: method-specific but common columns placed right after the schema
 EXTRA_COLUMNS = [
     "run_seed",
@@ -78,6 +85,7 @@ EXTRA_COLUMNS = [
     "phys_xacc_u",
     "phys_thacc_u",
     "phys_err",
+    "ctrl_reason",
 ]
 #: (column, header, format) of the headline table
 HEADLINE = [
@@ -91,6 +99,7 @@ HEADLINE = [
     ("bpd", "bits/dim", "{:.3f}"),
     ("pred_rmse_k10", "pred k10", "{:.3f}"),
     ("ess_mean", "ESS", "{:.1f}"),
+    ("ctrl_steps_mean", "ctrl steps", "{:.0f}"),
     ("fit_s", "fit s", "{:.1f}"),
     ("filter_ms_per_step", "ms/step", "{:.2f}"),
 ]
@@ -126,7 +135,8 @@ def read_runs_csv(path: Path) -> pd.DataFrame:
         df = pd.read_csv(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise UsageError(f"{path}: not a readable CSV ({str(exc).splitlines()[0]})") from None
-    missing = [c for c in ID_COLUMNS + TAIL_ID + METRIC_COLUMNS if c not in df.columns]
+    required = [c for c in ID_COLUMNS + TAIL_ID + METRIC_COLUMNS if c not in LATER_COLUMNS]
+    missing = [c for c in required if c not in df.columns]
     if missing:
         raise UsageError(f"{path}: not a latentbench runs CSV (missing {', '.join(missing[:5])})")
     return df
