@@ -43,6 +43,7 @@ BUILTIN: dict[str, str] = {
     "nfpf": "latentbench.methods.nfpf.estimator:NFPFEstimator",
     "sindy-ae": "latentbench.methods.sindy_ae.estimator:SindyAEEstimator",
     "cnfpf": "latentbench.methods.cnfpf.estimator:CNFPFEstimator",
+    "ae-kf": "latentbench.methods.ae_kf.estimator:AEKFEstimator",
 }
 
 

@@ -51,6 +51,10 @@ TRAINERS: dict[str, TrainerEntry] = {
         "latentbench.methods.cnfpf.config:CNFPFConfig",
         "latentbench.methods.cnfpf.train:train_cnfpf",
     ),
+    "ae-kf": TrainerEntry(
+        "latentbench.methods.ae_kf.config:AEKFConfig",
+        "latentbench.methods.ae_kf.train:train_ae_kf",
+    ),
 }
 _TYPES: dict[Any, type] = {"int": int, "float": float, "str": str, "bool": bool}
 

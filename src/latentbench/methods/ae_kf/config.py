@@ -1,0 +1,57 @@
+"""Settings of the autoencoder + Kalman filter (`ae-kf`): one default and one help per field."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from latentbench.config import check_choices, option
+from latentbench.errors import UsageError
+
+__all__ = ["AEKFConfig"]
+
+
+@dataclass
+class AEKFConfig:
+    """Settings of the autoencoder, its training and the state-space model on its codes
+    (`latentbench train ae-kf`)."""
+
+    code_dim: int = option(2, "size of the code a_t (the latent state is 2 * code_dim)")
+    frames: int = option(1, "encoder input: 1 frame, or 2 (frame t and its difference)", (1, 2))
+    enc_width: int = option(32, "channels of the encoder's stride-2 convolutions (x1, x1, x2)")
+    dec_channels: int = option(32, "channels of the broadcast decoder's convolutions")
+    dec_layers: int = option(4, "3x3 convolutions of the broadcast decoder")
+    pixel_eps: float = option(0.05, "pixels are standardized by (x - mean) / (std + this)")
+    batch: int = option(128, "frames per step")
+    epochs: int = option(12, "passes over the train frames")
+    lr: float = option(1e-3, "Adam learning rate")
+    em_iters: int = option(40, "EM iterations of the state-space model on the codes")
+    r_floor: float = option(1e-4, "floor of the code noise variances (codes have unit variance)")
+    grad_clip: float = option(0.0, "max gradient norm (0: no clipping)")
+    max_bad_steps: int = option(20, "consecutive non-finite steps before the run stops")
+    seed: int = option(0, "seed of the initialization and batch order")
+
+    def validate(self) -> None:
+        """Raise UsageError naming the first impossible setting."""
+        check_choices(self, "ae-kf")
+        for name in (
+            "code_dim",
+            "enc_width",
+            "dec_channels",
+            "dec_layers",
+            "batch",
+            "epochs",
+            "max_bad_steps",
+        ):
+            if getattr(self, name) < 1:
+                raise UsageError(
+                    f"ae-kf: --{name.replace('_', '-')} must be positive, got {getattr(self, name)}"
+                )
+        if self.em_iters < 0:
+            raise UsageError(f"ae-kf: --em-iters must be >= 0, got {self.em_iters}")
+        for name in ("lr", "pixel_eps", "r_floor"):
+            if not getattr(self, name) > 0:
+                raise UsageError(
+                    f"ae-kf: --{name.replace('_', '-')} must be positive, got {getattr(self, name)}"
+                )
+        if self.grad_clip < 0:
+            raise UsageError(f"ae-kf: --grad-clip must be >= 0, got {self.grad_clip}")

@@ -1,0 +1,127 @@
+"""The ae-kf model: a frame encoder to a code a_t, a spatial broadcast decoder of the code, and
+the linear-Gaussian state-space model of the codes (its parameters are float64 buffers, so they
+travel in the checkpoint's tensors with the weights).
+
+Pixels are standardized by fixed per-pixel statistics of the train frames, (x - mean) /
+(std + pixel_eps) (buffers `pix_mean`, `pix_scale`): CartPole's pole changes few pixels, and
+standardizing makes those pixels count in the MSE as much as the cart. The codes are
+standardized after training (buffers `code_shift`, `code_scale`, folded into `encode` and
+undone in `decode`), so the state-space model sees codes of mean 0 and variance 1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from latentbench.errors import UsageError
+from latentbench.kalman import LGSSMParams
+from latentbench.methods.ae_kf.config import AEKFConfig
+from latentbench.models.autoencoder import stack_frames
+from latentbench.models.broadcast import SpatialBroadcastDecoder
+from latentbench.models.encoders import FrameEncoder
+
+__all__ = ["AEKF", "SSM_FIELDS"]
+
+#: the LGSSMParams fields stored as buffers `ssm_<name>`
+SSM_FIELDS = ("A", "B", "Q", "C", "c", "R_diag", "mu0", "P0", "drift")
+
+
+class AEKF(nn.Module):
+    """Encoder, broadcast decoder and the state-space model of the codes.
+
+    Arguments:
+        cfg: the config.
+        image_shape: (C, H, W) of one frame (H, W at least 8).
+    """
+
+    pix_mean: Tensor
+    pix_scale: Tensor
+    code_shift: Tensor
+    code_scale: Tensor
+
+    def __init__(self, cfg: AEKFConfig, image_shape: tuple[int, int, int]) -> None:
+        super().__init__()
+        c, h, w = (int(s) for s in image_shape)
+        if h < 8 or w < 8:
+            raise UsageError(f"ae-kf: frames must be at least 8x8 px, got {h}x{w}")
+        self.cfg, self.image_shape = cfg, (c, h, w)
+        k = cfg.enc_width
+        self.encoder = FrameEncoder(
+            (c * cfg.frames, h, w),
+            cfg.code_dim,
+            conv=(k, k, 2 * k),
+            kernel=4,
+            hidden=(128,),
+            activation="elu",
+        )
+        self.decoder = SpatialBroadcastDecoder(
+            cfg.code_dim, (c, h, w), cfg.dec_channels, cfg.dec_layers
+        )
+        self.register_buffer("pix_mean", torch.zeros(c, h, w))
+        self.register_buffer("pix_scale", torch.ones(c, h, w))
+        self.register_buffer("code_shift", torch.zeros(cfg.code_dim))
+        self.register_buffer("code_scale", torch.ones(cfg.code_dim))
+        p, d = cfg.code_dim, 2 * cfg.code_dim
+        shapes = {"A": (d, d), "B": (d, 1), "Q": (d, d), "C": (p, d), "c": (p,)}
+        shapes.update({"R_diag": (p,), "mu0": (d,), "P0": (d, d), "drift": (d,)})
+        for name in SSM_FIELDS:
+            self.register_buffer(f"ssm_{name}", torch.zeros(shapes[name], dtype=torch.float64))
+
+    @property
+    def latent_dim(self) -> int:
+        """d = 2 * code_dim: the code and its velocity."""
+        return 2 * self.cfg.code_dim
+
+    def standardize(self, images: Tensor) -> Tensor:
+        """(..., C, H, W) float frames in [0, 1] -> standardized pixels."""
+        return (images - self.pix_mean) / self.pix_scale
+
+    def encode(self, images: Tensor, previous: Tensor | None = None) -> Tensor:
+        """Codes of every frame of a sequence.
+
+        Arguments:
+            images: (B, K, C, H, W) float frames in [0, 1].
+            previous: (B, C, H, W) the frame before images[:, 0], or None (frames=2: zero
+                difference for the first frame).
+
+        Returns:
+            (B, K, code_dim) standardized codes.
+        """
+        x = self.standardize(images)
+        prev = None if previous is None else self.standardize(previous)
+        inp = stack_frames(x, self.cfg.frames, prev)
+        b, k = inp.shape[:2]
+        raw = self.encoder(inp.flatten(0, 1)).view(b, k, -1)
+        return (raw - self.code_shift) / self.code_scale
+
+    def decode(self, codes: Tensor) -> Tensor:
+        """(..., code_dim) standardized codes -> (..., C, H, W) standardized pixels."""
+        return self.decoder(codes * self.code_scale + self.code_shift)
+
+    @torch.no_grad()
+    def standardize_codes_(self, mean: Tensor, std: Tensor) -> None:
+        """Fold an affine map into `encode` (and its inverse into `decode`) so that codes of the
+        current mean `mean` and std `std` become mean 0, std 1."""
+        self.code_shift += self.code_scale * mean.to(self.code_shift)
+        self.code_scale *= std.to(self.code_scale).clamp(min=1e-8)
+
+    def lgssm(self) -> LGSSMParams:
+        """The state-space model of the codes (numpy float64; zeros before it is fitted)."""
+        arrays = {n: getattr(self, f"ssm_{n}").detach().cpu().numpy().copy() for n in SSM_FIELDS}
+        return LGSSMParams(**arrays)
+
+    @torch.no_grad()
+    def set_lgssm(self, params: LGSSMParams) -> None:
+        """Store `params` in the buffers (shapes must match this model's)."""
+        params.validate()
+        for name in SSM_FIELDS:
+            value = getattr(params, name) if name != "drift" else params.drift_or_zero()
+            buf = getattr(self, f"ssm_{name}")
+            buf.copy_(torch.from_numpy(np.asarray(value, dtype=np.float64)).reshape(buf.shape))
+
+    @property
+    def ssm_fitted(self) -> bool:
+        """Whether the state-space model has been fitted (R_diag is positive once it has)."""
+        return bool((self.ssm_R_diag > 0).all())
