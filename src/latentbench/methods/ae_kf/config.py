@@ -25,7 +25,9 @@ class AEKFConfig:
     epochs: int = option(12, "passes over the train frames")
     lr: float = option(1e-3, "Adam learning rate")
     em_iters: int = option(40, "EM iterations of the state-space model on the codes")
-    r_floor: float = option(1e-4, "floor of the code noise variances (codes have unit variance)")
+    r_floor: float = option(
+        1e-2, "floor of the code noise variances (the codes have unit variance; see docs)"
+    )
     grad_clip: float = option(0.0, "max gradient norm (0: no clipping)")
     max_bad_steps: int = option(20, "consecutive non-finite steps before the run stops")
     seed: int = option(0, "seed of the initialization and batch order")

@@ -40,6 +40,7 @@ class AEKF(nn.Module):
     pix_scale: Tensor
     code_shift: Tensor
     code_scale: Tensor
+    ssm_R_diag: Tensor
 
     def __init__(self, cfg: AEKFConfig, image_shape: tuple[int, int, int]) -> None:
         super().__init__()

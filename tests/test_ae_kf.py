@@ -1,0 +1,226 @@
+"""ae-kf: the broadcast decoder, training on frames of a moving dot, EM, filter, checkpoints."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from latentbench import kalman
+from latentbench import metrics as M
+from latentbench.datatypes import SplitData
+from latentbench.errors import UsageError
+from latentbench.methods.ae_kf.config import AEKFConfig
+from latentbench.methods.ae_kf.estimator import AEKFEstimator
+from latentbench.methods.ae_kf.train import (
+    encode_split,
+    fit_code_ssm,
+    init_code_ssm,
+    load_ae_kf,
+    train_ae_kf,
+)
+from latentbench.models.broadcast import SpatialBroadcastDecoder
+
+GAIN = np.array([0.02, -0.015])  # velocity change per step per unit of control, per axis
+
+
+def dot_split(n_ep: int, steps: int, seed: int, size: int = 16) -> SplitData:
+    """A Gaussian dot at 2-d position p in [-1, 1]^2 (5 px per unit) on size^2 px, moved by a
+    damped spring driven by the +-1 control: v' = 0.9 v - 0.06 p + GAIN u, p' = p + v'.
+
+    States are (p_x, v_x, p_y, v_y); the dot moves about 0.4 px per step (one std)."""
+    rng = np.random.default_rng(seed)
+    grid = np.arange(size)
+    imgs, us, states = [], [], []
+    for _ in range(n_ep):
+        p, v, u = rng.uniform(-0.5, 0.5, 2), np.zeros(2), rng.choice([-1.0, 1.0])
+        for t in range(steps):
+            u = -u if rng.random() < 0.15 else u
+            states.append([p[0], v[0], p[1], v[1]])
+            us.append(u if t < steps - 1 else 0.0)
+            cx, cy = (size - 1) / 2 + p * (size / 2 - 3)
+            d2 = (grid[None] - cx) ** 2 + (grid[:, None] - cy) ** 2
+            imgs.append(255 * np.exp(-0.5 * d2 / 1.5**2))
+            v = 0.9 * v - 0.06 * p + GAIN * u
+            p = p + v
+    return SplitData(
+        torch.from_numpy(np.stack(imgs).astype(np.uint8))[:, None],
+        torch.tensor(us, dtype=torch.float32)[:, None],
+        torch.full((n_ep,), steps),
+        torch.tensor(states),
+        name="dot",
+    )
+
+
+DOT_CFG = AEKFConfig(
+    enc_width=8, dec_channels=16, dec_layers=2, batch=32, epochs=15, lr=3e-3, em_iters=40
+)
+
+
+@pytest.fixture(scope="module")
+def dots() -> tuple[SplitData, SplitData, SplitData]:
+    return dot_split(20, 60, 0), dot_split(3, 60, 1), dot_split(6, 60, 2)
+
+
+@pytest.fixture(scope="module")
+def trained(dots, tmp_path_factory):
+    torch.set_num_threads(1)
+    path = tmp_path_factory.mktemp("aekf") / "ae-kf.pt"
+    trainer = train_ae_kf(
+        dots[0].without_states(),
+        dots[1].without_states(),
+        DOT_CFG,
+        out=path,
+        dataset_checksum="abc",
+    )
+    return trainer, path
+
+
+def _estimator(trainer) -> AEKFEstimator:
+    est = AEKFEstimator()
+    est.model = trainer.model
+    return est
+
+
+def test_broadcast_decoder_shapes_and_coordinates() -> None:
+    torch.manual_seed(0)
+    dec = SpatialBroadcastDecoder(3, (2, 8, 12), channels=4, layers=2)
+    assert dec(torch.zeros(5, 7, 3)).shape == (5, 7, 2, 8, 12)
+    img = dec(torch.zeros(1, 3))[0, 0]
+    assert img.std() > 0  # the coordinate channels make a constant code draw a non-flat image
+    with pytest.raises(UsageError, match="codes must be"):
+        dec(torch.zeros(4, 2))
+    with pytest.raises(UsageError):
+        SpatialBroadcastDecoder(0, (1, 8, 8))
+
+
+def test_codes_recover_the_position(trained, dots) -> None:
+    trainer, _ = trained
+    train, _, test = dots
+    codes = np.concatenate(encode_split(trainer.model, train))
+    np.testing.assert_allclose(codes.mean(0), 0, atol=1e-5)  # standardized after training
+    np.testing.assert_allclose(codes.std(0), 1, atol=1e-3)
+    probe = M.fit_probe(codes, train.states.numpy())
+    r2 = M.r2_per_dim(probe.apply(np.concatenate(encode_split(trainer.model, test))), test.states)
+    assert r2[0] >= 0.99 and r2[2] >= 0.99, r2
+    assert r2[1] < 0.2 and r2[3] < 0.2, r2  # one frame shows no velocity
+
+
+def test_kalman_latent_recovers_the_velocity(trained, dots) -> None:
+    # The dot moves 0.4 px per step (one std) and the filter knows the controls that drive the
+    # velocity, so the filtered latent should hold it almost exactly (0.99 in trials); the codes
+    # alone hold none of it (previous test), and their raw differences are noisy. 0.9 leaves
+    # room for another seed's autoencoder while failing a filter that ignores dynamics or B.
+    trainer, _ = trained
+    train, _, test = dots
+    est = _estimator(trainer)
+    seg_a, seg_b = train.segments(60), test.segments(60)
+    out_a = est.filter(seg_a.without_states(), seed=0)
+    out_b = est.filter(seg_b.without_states(), seed=0)
+    mask = M.burn_in_mask(seg_a.n_traj, 60, 5)
+    probe = M.fit_probe(out_a.means.numpy()[mask], seg_a.states.numpy()[mask])
+    mask_b = M.burn_in_mask(seg_b.n_traj, 60, 5)
+    pred = probe.apply(out_b.means.numpy())[mask_b]
+    true = seg_b.states.numpy()[mask_b]
+    r2 = M.r2_per_dim(pred, true)
+    assert r2.min() >= 0.9, r2
+    cov = probe.push_covariance(out_b.covariances.numpy()[mask_b])
+    assert 0.6 <= M.coverage_gaussian(pred, cov, true) <= 0.99
+
+
+def test_em_never_lowers_the_code_log_likelihood(trained, dots) -> None:
+    trainer, _ = trained
+    hist = np.array(trainer.em_history)
+    assert len(hist) == DOT_CFG.em_iters + 1
+    assert np.all(np.diff(hist) >= -1e-7 * np.abs(hist[1:])), np.diff(hist)
+    assert hist[-1] > hist[0]
+    # the same from a fresh start on the same codes, step by step
+    train = dots[0]
+    codes = encode_split(trainer.model, train)
+    controls = [train.episode(i).controls[0].double().numpy() for i in range(train.n_episodes)]
+    _, again = fit_code_ssm(codes, controls, em_iters=5, r_floor=DOT_CFG.r_floor)
+    assert np.all(np.diff(again) >= -1e-7 * np.abs(np.array(again[1:])))
+    assert trainer.model.ssm_R_diag.min() >= DOT_CFG.r_floor
+
+
+def test_second_order_start_puts_the_control_on_the_velocity() -> None:
+    # codes from a known second-order system: v' = 0.9 v + b u + noise, a' = a + v'
+    rng = np.random.default_rng(0)
+    b = np.array([0.05, -0.03])
+    codes, controls = [], []
+    for _ in range(10):
+        a, v, rows, us = rng.normal(size=2), np.zeros(2), [], []
+        for _ in range(80):
+            u = rng.choice([-1.0, 1.0])
+            rows.append(a.copy())
+            us.append([u])
+            v = 0.9 * v + b * u + 0.002 * rng.normal(size=2)
+            a = a + v
+        codes.append(np.array(rows))
+        controls.append(np.array(us))
+    params = init_code_ssm(codes, controls, r_floor=1e-6)
+    eye = np.eye(2)
+    np.testing.assert_allclose(
+        params.A, np.block([[eye, 0.9 * eye], [0 * eye, 0.9 * eye]]), atol=0.02
+    )
+    np.testing.assert_allclose(params.B[:, 0], np.concatenate([b, b]), atol=2e-3)
+    np.testing.assert_allclose(params.C, np.hstack([eye, 0 * eye]), atol=1e-9)
+    with pytest.raises(UsageError, match="steps of code velocity"):
+        init_code_ssm([c[:2] for c in codes], [u[:2] for u in controls], r_floor=1e-6)
+
+
+def test_filter_output_and_predict(trained, dots) -> None:
+    trainer, _ = trained
+    est = _estimator(trainer)
+    obs = dots[2].segments(30).without_states()
+    out = est.filter(obs, seed=0)
+    n, d = obs.n_traj, 4
+    out.validate(n, 30)
+    assert out.means.shape == (n, 30, d) and out.covariances.shape == (n, 30, d, d)
+    assert out.log_evidence is None and out.particles is None
+    cov = out.covariances.numpy()
+    np.testing.assert_allclose(cov, np.swapaxes(cov, -1, -2), atol=1e-12)
+    assert np.linalg.eigvalsh(cov).min() > 0
+    # the means are the exact Kalman filter of the model on the codes
+    params = trainer.model.lgssm()
+    ref = kalman.kalman_filter(params, est.encode(obs), obs.controls.double().numpy())
+    np.testing.assert_allclose(out.means.numpy(), ref.means, rtol=1e-12, atol=1e-12)
+    assert out.predict is not None
+    torch.testing.assert_close(out.predict(0), out.means)
+    assert out.predict(7).shape == (n, 23, d)
+    a, b = est.dynamics_matrices()
+    assert a.shape == (d, d) and b.shape == (d, 1)
+    u = obs.controls.double()[:, :-1]
+    one = out.means[:, :-1] @ torch.from_numpy(a).T + u @ torch.from_numpy(b).T
+    torch.testing.assert_close(out.predict(1), one + torch.from_numpy(params.drift_or_zero()))
+
+
+def test_checkpoint_round_trip(trained, dots) -> None:
+    trainer, path = trained
+    est = AEKFEstimator()
+    est.load_checkpoint(path, device="cpu")
+    obs = dots[2].segments(30).without_states()
+    mine = _estimator(trainer).filter(obs, seed=0)
+    theirs = est.filter(obs, seed=0)
+    torch.testing.assert_close(theirs.means, mine.means, rtol=0, atol=0)
+    torch.testing.assert_close(theirs.covariances, mine.covariances, rtol=0, atol=0)
+    model, ckpt = load_ae_kf(path)
+    assert model.cfg == DOT_CFG and ckpt.dataset_checksum == "abc"
+    assert ckpt.state["em_log_lik"] == trainer.em_history
+    assert "A =" in trainer.summary() and "EM: 40 iterations" in trainer.summary()
+    np.testing.assert_array_equal(est.dynamics_matrices()[0], trainer.model.lgssm().A)
+
+
+def test_bad_input_is_a_usage_error(dots) -> None:
+    with pytest.raises(UsageError, match="code-dim"):
+        AEKFConfig(code_dim=0).validate()
+    with pytest.raises(UsageError, match="r-floor"):
+        AEKFConfig(r_floor=0.0).validate()
+    with pytest.raises(UsageError, match="frames"):
+        AEKFEstimator(frames=3)
+    with pytest.raises(UsageError, match="fewer than --batch"):
+        train_ae_kf(dots[1], dots[1], replace(DOT_CFG, batch=1000))
+    assert AEKFEstimator().skip({"image_size": 4}) is not None
+    assert AEKFEstimator().skip({"image_size": 32}) is None
