@@ -26,6 +26,7 @@ TINY = {
         "1",
     ],
     "cnfpf": ["--epochs", "1", "--nfpf-epochs", "1"],
+    "ae-kf": ["--epochs", "1", "--batch", "32", "--em-iters", "3"],
 }
 
 
@@ -44,6 +45,8 @@ def test_train_writes_a_loadable_checkpoint(
     assert "wrote checkpoint" in res.stdout
     if method == "sindy-ae":  # the discovered equations are printed
         assert "discovered equations" in res.stdout and "z0' =" in res.stdout
+    if method == "ae-kf":  # the fitted model of the codes is printed
+        assert "A =" in res.stdout and "EM: 3 iterations" in res.stdout
     ckpt = load_checkpoint(out)
     from latentbench.data import load_dataset
 

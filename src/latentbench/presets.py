@@ -100,6 +100,9 @@ PRESETS: dict[str, Preset] = {
                     "threshold_every": 3,
                     "refine_epochs": 3,
                 },
+                # 5 passes of 558 steps (batch 64): about 2.8k steps, 11-14 min on one core;
+                # the angle enters a broadcast autoencoder's code only after ~3k steps
+                "ae-kf": {"epochs": 5},
             },
         ),
     ),

@@ -21,10 +21,10 @@ class AEKFConfig:
     dec_channels: int = option(32, "channels of the broadcast decoder's convolutions")
     dec_layers: int = option(4, "3x3 convolutions of the broadcast decoder")
     pixel_eps: float = option(0.05, "pixels are standardized by (x - mean) / (std + this)")
-    batch: int = option(128, "frames per step")
-    epochs: int = option(12, "passes over the train frames")
+    batch: int = option(64, "frames per step")
+    epochs: int = option(8, "passes over the train frames")
     lr: float = option(1e-3, "Adam learning rate")
-    em_iters: int = option(40, "EM iterations of the state-space model on the codes")
+    em_iters: int = option(100, "EM iterations of the state-space model on the codes")
     r_floor: float = option(
         1e-2, "floor of the code noise variances (the codes have unit variance; see docs)"
     )
