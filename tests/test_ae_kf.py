@@ -15,6 +15,8 @@ from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.estimator import AEKFEstimator
 from latentbench.methods.ae_kf.train import (
+    KFTerms,
+    code_nll,
     encode_split,
     fit_code_ssm,
     init_code_ssm,
@@ -171,6 +173,28 @@ def test_second_order_start_puts_the_control_on_the_velocity() -> None:
         init_code_ssm([c[:2] for c in codes], [u[:2] for u in controls], r_floor=1e-6)
 
 
+def test_code_nll_is_the_exact_kalman_likelihood(trained, dots) -> None:
+    trainer, _ = trained
+    params = trainer.model.lgssm()
+    obs = dots[2].segments(20)
+    codes = _estimator(trainer).encode(obs.without_states())
+    u = obs.controls.double().numpy()
+    exact = kalman.kalman_filter(params, codes, u).log_lik.sum() / codes.size
+    kf = KFTerms(params, params.mu0, params.P0)
+    got = code_nll(kf, torch.from_numpy(codes).requires_grad_(), torch.from_numpy(u), skip=0)
+    assert float(got.detach()) == pytest.approx(-exact, rel=1e-9)
+    got.backward()  # differentiable with respect to the codes
+
+
+def test_joint_finetuning_raises_the_code_likelihood(dots) -> None:
+    cfg = replace(DOT_CFG, epochs=18, finetune_epochs=3, window=8)
+    trainer = train_ae_kf(dots[0].without_states(), dots[1].without_states(), cfg)
+    joint = [h for h in trainer.history if "kf_nll" in h]
+    assert [h["epoch"] for h in joint] == [16, 17, 18]
+    assert joint[-1]["kf_nll"] < joint[0]["kf_nll"]
+    test_kalman_latent_recovers_the_velocity((trainer, None), dots)
+
+
 def test_filter_output_and_predict(trained, dots) -> None:
     trainer, _ = trained
     est = _estimator(trainer)
@@ -220,6 +244,8 @@ def test_bad_input_is_a_usage_error(dots) -> None:
         AEKFConfig(r_floor=0.0).validate()
     with pytest.raises(UsageError, match="frames"):
         AEKFEstimator(frames=3)
+    with pytest.raises(UsageError, match="finetune-epochs"):
+        AEKFConfig(epochs=2, finetune_epochs=2).validate()
     with pytest.raises(UsageError, match="fewer than --batch"):
         train_ae_kf(dots[1], dots[1], replace(DOT_CFG, batch=1000))
     assert AEKFEstimator().skip({"image_size": 4}) is not None

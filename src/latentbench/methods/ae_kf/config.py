@@ -22,12 +22,18 @@ class AEKFConfig:
     dec_layers: int = option(4, "3x3 convolutions of the broadcast decoder")
     pixel_eps: float = option(0.05, "pixels are standardized by (x - mean) / (std + this)")
     batch: int = option(64, "frames per step")
-    epochs: int = option(8, "passes over the train frames")
+    epochs: int = option(8, "passes over the train frames (the last finetune_epochs joint)")
     lr: float = option(1e-3, "Adam learning rate")
     em_iters: int = option(100, "EM iterations of the state-space model on the codes")
     r_floor: float = option(
         1e-2, "floor of the code noise variances (the codes have unit variance; see docs)"
     )
+    finetune_epochs: int = option(
+        0, "last epochs trained jointly on reconstruction + the codes' Kalman likelihood (0: none)"
+    )
+    window: int = option(16, "frames per window in joint fine-tuning")
+    w_kf: float = option(0.1, "weight of the codes' Kalman NLL (per code value) in fine-tuning")
+    w_norm: float = option(0.1, "weight of the code mean/variance penalty in fine-tuning")
     grad_clip: float = option(0.0, "max gradient norm (0: no clipping)")
     max_bad_steps: int = option(20, "consecutive non-finite steps before the run stops")
     seed: int = option(0, "seed of the initialization and batch order")
@@ -55,5 +61,14 @@ class AEKFConfig:
                 raise UsageError(
                     f"ae-kf: --{name.replace('_', '-')} must be positive, got {getattr(self, name)}"
                 )
+        if not 0 <= self.finetune_epochs < self.epochs:
+            raise UsageError(
+                f"ae-kf: --finetune-epochs must be in [0, epochs), got {self.finetune_epochs}"
+            )
+        if self.window < 3:
+            raise UsageError(f"ae-kf: --window must be at least 3, got {self.window}")
+        for name in ("w_kf", "w_norm"):
+            if getattr(self, name) < 0:
+                raise UsageError(f"ae-kf: --{name.replace('_', '-')} must be >= 0")
         if self.grad_clip < 0:
             raise UsageError(f"ae-kf: --grad-clip must be >= 0, got {self.grad_clip}")

@@ -12,6 +12,15 @@
    C = [I 0] and B drives the code velocity), then `em_iters` iterations of EM with Kalman
    smoothing (`latentbench.kalman.em_fit`) on the full episodes.
 
+Optionally (`finetune_epochs` > 0) the last epochs train the autoencoder jointly: the model of
+the codes is fitted as in `finish` when they begin and then held fixed, and each step adds to
+the reconstruction error of its random frames `w_kf` times the negative Kalman log-likelihood
+per code value (`code_nll`) of batch // window random windows of `window` frames (encoded only)
+and `w_norm` times a penalty keeping the batch's codes standardized (else shrinking them would
+raise their likelihood). Windows are drawn besides the frames, not instead of them: batches of
+a few windows of correlated frames made the reconstruction 3 times worse on the dot system.
+`finish` refits the model of the codes afterwards.
+
 See docs/ae_kf.md.
 """
 
@@ -43,6 +52,7 @@ __all__ = [
     "encode_split",
     "fit_code_ssm",
     "init_code_ssm",
+    "code_nll",
 ]
 
 KIND = "ae-kf"
@@ -65,12 +75,23 @@ def _frames(split: SplitData, idx: Tensor, prev: Tensor, frames: int) -> Observa
     )
 
 
-def _recon_loss(model: AEKF, images: Tensor) -> Tensor:
-    """MSE on standardized pixels of the last frame of each (B, frames, C, H, W) float batch."""
+def _window_starts(split: SplitData, window: int) -> Tensor:
+    """First frames of every window of `window` frames that has a predecessor in its episode."""
+    out = [
+        torch.arange(a + 1, a + n - window + 1)
+        for a, n in zip(split.starts.tolist(), split.lengths.tolist(), strict=True)
+        if n > window
+    ]
+    return torch.cat(out) if out else torch.zeros(0, dtype=torch.long)
+
+
+def _recon_loss(model: AEKF, images: Tensor) -> tuple[Tensor, Tensor]:
+    """MSE on standardized pixels of the last frame of each (B, frames, C, H, W) float batch,
+    and the codes (B, code_dim)."""
     cur = images[:, -1:]
     prev = images[:, 0] if images.shape[1] == 2 else None
     code = model.encode(cur, prev)
-    return (model.decode(code) - model.standardize(cur)).pow(2).mean()
+    return (model.decode(code) - model.standardize(cur)).pow(2).mean(), code[:, 0]
 
 
 @torch.no_grad()
@@ -155,6 +176,75 @@ def fit_code_ssm(
     return kalman.em_fit(params, y, u, lengths, iters=em_iters, r_floor=r_floor)
 
 
+class KFTerms:
+    """The fixed model of the codes that joint fine-tuning scores windows with (float64 tensors).
+
+    Arguments:
+        params: the model. prior_mean (d,), prior_cov (d, d): the distribution of the latent at
+            a window's first frame (the spread of the filtered latent over the train frames).
+    """
+
+    def __init__(
+        self, params: kalman.LGSSMParams, prior_mean: np.ndarray, prior_cov: np.ndarray
+    ) -> None:
+        def t(a: np.ndarray) -> Tensor:
+            return torch.from_numpy(np.asarray(a, dtype=np.float64))
+
+        self.a, self.b, self.q, self.cmat = t(params.A), t(params.B), t(params.Q), t(params.C)
+        self.c, self.r, self.drift = t(params.c), t(params.R_diag), t(params.drift_or_zero())
+        self.mean, self.cov = t(prior_mean), t(prior_cov)
+
+    def to(self, device: torch.device) -> KFTerms:
+        for k, v in vars(self).items():
+            setattr(self, k, v.to(device))
+        return self
+
+
+def code_nll(kf: KFTerms, codes: Tensor, u: Tensor, skip: int = 2) -> Tensor:
+    """Negative Kalman log-likelihood of windows of codes per code value, steps >= `skip`.
+
+    Arguments:
+        kf: the fixed model. codes: (B, K, p) codes; u: (B, K, 1) controls (u_t after frame t).
+        skip: first steps whose likelihood is left out (the window's prior is broad).
+
+    Returns:
+        a scalar (float64), differentiable with respect to the codes.
+    """
+    y, u = codes.double(), u.double()
+    n, k, p = y.shape
+    mu = kf.mean.expand(n, -1)
+    cov = kf.cov
+    total = y.new_zeros(())
+    for t in range(k):
+        if t > 0:
+            mu = mu @ kf.a.T + u[:, t - 1] @ kf.b.T + kf.drift
+            cov = kf.a @ cov @ kf.a.T + kf.q
+        s = kf.cmat @ cov @ kf.cmat.T + torch.diag(kf.r)
+        chol = torch.linalg.cholesky(0.5 * (s + s.T))
+        e = y[:, t] - mu @ kf.cmat.T - kf.c  # (B, p)
+        w = torch.cholesky_solve(e[:, :, None], chol)[:, :, 0]  # S^-1 e
+        if t >= skip:
+            logdet = 2.0 * torch.log(torch.diagonal(chol)).sum()
+            total = total + 0.5 * ((e * w).sum(1) + logdet + p * math.log(2 * math.pi)).sum()
+        gain = cov @ kf.cmat.T  # P C^T; the update is mu + P C^T S^-1 e
+        mu = mu + w @ gain.T
+        cov = cov - gain @ torch.cholesky_solve(gain.T, chol)
+    return total / (n * max(k - skip, 1) * p)
+
+
+def _prior(
+    params: kalman.LGSSMParams, codes: list[np.ndarray], controls: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of the filtered latent over all train frames (a window's prior)."""
+    lengths = np.array([len(a) for a in codes])
+    y = kalman.pad(np.concatenate(codes), lengths)
+    u = kalman.pad(np.concatenate(controls), lengths)
+    res = kalman.kalman_filter(params, y, u, lengths)
+    means = kalman.unpad(res.means, lengths)
+    covs = kalman.unpad(np.ascontiguousarray(res.covs), lengths)
+    return means.mean(0), np.cov(means.T, bias=True) + covs.mean(0)
+
+
 class AEKFTrainer(Trainer):
     """ae-kf's part of the shared training loop.
 
@@ -179,7 +269,14 @@ class AEKFTrainer(Trainer):
         self.image_shape = tuple(int(s) for s in train.images.shape[1:])
         self._prev = _previous_index(self.train)
         self.em_history: list[float] = []
+        self.joint = False
+        self._kf: KFTerms | None = None
         self.model: AEKF
+        self._starts = _window_starts(self.train, cfg.window)
+        if cfg.finetune_epochs and len(self._starts) == 0:
+            raise UsageError(
+                f"ae-kf: the train split has no episode of {cfg.window + 1} frames (--window)"
+            )
 
     def build(self, checkpoint: Checkpoint | None) -> None:
         with seeded(self.config.seed):
@@ -196,6 +293,15 @@ class AEKFTrainer(Trainer):
     def steps_per_epoch(self) -> int:
         return math.ceil(self.train.n_frames / self.config.batch)
 
+    def start_epoch(self, epoch: int) -> None:
+        """The first joint epoch fits the model of the codes that fine-tuning holds fixed."""
+        self.joint = epoch >= self.config.epochs - self.config.finetune_epochs
+        if self.joint and self._kf is None:
+            codes, controls = self._fit_ssm()
+            prior = _prior(self.model.lgssm(), codes, controls)
+            self._kf = KFTerms(self.model.lgssm(), *prior).to(self.device)
+            self.model.train()
+
     def batches(self, epoch: int, gens: Generators) -> Iterator[Observations]:
         order = torch.randperm(self.train.n_frames, generator=gens.data)
         for a in range(0, len(order), self.config.batch):
@@ -206,7 +312,23 @@ class AEKFTrainer(Trainer):
     def loss(
         self, batch: Observations, *, epoch: int, frac: float, gens: Generators
     ) -> tuple[Tensor, dict[str, float]]:
-        return _recon_loss(self.model, batch.float_images(self.device)), {}
+        recon, codes = _recon_loss(self.model, batch.float_images(self.device))
+        if not self.joint:
+            return recon, {}
+        assert self._kf is not None
+        cfg = self.config
+        pick = torch.randint(
+            len(self._starts), (max(1, cfg.batch // cfg.window),), generator=gens.data
+        )
+        idx = self._starts[pick, None] + torch.arange(-1, cfg.window)[None]  # predecessor first
+        x = self.train.images[idx].to(self.device).float().div_(255.0)
+        u = self.train.controls[idx[:, 1:]].to(self.device)
+        wcodes = self.model.encode(x[:, 1:], x[:, 0])
+        nll = code_nll(self._kf, wcodes, u).float()
+        norm = (codes.mean(0).pow(2) + codes.var(0).log().pow(2)).sum()
+        total = recon + cfg.w_kf * nll + cfg.w_norm * norm
+        logged = {"recon": recon, "kf_nll": nll, "norm": norm}
+        return total, {k: float(v.detach()) for k, v in logged.items()}
 
     @torch.no_grad()
     def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:
@@ -219,12 +341,16 @@ class AEKFTrainer(Trainer):
         for a in range(0, n, 256):
             idx = torch.arange(a, min(a + 256, n))
             obs = _frames(self.val, idx, prev, self.config.frames)
-            total += float(_recon_loss(self.model, obs.float_images(self.device))) * len(idx)
+            total += float(_recon_loss(self.model, obs.float_images(self.device))[0]) * len(idx)
         return {"val_mse": total / n}
 
-    @torch.no_grad()
     def finish(self, gens: Generators) -> None:
         """Standardize the codes and fit the state-space model on the encoded train episodes."""
+        self._fit_ssm()
+
+    @torch.no_grad()
+    def _fit_ssm(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Standardize the codes, fit the model of them; returns the codes and controls."""
         cfg, model = self.config, self.model.eval()
         codes = encode_split(model, self.train, self.device)
         flat = torch.from_numpy(np.concatenate(codes))
@@ -238,6 +364,7 @@ class AEKFTrainer(Trainer):
             codes, controls, em_iters=cfg.em_iters, r_floor=cfg.r_floor
         )
         model.set_lgssm(params)
+        return codes, controls
 
     def extra_state(self) -> dict[str, Any]:
         """The EM log-likelihood history (nats, total over the train episodes)."""
