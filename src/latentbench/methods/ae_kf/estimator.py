@@ -44,6 +44,7 @@ class AEKFEstimator(Estimator):
 
     def __init__(self, **params: Any) -> None:
         super().__init__(**params)
+        self.config_for(0).validate()  # a bad setting is a usage error before any run starts
         self.model: AEKF | None = None
 
     def config_for(self, seed: int) -> AEKFConfig:
