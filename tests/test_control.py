@@ -20,7 +20,9 @@ from latentbench.control import (
 )
 from latentbench.datatypes import Observations, SplitData
 from latentbench.estimators.ekf import EKFEstimator
+from latentbench.estimators.lgssm import LGSSMEstimator
 from latentbench.estimators.pca import PCAEstimator
+from latentbench.estimators.readout import ReadoutEstimator
 from latentbench.methods.cnfpf.config import CNFPFConfig
 from latentbench.methods.cnfpf.estimator import CNFPFEstimator
 from latentbench.methods.cnfpf.model import CNFPFModel
@@ -90,6 +92,19 @@ def test_pca_online_equals_filter(stack: int) -> None:
     est = PCAEstimator(components=4, stack=stack)
     est.fit(_split(4, 1), _split(1, 2), seed=0, device="cpu")
     _check_online(est, _split(2, 3).segments(30).without_states())
+
+
+def test_lgssm_online_equals_filter() -> None:
+    est = LGSSMEstimator(latent_dim=4, em_iters=3)
+    est.fit(_split(4, 1), _split(1, 2), seed=0, device="cpu")
+    # the same filter on a shorter prefix: equal up to float64 rounding of the batched products
+    _check_online(est, _split(2, 3).segments(30).without_states(), atol=1e-12)
+
+
+def test_readout_online_equals_filter() -> None:
+    est = ReadoutEstimator(model="ridge", frames=3)
+    est.fit(_split(4, 1), _split(1, 2).without_states(), seed=0, device="cpu")
+    _check_online(est, _split(2, 3).segments(30).without_states(), atol=1e-12)  # float64 rounding
 
 
 @pytest.mark.parametrize("smooth", [0.0, 0.3])

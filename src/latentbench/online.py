@@ -29,7 +29,7 @@ from torch import Tensor
 from latentbench.datatypes import Observations
 from latentbench.errors import UsageError
 
-__all__ = ["OnlineFilter", "step_through"]
+__all__ = ["OnlineFilter", "PrefixOnline", "step_through"]
 
 
 @runtime_checkable
@@ -74,3 +74,42 @@ def step_through(online: OnlineFilter, obs: Observations, i: int = 0) -> Tensor:
         s = None if states is None else states[t]
         means.append(torch.as_tensor(online.step(obs.images[i, t], u, state=s)))
     return torch.stack(means)
+
+
+class PrefixOnline:
+    """An exact online filter for a method whose batch `filter` is causal and cheap: step t
+    filters frames 0..t as one trajectory and returns the last mean.
+
+    Exact by construction for causal filters (the Kalman filters of lgssm and ae-kf, the
+    per-window readout): the mean at t depends only on frames 0..t and controls 0..t-1, and the
+    dequantization noise of one trajectory is drawn frame after frame, so the prefix draws what
+    the full trajectory draws. The cost is O(t) filter steps at step t (O(T^2) per episode), so
+    use it only where a filter step costs well under a millisecond; particle filters step
+    `filtering.ParticleFilterStep` instead.
+
+    Arguments:
+        est: the fitted estimator. seed: the seed `filter` is called with.
+    """
+
+    def __init__(self, est: object, seed: int) -> None:
+        self.est, self.seed = est, seed
+        self.reset()
+
+    def reset(self) -> None:
+        self.images: list[Tensor] = []
+        self.controls: list[float] = []
+
+    def step(
+        self, image: Tensor, u_prev: float | None, *, state: np.ndarray | None = None
+    ) -> Tensor:
+        if self.images:
+            if u_prev is None:
+                raise UsageError("the previous control is needed after the first step")
+            self.controls[-1] = float(u_prev)
+        self.images.append(torch.as_tensor(image))
+        self.controls.append(0.0)  # u_t is not known yet; filter's mean at t does not use it
+        obs = Observations(
+            images=torch.stack(self.images)[None],
+            controls=torch.tensor(self.controls, dtype=torch.float32)[None, :, None],
+        )
+        return self.est.filter(obs, seed=self.seed).means[0, -1]  # type: ignore[attr-defined]

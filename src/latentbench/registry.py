@@ -45,6 +45,7 @@ BUILTIN: dict[str, str] = {
     "cnfpf": "latentbench.methods.cnfpf.estimator:CNFPFEstimator",
     "lgssm": "latentbench.estimators.lgssm:LGSSMEstimator",
     "readout": "latentbench.estimators.readout:ReadoutEstimator",
+    "ae-kf": "latentbench.methods.ae_kf.estimator:AEKFEstimator",
 }
 
 

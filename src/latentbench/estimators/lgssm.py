@@ -56,6 +56,7 @@ from latentbench.estimators.base import (
 )
 from latentbench.estimators.pca import column_mean, randomized_pca, roll_linear
 from latentbench.models.flow import dequantize
+from latentbench.online import PrefixOnline
 
 if TYPE_CHECKING:
     from latentbench.data import SplitData
@@ -249,6 +250,10 @@ class LGSSMEstimator(Estimator):
         if self.dynamics is None:
             raise WorkError("method 'lgssm' used before fit")
         return self.model, self.dynamics
+
+    def online(self, seed: int) -> PrefixOnline:
+        """The exact Kalman filter, one frame at a time (each step filters the prefix)."""
+        return PrefixOnline(self, seed)
 
     def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """A (d, d) and B (d, 1) of the fitted dynamics, float64."""

@@ -44,6 +44,7 @@ from latentbench.estimators.base import (
     ParamValue,
 )
 from latentbench.models.encoders import FrameEncoder
+from latentbench.online import PrefixOnline
 from latentbench.torch_settings import seeded
 from latentbench.training import Generators, Trainer, fit
 
@@ -300,6 +301,10 @@ class ReadoutEstimator(Estimator):
         mean, std = self._target
         outs = [self._cnn(x[s].to(self.device)).cpu().double() for s in _slices(f)]
         return (torch.cat(outs) if outs else torch.zeros(0, 4, dtype=torch.float64)) * std + mean
+
+    def online(self, seed: int) -> PrefixOnline:
+        """The readout of each frame window as it comes (exact; the window is at most 3 frames)."""
+        return PrefixOnline(self, seed)
 
     def extra_columns(self) -> dict[str, ParamValue]:
         """readout_train_loss: the CNN's last-epoch train MSE (standardized states)."""
