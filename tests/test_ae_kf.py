@@ -264,4 +264,3 @@ def test_online_filter_equals_filter(trained, dots) -> None:
         # a conv encoder rounds a prefix batch differently from the whole trajectory (~1e-6)
         got = step_through(online, one).to(want.dtype)
         torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
-
