@@ -417,17 +417,7 @@ def _m_step(
     mu0 = st.m0.mean(0)
     dev = st.m0 - mu0
     p0 = _sym((st.p0 + dev[:, :, None] * dev[:, None, :]).mean(0))
-    return LGSSMParams(
-        A=w[:, :d].copy(),
-        B=w[:, d : d + k].copy(),
-        Q=q,
-        C=ctil[:, :d].copy(),
-        c=ctil[:, d].copy(),
-        R_diag=r,
-        mu0=mu0,
-        P0=p0,
-        drift=w[:, d + k].copy(),
-    )
+    return _unstack(w, ctil, d, k, q=q, r=r, mu0=mu0, p0=p0)
 
 
 def _filter_flat(
@@ -583,6 +573,22 @@ def init_params(
     mu0 = z0.mean(0)
     p0 = _sym(np.atleast_2d(np.cov(z0.T, bias=True))) + 1e-9 * np.eye(d)
     k = u.shape[1]
+    return _unstack(w, ctil, d, k, q=q, r=r, mu0=mu0, p0=p0)
+
+
+def _unstack(
+    w: np.ndarray,
+    ctil: np.ndarray,
+    d: int,
+    k: int,
+    *,
+    q: np.ndarray,
+    r: np.ndarray,
+    mu0: np.ndarray,
+    p0: np.ndarray,
+) -> LGSSMParams:
+    """Parameters from the stacked regressions: w (d, d + k + 1) = [A B drift] of the
+    dynamics and ctil (p, d + 1) = [C c] of the observations."""
     return LGSSMParams(
         A=w[:, :d].copy(),
         B=w[:, d : d + k].copy(),
