@@ -30,6 +30,15 @@ app = typer.Typer(
     "Add --debug anywhere on the command line to see tracebacks.",
 )
 console = Console()
+#: the --data option of compare and control
+DataOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--data",
+        help="Dataset file; the default is collected first if it does not exist.",
+        show_default="data/<preset>.h5",
+    ),
+]
 app.add_typer(build_train_app(console), name="train")
 
 
@@ -267,14 +276,7 @@ def _print_summary(
 
 @app.command()
 def compare(
-    data: Annotated[
-        Path | None,
-        typer.Option(
-            "--data",
-            help="Dataset file; the default is collected first if it does not exist.",
-            show_default="data/<preset>.h5",
-        ),
-    ] = None,
+    data: DataOption = None,
     out: Annotated[
         Path | None,
         typer.Option("--out", help="Results folder.", show_default="results/<dataset name>"),
@@ -372,14 +374,7 @@ def control_cmd(
     method: Annotated[
         str, typer.Option("--method", help=r"One run label: 'pca', 'nfpf\[particles=100]'.")
     ],
-    data: Annotated[
-        Path | None,
-        typer.Option(
-            "--data",
-            help="Dataset file; the default is collected first if it does not exist.",
-            show_default="data/<preset>.h5",
-        ),
-    ] = None,
+    data: DataOption = None,
     checkpoint: Annotated[
         Path | None,
         typer.Option("--checkpoint", help="Use a trained checkpoint instead of fitting."),

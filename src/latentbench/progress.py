@@ -34,7 +34,22 @@ def _progress() -> Any:
     )
 
 
-class Bar:
+class _Display:
+    """Starts and stops the rich display (none when disabled)."""
+
+    _progress: Any = None
+
+    def __enter__(self) -> Any:
+        if self._progress is not None:
+            self._progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+
+class Bar(_Display):
     """A progress bar: `with Bar("nfpf", total) as bar: bar.advance(info="loss 0.1")`.
 
     Arguments:
@@ -50,13 +65,7 @@ class Bar:
             self._task = self._progress.add_task(label, total=total, completed=completed, info="")
 
     def __enter__(self) -> Bar:
-        if self._progress is not None:
-            self._progress.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._progress is not None:
-            self._progress.stop()
+        return super().__enter__()  # type: ignore[no-any-return]
 
     def advance(self, steps: int = 1, *, info: str | None = None) -> None:
         """Count `steps` more done; replace the free text if `info` is given."""
@@ -81,7 +90,7 @@ class Bar:
             self._progress.console.print(text)
 
 
-class Stages:
+class Stages(_Display):
     """One bar per stage, each added when it first reports; `update` is a progress callback
     `(what, done, total)`, e.g. for `collect` (episodes, then frames).
 
@@ -94,13 +103,7 @@ class Stages:
         self._tasks: dict[str, Any] = {}
 
     def __enter__(self) -> Stages:
-        if self._progress is not None:
-            self._progress.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._progress is not None:
-            self._progress.stop()
+        return super().__enter__()  # type: ignore[no-any-return]
 
     def update(self, what: str, done: int, total: int) -> None:
         """Stage `what` has `done` of `total` steps."""
