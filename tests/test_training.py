@@ -17,7 +17,7 @@ from latentbench.config import option
 from latentbench.data import SplitData
 from latentbench.datatypes import Observations
 from latentbench.errors import UsageError, WorkError
-from latentbench.training import Generators, Trainer, fit, load_trained, seeded
+from latentbench.training import Generators, Trainer, cosine_factor, fit, load_trained, seeded
 
 
 @dataclass
@@ -125,3 +125,41 @@ def test_only_a_finished_checkpoint_loads(tmp_path: Path) -> None:
         fit(Interrupted(ToyConfig(epochs=1)), out=path)
     with pytest.raises(UsageError, match="did not finish"):
         load_trained(path, kind="toy", build=build, device="cpu")
+
+
+class CosineToy(ToyTrainer):
+    """ToyTrainer with the cosine schedule; records the rate each step ran with, and can be
+    interrupted before epoch `stop_at` (0-based) as a killed run would be."""
+
+    stop_at: int | None = None
+
+    def lr_factor(self, progress: float) -> float | None:
+        return cosine_factor(progress, 0.1)
+
+    def start_epoch(self, epoch: int) -> None:
+        if epoch == self.stop_at:
+            raise KeyboardInterrupt
+
+    def loss(self, batch, *, epoch, frac, gens):  # type: ignore[no-untyped-def]
+        self.rates = [*getattr(self, "rates", []), self.optimizer.param_groups[0]["lr"]]
+        return super().loss(batch, epoch=epoch, frac=frac, gens=gens)
+
+
+def test_cosine_schedule_sets_every_step_and_survives_resume(tmp_path: Path) -> None:
+    """The rate starts at lr, decays monotonically towards floor * lr, and a run interrupted
+    after its first epoch and resumed steps with the rates of an uninterrupted one."""
+    assert cosine_factor(0.0, 0.1) == 1.0 and math.isclose(cosine_factor(1.0, 0.1), 0.1)
+    full = CosineToy(ToyConfig(epochs=3))
+    fit(full)
+    rates = full.rates
+    assert rates[0] == pytest.approx(0.05)
+    assert all(a >= b for a, b in zip(rates, rates[1:], strict=False)) and rates[-1] < 0.012
+    part = CosineToy(ToyConfig(epochs=3))
+    part.stop_at = 1
+    with pytest.raises(KeyboardInterrupt):
+        fit(part, out=tmp_path / "c.pt")
+    rest = CosineToy(ToyConfig(epochs=3))
+    fit(rest, out=tmp_path / "c.pt", resume=True)
+    assert part.rates + rest.rates == pytest.approx(rates)
+    for a, b in zip(full.model.parameters(), rest.model.parameters(), strict=True):
+        assert torch.equal(a, b)

@@ -103,9 +103,10 @@ PRESETS: dict[str, Preset] = {
                     "threshold_every": 3,
                     "refine_epochs": 3,
                 },
-                # 5 passes of 558 steps (batch 64): about 2.8k steps, 11-14 min on one core;
-                # the angle enters a broadcast autoencoder's code only after ~3k steps
-                "ae-kf": {"epochs": 5},
+                # 7 passes of 558 steps (batch 64, cosine learning rate), the last 2 jointly
+                # with the codes' Kalman likelihood (docs/ae_kf.md: it is what makes the code
+                # linear in the pole angle); the angle enters the code only after ~3k steps
+                "ae-kf": {"epochs": 7, "finetune_epochs": 2},
             },
         ),
     ),

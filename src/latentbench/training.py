@@ -12,6 +12,8 @@ its per-epoch validation. `fit` owns everything else, the same way for every met
   raises `WorkError` (a particle filter with zero weight everywhere), is skipped with a warning;
   `max_bad_steps` consecutive skipped steps (across epochs) stop the run with a `WorkError`;
 - gradient clipping at `grad_clip` (0: none; the norm is still checked);
+- a learning-rate schedule where the trainer has one (`Trainer.lr_factor`): every parameter
+  group's rate is its initial rate times the factor, set before each step (so resuming keeps it);
 - a checkpoint after every epoch (`latentbench.checkpoint`, atomic), `resume` from it (same
   settings but `epochs`, same dataset), and a final one marked done after `Trainer.finish`;
 - progress (`latentbench.progress.Bar`), a log line and a history record per epoch.
@@ -40,7 +42,7 @@ from latentbench.errors import UsageError, WorkError
 from latentbench.progress import Bar
 from latentbench.torch_settings import flush_denormal, seeded
 
-__all__ = ["Generators", "Trainer", "fit", "load_trained", "seeded"]
+__all__ = ["Generators", "Trainer", "cosine_factor", "fit", "load_trained", "seeded"]
 
 
 @dataclass
@@ -128,6 +130,11 @@ class Trainer:
         """Scalar loss of one batch (on the device) and numbers to log; may raise WorkError."""
         raise NotImplementedError
 
+    def lr_factor(self, progress: float) -> float | None:
+        """Learning-rate factor at `progress` (epochs done / epochs, in [0, 1)); None: leave
+        the optimizer's rates alone (the default)."""
+        return None
+
     def after_step(self) -> None:
         """After each optimizer step (e.g. re-apply a sparsity mask)."""
 
@@ -158,6 +165,16 @@ class Trainer:
         return ""
 
 
+def cosine_factor(progress: float, floor: float) -> float:
+    """Cosine decay from 1 at progress 0 to `floor` at progress 1."""
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * min(max(progress, 0.0), 1.0)))
+
+
+def _set_lr(optimizer: torch.optim.Optimizer, factor: float) -> None:
+    for group in optimizer.param_groups:
+        group["lr"] = group.setdefault("initial_lr", group["lr"]) * factor
+
+
 def _resumable(config: dict[str, Any]) -> dict[str, Any]:
     """The settings a resumed run must share with its checkpoint: all but `epochs`."""
     return {k: v for k, v in config.items() if k != "epochs"}
@@ -176,6 +193,9 @@ def _step(
 ) -> dict[str, float] | None:
     """One gradient step; the logged numbers, or None when it was skipped (non-finite)."""
     opt = trainer.optimizer
+    factor = trainer.lr_factor((epoch + frac) / max(int(trainer.config.epochs), 1))
+    if factor is not None:
+        _set_lr(opt, factor)
     opt.zero_grad(set_to_none=True)
     try:
         loss, logged = trainer.loss(batch, epoch=epoch, frac=frac, gens=gens)

@@ -24,6 +24,10 @@ class AEKFConfig:
     batch: int = option(64, "frames per step")
     epochs: int = option(8, "passes over the train frames (the last finetune_epochs joint)")
     lr: float = option(1e-3, "Adam learning rate")
+    lr_decay: str = option(
+        "cosine", "learning-rate schedule: cosine (to 2% of lr at the end) or none",
+        ("cosine", "none"),
+    )  # fmt: skip
     em_iters: int = option(100, "EM iterations of the state-space model on the codes")
     r_floor: float = option(
         1e-2, "floor of the code noise variances (the codes have unit variance; see docs)"

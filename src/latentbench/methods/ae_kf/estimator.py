@@ -42,6 +42,7 @@ class AEKFEstimator(Estimator):
         "its codes"
     )
     params: ClassVar[dict[str, ParamSpec]] = config_params(AEKFConfig)
+    flush_denormal: ClassVar[bool] = True  # ELU activations underflow (see AEKFTrainer)
 
     def __init__(self, **params: Any) -> None:
         super().__init__(**params)
@@ -62,7 +63,10 @@ class AEKFEstimator(Estimator):
         self.device = torch.device(device)
         cfg = self.config_for(seed)
         self.model = train_ae_kf(
-            train.without_states(), val.without_states(), cfg, device=device
+            train.without_states(),
+            val,
+            cfg,
+            device=device,  # val states: diagnostic probe
         ).model
 
     def load_checkpoint(self, path: Path, *, device: str) -> None:

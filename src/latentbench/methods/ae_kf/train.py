@@ -42,7 +42,8 @@ from latentbench.datatypes import Observations, SplitData
 from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.model import AEKF
-from latentbench.training import Generators, Trainer, fit, load_trained, seeded
+from latentbench.metrics import fit_probe, r2_per_dim
+from latentbench.training import Generators, Trainer, cosine_factor, fit, load_trained, seeded
 
 __all__ = [
     "KIND",
@@ -58,6 +59,7 @@ __all__ = [
 KIND = "ae-kf"
 _CHUNK = 512  # frames encoded at a time outside training
 _VAL_FRAMES = 1024  # val frames of the per-epoch reconstruction error
+_LR_FLOOR = 0.02  # the cosine schedule ends at this fraction of lr
 
 
 def _previous_index(split: SplitData) -> Tensor:
@@ -255,6 +257,9 @@ class AEKFTrainer(Trainer):
 
     kind = KIND
     shared_generator = True  # one CPU stream: pixel statistics and batch order
+    # ELU's exp of large negative pre-activations underflows to denormal floats; without
+    # flush-to-zero an epoch on the standard preset slowed from 90 s to 260 s as training went on
+    flush_denormal = True
 
     def __init__(self, train: SplitData, val: SplitData, cfg: AEKFConfig, device: str) -> None:
         cfg.validate()
@@ -264,6 +269,8 @@ class AEKFTrainer(Trainer):
                 f"{cfg.batch}"
             )
         self.train, self.val = train.without_states(), val.without_states()
+        # diagnostic only (never a training signal): the val frames' true positions
+        self._val_states = None if val.states is None else val.states[:_VAL_FRAMES]
         self.config, self.device = cfg, torch.device(device)
         self.noise_seed = self.data_seed = cfg.seed
         self.image_shape = tuple(int(s) for s in train.images.shape[1:])
@@ -292,6 +299,9 @@ class AEKFTrainer(Trainer):
 
     def steps_per_epoch(self) -> int:
         return math.ceil(self.train.n_frames / self.config.batch)
+
+    def lr_factor(self, progress: float) -> float | None:
+        return cosine_factor(progress, _LR_FLOOR) if self.config.lr_decay == "cosine" else None
 
     def start_epoch(self, epoch: int) -> None:
         """The first joint epoch fits the model of the codes that fine-tuning holds fixed."""
@@ -332,17 +342,25 @@ class AEKFTrainer(Trainer):
 
     @torch.no_grad()
     def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:
-        """Reconstruction error on (the first 1024) val frames."""
+        """Reconstruction error on (the first 1024) val frames; where val has states, the
+        in-sample R^2 of an affine probe of their codes on x and theta (a diagnostic)."""
         n = min(self.val.n_frames, _VAL_FRAMES)
         if n == 0:
             return {}
         prev = _previous_index(self.val)
-        total = 0.0
+        total, codes = 0.0, []
         for a in range(0, n, 256):
             idx = torch.arange(a, min(a + 256, n))
             obs = _frames(self.val, idx, prev, self.config.frames)
-            total += float(_recon_loss(self.model, obs.float_images(self.device))[0]) * len(idx)
-        return {"val_mse": total / n}
+            loss, code = _recon_loss(self.model, obs.float_images(self.device))
+            total += float(loss) * len(idx)
+            codes.append(code.double().cpu().numpy())
+        out = {"val_mse": total / n}
+        if self._val_states is not None:  # affine probe of the codes alone, in-sample on val
+            z, s = np.concatenate(codes), self._val_states[:n].numpy()
+            r2 = r2_per_dim(fit_probe(z, s).apply(z), s)
+            out.update({"val_code_r2_x": float(r2[0]), "val_code_r2_theta": float(r2[2])})
+        return out
 
     def finish(self, gens: Generators) -> None:
         """Standardize the codes and fit the state-space model on the encoded train episodes."""
