@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from latentbench.datatypes import SplitData
+
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 torch.set_num_threads(min(2, torch.get_num_threads()))
 
@@ -88,3 +90,34 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = replace(PRESETS["quick"].collect, episodes=9, max_steps=60, policy="lqr", epsilon=0.3)
     collect(cfg, path)
     return path
+
+
+GAIN = np.array([0.02, -0.015])  # velocity change per step per unit of control, per axis
+
+
+def dot_split(n_ep: int, steps: int, seed: int, size: int = 16) -> SplitData:
+    """A Gaussian dot at 2-d position p in [-1, 1]^2 (5 px per unit) on size^2 px, moved by a
+    damped spring driven by the +-1 control: v' = 0.9 v - 0.06 p + GAIN u, p' = p + v'.
+
+    States are (p_x, v_x, p_y, v_y); the dot moves about 0.4 px per step (one std)."""
+    rng = np.random.default_rng(seed)
+    grid = np.arange(size)
+    imgs, us, states = [], [], []
+    for _ in range(n_ep):
+        p, v, u = rng.uniform(-0.5, 0.5, 2), np.zeros(2), rng.choice([-1.0, 1.0])
+        for t in range(steps):
+            u = -u if rng.random() < 0.15 else u
+            states.append([p[0], v[0], p[1], v[1]])
+            us.append(u if t < steps - 1 else 0.0)
+            cx, cy = (size - 1) / 2 + p * (size / 2 - 3)
+            d2 = (grid[None] - cx) ** 2 + (grid[:, None] - cy) ** 2
+            imgs.append(255 * np.exp(-0.5 * d2 / 1.5**2))
+            v = 0.9 * v - 0.06 * p + GAIN * u
+            p = p + v
+    return SplitData(
+        torch.from_numpy(np.stack(imgs).astype(np.uint8))[:, None],
+        torch.tensor(us, dtype=torch.float32)[:, None],
+        torch.full((n_ep,), steps),
+        torch.tensor(states),
+        name="dot",
+    )

@@ -120,3 +120,14 @@ def test_integrator_init_couples_positions_to_velocities() -> None:
     torch.testing.assert_close(A.detach(), expected)
     with pytest.raises(ValueError, match="a_init"):
         LinearDynamics(4, 1, a_init="bogus")
+
+
+def test_drift_adds_a_constant_to_the_mean_and_the_rollout() -> None:
+    dyn = _dyn(drift=True)
+    x = torch.randn(2, 3, 4, dtype=torch.float64)
+    u = torch.tensor([[1.0], [-1.0]], dtype=torch.float64)
+    before = dyn.mean(x, u)
+    with torch.no_grad():
+        dyn.drift.copy_(torch.tensor([0.5, -1.0, 0.0, 2.0]))
+    torch.testing.assert_close(dyn.mean(x, u) - before, dyn.drift.expand(2, 3, 4))
+    assert _dyn().drift is None

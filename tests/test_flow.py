@@ -87,3 +87,22 @@ def test_dequantize_maps_pixels_into_their_bins() -> None:
     images = torch.tensor([0, 17, 255], dtype=torch.uint8)
     y = dequantize(images.repeat(100), torch.Generator().manual_seed(0))
     assert torch.all(torch.floor(y * 256).to(torch.uint8) == images.repeat(100))
+
+
+def test_position_input_and_fourier_features() -> None:
+    """With position_dim, mu_phi depends on x only through W x + b (W starts at [I 0]);
+    Fourier features are [p, sin(w p), cos(w p)] with w = 2^j pi / 4."""
+    from latentbench.models.flow import FourierFeatures, StateGaussianBase
+
+    base = StateGaussianBase(4, 16, hidden=(8,), position_dim=2, fourier=3)
+    x = torch.randn(5, 4)
+    moved = x.clone()
+    moved[:, 2:] += 10.0  # the velocities
+    torch.testing.assert_close(base.decoder(x), base.decoder(moved))
+    assert not torch.allclose(base.decoder(x), base.decoder(x + torch.tensor([1.0, 0, 0, 0])))
+    p = torch.tensor([[0.5, -1.0]])
+    f = FourierFeatures(3)(p)
+    w = torch.tensor([1.0, 2.0, 4.0]) * math.pi / 4
+    want = torch.cat([p, torch.sin(p[0, 0] * w)[None], torch.sin(p[0, 1] * w)[None]], 1)
+    torch.testing.assert_close(f[:, :8], want)
+    torch.testing.assert_close(f[:, 8:11], torch.cos(p[0, 0] * w)[None])

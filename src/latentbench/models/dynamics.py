@@ -50,6 +50,7 @@ class LinearDynamics(nn.Module):
         q_init: initial diagonal of Q. q_floor: lower bound added to every variance.
         a_init: initial A: "identity", or "integrator" (the first d/2 coordinates integrate the
             last d/2 with gain `a_coupling`: a second-order start; still fully learned).
+        drift: add a learned constant b to the mean, x_t = A x + B u + b + q (starts at 0).
     """
 
     def __init__(
@@ -65,6 +66,7 @@ class LinearDynamics(nn.Module):
         q_floor: float = 1e-6,
         a_init: str = "identity",
         a_coupling: float = 0.1,
+        drift: bool = False,
     ) -> None:
         super().__init__()
         if mode not in MODES or constraint not in CONSTRAINTS:
@@ -83,6 +85,7 @@ class LinearDynamics(nn.Module):
         self.q_raw = nn.Parameter(torch.full((d,), math.log(math.expm1(q_init))))
         self.mu0 = nn.Parameter(torch.zeros(d))
         self.s0_raw = nn.Parameter(torch.full((d,), math.log(math.expm1(1.0))))
+        self.drift = nn.Parameter(torch.zeros(d)) if drift else None
         self.net: nn.Module | None = None
         if mode == "state":
             last = nn.Linear(hidden, d * d + d * c)
@@ -117,14 +120,16 @@ class LinearDynamics(nn.Module):
         return A.detach().double().cpu().numpy(), B.detach().double().cpu().numpy()
 
     def mean(self, x_prev: Tensor, u_prev: Tensor) -> Tensor:
-        """A x_{t-1} + B u_{t-1}: x_prev (N, M, d), u_prev (N, c) -> (N, M, d)."""
+        """A x_{t-1} + B u_{t-1} (+ b): x_prev (N, M, d), u_prev (N, c) -> (N, M, d)."""
         u = u_prev.to(x_prev.dtype)
         if self.net is None:
             A, B = self.matrices()
-            return x_prev @ A.T + (u @ B.T)[:, None, :]
-        A, B = self.matrices(x_prev)
-        ub = u[:, None, :, None].expand(*x_prev.shape[:-1], self.c, 1)
-        return (A @ x_prev[..., None] + B @ ub)[..., 0]
+            out = x_prev @ A.T + (u @ B.T)[:, None, :]
+        else:
+            A, B = self.matrices(x_prev)
+            ub = u[:, None, :, None].expand(*x_prev.shape[:-1], self.c, 1)
+            out = (A @ x_prev[..., None] + B @ ub)[..., 0]
+        return out if self.drift is None else out + self.drift
 
     def q_var(self) -> Tensor:
         """Diagonal of Q: (d,)."""

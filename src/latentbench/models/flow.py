@@ -88,6 +88,27 @@ class PreScale(nf.flows.Flow):
         return y, log_det.sum(1)
 
 
+class FourierFeatures(nn.Module):
+    """p (..., k) -> [p, sin(w_j p), cos(w_j p)] (..., k (1 + 2 J)), w_j = 2^j pi / 4, j < J.
+
+    The positional encoding of NeRF (Mildenhall et al. 2020; Tancik et al. 2020): an MLP of a
+    low-dimensional input is biased towards smooth functions, so on p alone it blurs a thin,
+    moving object such as CartPole's pole; sines of growing frequency let it draw sharp edges.
+    """
+
+    freqs: Tensor
+
+    def __init__(self, n_freqs: int) -> None:
+        super().__init__()
+        self.register_buffer(
+            "freqs", (2.0 ** torch.arange(n_freqs)) * math.pi / 4, persistent=False
+        )
+
+    def forward(self, p: Tensor) -> Tensor:
+        arg = (p[..., :, None] * self.freqs).flatten(-2)
+        return torch.cat([p, torch.sin(arg), torch.cos(arg)], -1)
+
+
 class StateGaussianBase(nf.distributions.BaseDistribution):
     """N(mu_phi(x), diag sigma^2) over the flattened flow output (D numbers).
 
@@ -95,6 +116,11 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         latent_dim: d. n_dims: D. hidden: decoder widths (an MLP d -> hidden... -> D).
         sigma: "diag" (learned per dimension), "scalar" (one learned) or "fixed".
         sigma_init: initial (or fixed) sigma. sigma_floor: sigma = floor + softplus(raw).
+        position_dim: k, or None. With k, mu_phi sees only a learned linear map of the state,
+            p = W x + b (k numbers, the "positions" of a second-order state; W starts at
+            [I 0]): decoder = Linear(d, k) then the MLP k -> hidden... -> D.
+        fourier: J > 0 puts `FourierFeatures(J)` before the MLP (on p, or on x without
+            `position_dim`).
     """
 
     def __init__(
@@ -106,12 +132,26 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         sigma: str = "diag",
         sigma_init: float = 0.5,
         sigma_floor: float = 0.01,
+        position_dim: int | None = None,
+        fourier: int = 0,
     ) -> None:
         super().__init__()
         if sigma not in SIGMA_MODES or sigma_init <= sigma_floor:
             raise ValueError(f"sigma must be in {SIGMA_MODES} and sigma_init > sigma_floor")
         layers: list[nn.Module] = []
         width = latent_dim
+        if position_dim is not None:
+            if not 1 <= position_dim <= latent_dim:
+                raise ValueError(f"position_dim must be in [1, {latent_dim}], got {position_dim}")
+            position = nn.Linear(latent_dim, position_dim)
+            with torch.no_grad():
+                position.weight.copy_(torch.eye(position_dim, latent_dim))
+                position.bias.zero_()
+            layers.append(position)
+            width = position_dim
+        if fourier > 0:
+            layers.append(FourierFeatures(fourier))
+            width *= 1 + 2 * fourier
         for h in hidden:
             layers += [nn.Linear(width, h), nn.SiLU()]
             width = h
@@ -162,7 +202,8 @@ class ImageFlow(nn.Module):
         image_shape: (C, H, W), H and W divisible by 2^levels.
         latent_dim: d. levels, blocks: multiscale levels and GlowBlocks per level.
         hidden_channels: width of the coupling networks. prescale, alpha: see `PreScale`.
-        decoder_hidden, sigma, sigma_init, sigma_floor: see `StateGaussianBase`.
+        decoder_hidden, sigma, sigma_init, sigma_floor, position_dim, fourier: see
+            `StateGaussianBase`.
     """
 
     def __init__(
@@ -179,6 +220,8 @@ class ImageFlow(nn.Module):
         sigma: str = "diag",
         sigma_init: float = 0.5,
         sigma_floor: float = 0.01,
+        position_dim: int | None = None,
+        fourier: int = 0,
     ) -> None:
         super().__init__()
         c, h, w = image_shape
@@ -210,6 +253,8 @@ class ImageFlow(nn.Module):
             sigma=sigma,
             sigma_init=sigma_init,
             sigma_floor=sigma_floor,
+            position_dim=position_dim,
+            fourier=fourier,
         )
 
     @torch.no_grad()

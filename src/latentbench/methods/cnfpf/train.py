@@ -37,7 +37,9 @@ KIND = "cnfpf"
 
 def build_cnfpf(ckpt: Checkpoint, source: Path) -> CNFPFModel:
     """An untrained CNFPF model of a checkpoint's config (`source` names the file in errors)."""
-    nfpf = build_nfpf(ckpt.config["nfpf"], ckpt.config["image_shape"], source)
+    nfpf = build_nfpf(
+        ckpt.config["nfpf"], ckpt.config["image_shape"], source, ckpt.config.get("nfpf_ae")
+    )
     return CNFPFModel(config_from_dict(CNFPFConfig, ckpt.config["method"], source=source), nfpf)
 
 
@@ -165,6 +167,7 @@ class CNFPFTrainer(Trainer):
         return {
             "method": asdict(self.config),
             "nfpf": asdict(self.model.nfpf.cfg),
+            "nfpf_ae": asdict(self.model.nfpf.ae_config),
             "image_shape": list(self.model.nfpf.image_shape),
         }
 

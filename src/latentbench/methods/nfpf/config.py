@@ -28,7 +28,10 @@ class NFPFConfig:
     scale_lr: float = option(10.0, "learning-rate factor of the noise scales (sigma, Q, P0)")
     seed: int = option(0, "seed of initialization, window order, dequantization and PF noise")
     proposal: str = option(
-        "encoder", "training PF proposal: encoder (learned) or bootstrap", ("encoder", "bootstrap")
+        "encoder",
+        "training PF proposal: encoder (learned), bootstrap, or codes (the transition "
+        "conditioned on an autoencoder's code; needs pretrain=ae-kf)",
+        ("encoder", "bootstrap", "codes"),
     )
     flow_warmup: int = option(10, "epochs with the Glow blocks held at identity (0: none)")
     beta_start: float = option(0.3, "initial likelihood temperature (1 disables tempering)")
@@ -60,6 +63,30 @@ class NFPFConfig:
     proposal_frames: int = option(
         1, "proposal input: frame t (1), or frame t and y_t - y_{t-1} (2)", (1, 2)
     )
+    pretrain: str = option(
+        "none",
+        "stage 1: none, or ae-kf (an autoencoder's Kalman-smoothed codes start the dynamics and "
+        "mu_phi; docs/nfpf.md)",
+        ("none", "ae-kf"),
+    )
+    ae_epochs: int = option(7, "pretrain=ae-kf: epochs of the autoencoder")
+    ae_checkpoint: str = option(
+        "", "pretrain=ae-kf: start from this trained ae-kf checkpoint instead of training one"
+    )
+    base_steps: int = option(
+        2000, "pretrain=ae-kf: Adam steps (256 frames) of the mu_phi regression"
+    )
+    base_input: str = option(
+        "state",
+        "mu_phi input: the whole state, or position (a learned linear map to d/2 numbers)",
+        ("state", "position"),
+    )
+    fourier: int = option(0, "sine/cosine frequencies of mu_phi's input (0: none)")
+    laplace_steps: int = option(
+        0,
+        "proposal=codes: Gauss-Newton steps from the autoencoder's code to the mode of "
+        "log p(y | p), whose curvature sets the proposal's code noise (0: learned noise)",
+    )
     grad_clip: float = option(10.0, "max gradient norm")
     max_bad_steps: int = option(20, "consecutive non-finite steps before the run stops")
     val_length: int = option(50, "frames per validation segment")
@@ -70,8 +97,24 @@ class NFPFConfig:
         """Raise UsageError naming the first impossible setting."""
         check_choices(self, "nfpf")
         for name in ("epochs", "window", "batch", "train_particles", "latent_dim"):
-            if getattr(self, name) < 1:
-                raise UsageError(f"nfpf: {name} must be at least 1, got {getattr(self, name)}")
+            least = 0 if name == "epochs" and self.pretrain != "none" else 1
+            if getattr(self, name) < least:
+                raise UsageError(
+                    f"nfpf: {name} must be at least {least}, got {getattr(self, name)}"
+                )
+        if self.pretrain != "none" and (self.latent_dim % 2 or self.ae_epochs < 1):
+            raise UsageError(
+                "nfpf: pretrain=ae-kf needs an even latent_dim (codes and their velocities) "
+                "and ae_epochs >= 1"
+            )
+        if self.proposal == "codes" and self.pretrain == "none":
+            raise UsageError("nfpf: proposal=codes needs pretrain=ae-kf (the codes' encoder)")
+        if self.laplace_steps < 0 or (self.laplace_steps and self.base_input != "position"):
+            raise UsageError("nfpf: laplace_steps must be >= 0 and needs base_input=position")
+        if self.fourier < 0:
+            raise UsageError(f"nfpf: fourier must be >= 0, got {self.fourier}")
+        if self.base_steps < 0:
+            raise UsageError(f"nfpf: base_steps must be >= 0, got {self.base_steps}")
         if self.val_particles < 1 or self.max_bad_steps < 1:
             raise UsageError("nfpf: val_particles and max_bad_steps must be at least 1")
         if self.lr <= 0 or not 0 < self.beta_start <= 1 or self.sigma_init <= self.sigma_floor:

@@ -22,6 +22,8 @@ from torch import Tensor, nn
 from latentbench.datatypes import Observations
 from latentbench.errors import UsageError
 from latentbench.filtering import ParticleFilterStep, particle_filter
+from latentbench.methods.ae_kf.config import AEKFConfig
+from latentbench.methods.ae_kf.model import AEKF
 from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.models.dynamics import LinearDynamics
 from latentbench.models.encoders import FrameEncoder
@@ -78,12 +80,74 @@ class _InitialProposal(_Proposal):
         return self._draw(out, torch.zeros(n, m, self.model.cfg.latent_dim, device=out.device))
 
 
+class _CodeProposal:
+    """q(x_t | x_{t-1}, u_{t-1}, a_t) for ``proposal="codes"``: the transition N(m, P), m =
+    A x_{t-1} + B u_{t-1} (+ b), P = Q, conditioned on a code of the frame, a_t ~ N(C x_t + c,
+    R_t): the exact posterior of that linear-Gaussian step (the locally optimal proposal of the
+    auxiliary code model),
+
+        K = P C^T (C P C^T + R_t)^-1,   x_t ~ N(m + K (a_t - C m - c), (I - K C) P).
+
+    The code is the autoencoder's, with the learned diagonal R (`laplace_steps` 0), or the mode
+    of the model's own log p(y_t | p) over the position p = C x + c (C, c: mu_phi's input map),
+    reached by Gauss-Newton from the autoencoder's code, with R_t the inverse curvature there:
+    a Laplace approximation of the pixel likelihood. Either way the weights stay
+    p(y|x) p(x|x_prev) / q, so the pixel likelihood decides; the code only places the particles.
+
+    Arguments:
+        model: the NFPF model. feats: (N, T, p + p * p) codes and their covariances R_t.
+        generator: the noise stream.
+    """
+
+    def __init__(self, model: NFPFModel, feats: Tensor, generator: torch.Generator) -> None:
+        p = model.cfg.latent_dim // 2
+        self.model, self.generator = model, generator
+        self.codes, self.cov = feats[..., :p], feats[..., p:].unflatten(-1, (p, p))
+
+    def _condition(self, mean: Tensor, var: Tensor, t: int) -> tuple[Tensor, Tensor]:
+        """mean (N, M, d), var (d,) diagonal of the prior -> x (N, M, d), log q (N, M)."""
+        C, c = self.model.code_map()
+        d = mean.shape[-1]
+        P = torch.diag(var)
+        S = C @ P @ C.T + self.cov[:, t]  # (N, p, p)
+        K = torch.linalg.solve(S, (C @ P).expand(S.shape[0], -1, -1)).transpose(1, 2)
+        cov = P - K @ C @ P  # (N, d, d)
+        eye = 1e-6 * torch.eye(d, device=cov.device, dtype=cov.dtype)
+        L = torch.linalg.cholesky(0.5 * (cov + cov.transpose(1, 2)) + eye)
+        innov = self.codes[:, t, None, :].to(mean.dtype) - (mean @ C.T + c)
+        mu = mean + innov @ K.transpose(1, 2)
+        eps = torch.randn(mu.shape, generator=self.generator, dtype=mu.dtype, device=mu.device)
+        log_q = -0.5 * (eps.square().sum(-1) + d * math.log(2 * math.pi))
+        log_det = torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum(-1)  # (N,)
+        return mu + eps @ L.transpose(1, 2), log_q - log_det[:, None]
+
+    def sample(self, x_prev: Tensor, u_prev: Tensor, t: int) -> tuple[Tensor, Tensor]:
+        """x_prev (N, M, d), u_prev (N, c) -> x_t (N, M, d), log q (N, M)."""
+        dyn = self.model.dynamics
+        return self._condition(dyn.mean(x_prev, u_prev), dyn.q_var(), t)
+
+
+class _CodeInitialProposal(_CodeProposal):
+    def sample(self, n: int, m: int) -> tuple[Tensor, Tensor]:  # type: ignore[override]
+        """q(x_0 | a_0): the prior N(mu_0, Sigma_0) conditioned on the first code."""
+        dyn = self.model.dynamics
+        return self._condition(dyn.mu0.expand(n, m, -1), dyn.s0_var(), 0)
+
+
 class NFPFModel(nn.Module):
     """The NFPF model: `flow` (observation model), `dynamics`, and the training proposal."""
 
-    def __init__(self, cfg: NFPFConfig, image_shape: tuple[int, int, int]) -> None:
+    def __init__(
+        self,
+        cfg: NFPFConfig,
+        image_shape: tuple[int, int, int],
+        ae_config: AEKFConfig | None = None,
+    ) -> None:
+        """`ae_config`: the architecture of the "codes" proposal's autoencoder (default: ae-kf's
+        defaults with code_dim = latent_dim / 2); unused by the other proposals."""
         super().__init__()
         self.cfg, self.image_shape = cfg, image_shape
+        self.ae_config = ae_config or AEKFConfig(code_dim=cfg.latent_dim // 2)
         w = cfg.decoder_width
         self.flow = ImageFlow(
             image_shape,
@@ -96,6 +160,8 @@ class NFPFModel(nn.Module):
             sigma=cfg.sigma,
             sigma_init=cfg.sigma_init,
             sigma_floor=cfg.sigma_floor,
+            position_dim=cfg.latent_dim // 2 if cfg.base_input == "position" else None,
+            fourier=cfg.fourier,
         )
         self.dynamics = LinearDynamics(
             cfg.latent_dim,
@@ -105,9 +171,21 @@ class NFPFModel(nn.Module):
             spectral_margin=cfg.spectral_margin,
             q_init=cfg.q_init,
             a_init=cfg.a_init,
+            drift=cfg.pretrain != "none",  # the codes' model has a constant term
         )
         d, e, f = cfg.latent_dim, cfg.encoder_width, 64
         c, h, w_px = image_shape
+        if cfg.proposal == "codes":  # an autoencoder's encoder and the model of its codes
+            p = d // 2
+            if self.ae_config.code_dim != p:
+                raise UsageError(
+                    f"nfpf: latent_dim {d} needs an autoencoder with code_dim {p}, got "
+                    f"{self.ae_config.code_dim}"
+                )
+            self.ae = AEKF(self.ae_config, image_shape)
+            self.code_C = nn.Parameter(torch.eye(p, d))
+            self.code_c = nn.Parameter(torch.zeros(p))
+            self.code_r_raw = nn.Parameter(torch.zeros(p))
         self.features = FrameEncoder(
             (c * cfg.proposal_frames, h, w_px), f, hidden=(e,), activation="silu",
             out_activation=True,
@@ -125,6 +203,59 @@ class NFPFModel(nn.Module):
         if cfg.flow_warmup > 0:
             self.flow.reset_to_identity()
             self.flow.active = False
+
+    def code_r(self) -> Tensor:
+        """Code noise variances of the "codes" proposal's observation model: (p,)."""
+        return nn.functional.softplus(self.code_r_raw) + 1e-4
+
+    def code_map(self) -> tuple[Tensor, Tensor]:
+        """(C (p, d), c (p,)) of the "codes" proposal: learned, or with `laplace_steps` mu_phi's
+        own input map p = C x + c."""
+        if self.cfg.laplace_steps > 0:
+            position = self.flow.base.decoder[0]
+            assert isinstance(position, nn.Linear)
+            return position.weight, position.bias
+        return self.code_C, self.code_c
+
+    def code_features(self, y: Tensor) -> Tensor:
+        """Codes and their noise covariances for the "codes" proposal.
+
+        Arguments:
+            y: dequantized frames (N, T, C, H, W) in [0, 1].
+
+        Returns:
+            (N, T, p + p * p): the code a_t and R_t flattened (detached from the graph).
+        """
+        with torch.no_grad():
+            a = self.ae.encode(y)
+            n, t, p = a.shape
+            if self.cfg.laplace_steps == 0:
+                cov = torch.diag(self.code_r()).expand(n, t, p, p)
+            else:
+                z, _ = self.flow.encode(y.flatten(0, 1))
+                mode, cov = self._laplace(z, a.reshape(n * t, p))
+                a, cov = mode.reshape(n, t, p), cov.reshape(n, t, p, p)
+        return torch.cat([a, cov.flatten(-2)], -1)
+
+    def _laplace(self, z: Tensor, p0: Tensor) -> tuple[Tensor, Tensor]:
+        """Gauss-Newton on log N(z; mu(p), sigma^2) over p from p0, mu = mu_phi after its input
+        map: z (F, D), p0 (F, p) -> mode (F, p), inverse curvature (F, p, p)."""
+        mu = self.flow.base.decoder[1:]  # mu_phi as a function of the position p
+        sigma = self.flow.base.sigma()
+        k, h = p0.shape[1], 1e-3
+        eye = torch.eye(k, device=p0.device, dtype=p0.dtype)
+        p = p0
+        for step in range(self.cfg.laplace_steps + 1):
+            shifted = torch.cat([p[:, None] + h * eye, p[:, None] - h * eye], 1)  # (F, 2k, p)
+            out = mu(torch.cat([p[:, None], shifted], 1))  # (F, 1 + 2k, D)
+            jac = ((out[:, 1 : 1 + k] - out[:, 1 + k :]) / (2 * h) / sigma).transpose(1, 2)
+            hess = jac.transpose(1, 2) @ jac  # (F, p, p): J^T J of the whitened residual
+            if step == self.cfg.laplace_steps:
+                break
+            grad = (jac.transpose(1, 2) @ ((z - out[:, 0]) / sigma)[..., None])[..., 0]
+            damp = 1e-3 * hess.diagonal(dim1=1, dim2=2).mean(-1)[:, None, None] * eye
+            p = p + torch.linalg.solve(hess + damp, grad)
+        return p, torch.linalg.inv(hess + 1e-9 * eye)
 
     def rollout(self, x: Tensor, controls: Tensor) -> Tensor:
         """Noise-free open loop of the linear dynamics: x (N, M, d), controls (N, k, c)."""
@@ -184,6 +315,18 @@ class NFPFModel(nn.Module):
         def make(feats: Tensor, _transition: Any, _initial: Any) -> tuple[Any, Any]:
             return _Proposal(self, feats, generator), _InitialProposal(self, feats, generator)
 
+        if self.cfg.proposal == "codes":
+
+            def codes(y: Tensor) -> Tensor:
+                return self.code_features(y)
+
+            def make_codes(feats: Tensor, _transition: Any, _initial: Any) -> tuple[Any, Any]:
+                return (
+                    _CodeProposal(self, feats, generator),
+                    _CodeInitialProposal(self, feats, generator),
+                )
+
+            return FlowProposals(codes, make_codes)
         return FlowProposals(embed, make)
 
     def frame_log_lik(self, z: Tensor, log_det: Tensor, x: Tensor, beta: float) -> Tensor:

@@ -36,8 +36,10 @@ from torch import Tensor
 
 from latentbench.checkpoint import Checkpoint, config_from_dict
 from latentbench.datatypes import Observations, SplitData
+from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.methods.nfpf.pretrain import ae_config_of, pretrain_from_ae_kf
 from latentbench.metrics import STATE_NAMES, bits_per_dim, fit_probe, r2_per_dim
 from latentbench.models.flow import dequantize
 from latentbench.training import Generators, Trainer, fit, load_trained, seeded
@@ -57,11 +59,13 @@ def evidence_bpd(log_evidence: Tensor, n_frames: int, n_dims: int) -> float:
     return bits_per_dim(le, n_steps=n_frames, n_dims=n_dims)
 
 
-def build_nfpf(config: Any, image_shape: Any, source: Path) -> NFPFModel:
-    """An untrained NFPF model from a stored config dict and image shape (C, H, W);
-    `source` names the checkpoint in errors."""
+def build_nfpf(config: Any, image_shape: Any, source: Path, ae_config: Any = None) -> NFPFModel:
+    """An untrained NFPF model from a stored config dict and image shape (C, H, W), and the
+    stored config of its "codes" proposal's autoencoder (or None); `source` names the checkpoint
+    in errors."""
     cfg = config_from_dict(NFPFConfig, config, source=source)
-    return NFPFModel(cfg, tuple(int(s) for s in image_shape))  # type: ignore[arg-type]
+    ae = None if ae_config is None else config_from_dict(AEKFConfig, ae_config, source=source)
+    return NFPFModel(cfg, tuple(int(s) for s in image_shape), ae)  # type: ignore[arg-type]
 
 
 @torch.no_grad()
@@ -107,12 +111,20 @@ class NFPFTrainer(Trainer):
         self.noise_seed = self.data_seed = cfg.seed
         self.image_shape = tuple(int(s) for s in train.images.shape[1:])
         self.model: NFPFModel
+        self.progress = False  # set by train_nfpf: the pretraining stage draws its own bar
+        self.pretrain_stats: dict[str, float] = {}
+        self.ae_config: AEKFConfig | None = None
 
     def build(self, checkpoint: Checkpoint | None) -> None:
         """The model (seeded by cfg.seed) and Adam with three learning-rate groups."""
-        with seeded(self.config.seed):
-            self.model = NFPFModel(self.config, self.image_shape).to(self.device)  # type: ignore[arg-type]
-        model, cfg = self.model, self.config
+        cfg = self.config
+        if checkpoint is not None and "ae" in checkpoint.config:
+            self.ae_config = config_from_dict(AEKFConfig, checkpoint.config["ae"], source=Path())
+        elif cfg.pretrain == "ae-kf":
+            self.ae_config = ae_config_of(cfg)
+        with seeded(cfg.seed):
+            self.model = NFPFModel(cfg, self.image_shape, self.ae_config).to(self.device)  # type: ignore[arg-type]
+        model = self.model
         flow = list(model.flow.blocks.parameters())
         scales = [model.flow.base.sigma_raw, model.dynamics.q_raw, model.dynamics.s0_raw]
         special = {id(p) for p in flow + scales}
@@ -132,6 +144,16 @@ class NFPFTrainer(Trainer):
         )
         images = dequantize(first.images.to(self.device), gens.noise)
         self.model.flow.initialize(images.flatten(0, 1))
+        if self.config.pretrain == "ae-kf":  # staged start: dynamics and mu_phi from codes
+            self.pretrain_stats = pretrain_from_ae_kf(
+                self.model,
+                self.train,
+                self.val,
+                self.config,
+                generator=gens.noise,
+                data_generator=gens.data,
+                progress=self.progress,
+            )
 
     def steps_per_epoch(self) -> int:
         return math.ceil(len(self.train.window_starts(self.config.window)) / self.config.batch)
@@ -163,7 +185,7 @@ class NFPFTrainer(Trainer):
             particles=cfg.train_particles,
             generator=gens.noise,
             beta=beta,
-            proposal=cfg.proposal == "encoder",
+            proposal=cfg.proposal != "bootstrap",
             differentiable=True,
         )
         k, dims = batch.n_steps, model.flow.n_dims
@@ -179,13 +201,17 @@ class NFPFTrainer(Trainer):
         }
 
     def checkpoint_config(self) -> dict[str, Any]:
-        return {"method": asdict(self.config), "image_shape": list(self.image_shape)}
+        out = {"method": asdict(self.config), "image_shape": list(self.image_shape)}
+        if self.config.proposal == "codes":
+            out["ae"] = asdict(self.model.ae_config)
+        return out
 
     def extra_state(self) -> dict[str, Any]:
-        return {"flow_active": self.model.flow.active}
+        return {"flow_active": self.model.flow.active, "pretrain": self.pretrain_stats}
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         self.model.flow.active = bool(state["flow_active"])
+        self.pretrain_stats = dict(state.get("pretrain", {}))
 
 
 def train_nfpf(
@@ -204,6 +230,7 @@ def train_nfpf(
     See `latentbench.training.fit` for `out`, `resume`, `progress` and `dataset_checksum`.
     """
     trainer = NFPFTrainer(train, val, cfg, device)
+    trainer.progress = progress
     fit(trainer, out=out, resume=resume, progress=progress, dataset_checksum=dataset_checksum)
     return trainer
 
@@ -213,7 +240,9 @@ def load_nfpf(path: Path, device: str = "cpu") -> tuple[NFPFModel, Checkpoint]:
     model, ckpt = load_trained(
         path,
         kind=KIND,
-        build=lambda c: build_nfpf(c.config["method"], c.config["image_shape"], path),
+        build=lambda c: build_nfpf(
+            c.config["method"], c.config["image_shape"], path, c.config.get("ae")
+        ),
         device=device,
     )
     assert isinstance(model, NFPFModel)

@@ -1,0 +1,222 @@
+"""NFPF's staged start (`pretrain="ae-kf"`): the dynamics and mu_phi from an autoencoder.
+
+The Kalman VAE / NF-DPF recipe (issue 14, idea 3), before the particle-filter training:
+
+1. an `ae-kf` (a spatial-broadcast autoencoder, whose 2-d code holds the cart position and the
+   pole angle, and an EM-fitted linear-Gaussian model of its codes) is trained on the same
+   train split for `ae_epochs` epochs, or loaded from `ae_checkpoint`;
+2. every train episode's codes are Kalman-smoothed under that model: x_hat_t (d = 2 code_dim);
+3. coordinates x' = V^T x, with Q = V diag(q) V^T, so that NFPF's diagonal Q is exact;
+4. NFPF's dynamics <- (A', B', drift', diag(q)) in those coordinates, the x_0 prior <- the
+   mean and per-dimension variance of the smoothed x_hat' over all train frames,
+   and, with `base_input="position"`, mu_phi's input map <- the codes' observation map
+   a = C V x' + c;
+5. mu_phi <- least squares of the flow outputs z_t of the train frames (Glow blocks at
+   identity: the pre-scaled pixels) on x_hat'_t, `base_steps` steps of Adam, and the base
+   sigma <- the per-dimension residual standard deviation (its maximum-likelihood value).
+
+Only images and controls are used (the autoencoder and its model see no states).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from latentbench import kalman
+from latentbench.checkpoint import config_from_dict, load_checkpoint
+from latentbench.datatypes import SplitData
+from latentbench.errors import UsageError
+from latentbench.methods.ae_kf.config import AEKFConfig
+from latentbench.methods.ae_kf.model import AEKF
+from latentbench.methods.ae_kf.train import encode_split, load_ae_kf, train_ae_kf
+from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.models.flow import dequantize
+
+__all__ = ["ae_config_of", "pretrain_from_ae_kf", "smoothed_codes_state"]
+
+LOG = logging.getLogger("latentbench.nfpf")
+_BATCH = 256  # frames per step of the mu_phi regression
+_LR = 1e-3
+
+
+def ae_config_of(cfg: NFPFConfig) -> AEKFConfig:
+    """The autoencoder `pretrain=ae-kf` uses: `ae_checkpoint`'s, or ae-kf's defaults with
+    code_dim = latent_dim / 2, `ae_epochs` and the seed."""
+    if cfg.ae_checkpoint:
+        path = Path(cfg.ae_checkpoint)
+        ckpt = load_checkpoint(path, kind="ae-kf")
+        return config_from_dict(AEKFConfig, ckpt.config["method"], source=path)
+    return AEKFConfig(code_dim=cfg.latent_dim // 2, epochs=cfg.ae_epochs, seed=cfg.seed)
+
+
+def _autoencoder(
+    train: SplitData, val: SplitData, cfg: NFPFConfig, device: torch.device, progress: bool
+) -> AEKF:
+    """Stage 1: the trained ae-kf (loaded from `ae_checkpoint`, or trained here)."""
+    code_dim = cfg.latent_dim // 2
+    if cfg.ae_checkpoint:
+        model, _ = load_ae_kf(Path(cfg.ae_checkpoint), str(device))
+        if model.cfg.code_dim != code_dim:
+            raise UsageError(
+                f"nfpf: {cfg.ae_checkpoint} has code_dim {model.cfg.code_dim}; latent_dim "
+                f"{cfg.latent_dim} needs {code_dim}"
+            )
+        return model
+    trainer = train_ae_kf(
+        train.without_states(),
+        val.without_states(),
+        ae_config_of(cfg),
+        device=str(device),
+        progress=progress,
+    )
+    return trainer.model
+
+
+def smoothed_codes_state(
+    ae: AEKF, train: SplitData, device: torch.device
+) -> tuple[np.ndarray, kalman.LGSSMParams]:
+    """Codes of every train episode, Kalman-smoothed under the ae-kf's model of them.
+
+    Returns:
+        the smoothed latent of every train frame, (F, d) float64 in frame order, and the model.
+    """
+    params = ae.lgssm()
+    codes = encode_split(ae, train, device)
+    lengths = np.array([len(a) for a in codes])
+    y = kalman.pad(np.concatenate(codes), lengths)
+    u = kalman.pad(train.controls.double().numpy(), lengths)
+    smoothed = kalman.rts_smoother(params, kalman.kalman_filter(params, y, u, lengths), lengths)
+    return kalman.unpad(smoothed.means, lengths), params
+
+
+def _set_dynamics(model: Any, params: kalman.LGSSMParams, states: np.ndarray) -> np.ndarray:
+    """Copy the codes' model into NFPF's dynamics in coordinates where Q is diagonal.
+
+    The x_0 prior is the spread of the smoothed states `states` (F, d) over all train frames,
+    not the model's own (mu_0, P_0): training windows and test segments start anywhere in an
+    episode, and a particle filter, unlike the Kalman filter, cannot recover from a prior that
+    excludes the truth when the dynamics are nearly deterministic.
+
+    Returns:
+        V (d, d), orthogonal: NFPF's latent is x' = V^T x.
+    """
+    q, v = np.linalg.eigh(0.5 * (params.Q + params.Q.T))
+    dyn = model.dynamics
+    floor = dyn.q_floor
+
+    def t(a: np.ndarray) -> Tensor:
+        return torch.as_tensor(a, dtype=dyn.A_raw.dtype, device=dyn.A_raw.device)
+
+    def softplus_inv(x: np.ndarray) -> np.ndarray:
+        x = np.maximum(x, 1e-8)
+        return x + np.log(-np.expm1(-x))
+
+    with torch.no_grad():
+        dyn.A_raw.copy_(t(v.T @ params.A @ v))
+        dyn.B_raw.copy_(t(v.T @ params.B))
+        dyn.drift.copy_(t(v.T @ params.drift_or_zero()))
+        dyn.q_raw.copy_(t(softplus_inv(np.maximum(q, 2 * floor) - floor)))
+        rotated = states @ v
+        dyn.mu0.copy_(t(rotated.mean(0)))
+        s0 = rotated.var(0)
+        dyn.s0_raw.copy_(t(softplus_inv(np.sqrt(np.maximum(s0 - floor, floor)))))
+    return v
+
+
+def _set_code_proposal(model: Any, ae: AEKF, params: kalman.LGSSMParams, v: np.ndarray) -> None:
+    """The "codes" proposal <- the autoencoder and its code model a = C V x' + c + N(0, R)."""
+    model.ae.load_state_dict(ae.state_dict())
+    dev = model.code_C.device
+    with torch.no_grad():
+        model.code_C.copy_(torch.as_tensor(params.C @ v, dtype=torch.float32, device=dev))
+        model.code_c.copy_(torch.as_tensor(params.c, dtype=torch.float32, device=dev))
+        r = torch.as_tensor(np.maximum(params.R_diag - 1e-4, 1e-6), dtype=torch.float32)
+        model.code_r_raw.copy_((r + torch.log(-torch.expm1(-r))).to(dev))
+
+
+def _fit_base(
+    model: Any,
+    train: SplitData,
+    states: Tensor,
+    steps: int,
+    generator: torch.Generator,
+    data_generator: torch.Generator,
+) -> float:
+    """Least squares of the flow outputs on mu_phi(states), then the base sigma from the
+    residuals; returns the residual mean square per dimension (standardized units)."""
+    base, flow = model.flow.base, model.flow
+    dev = states.device
+    params = list(base.decoder.parameters())
+    opt = torch.optim.Adam(params, lr=_LR)
+    n = train.n_frames
+    with torch.enable_grad():
+        for step in range(steps):  # cosine learning rate, a fresh random batch each step
+            for g in opt.param_groups:
+                g["lr"] = _LR * 0.5 * (1 + math.cos(math.pi * step / steps))
+            idx = torch.randint(n, (_BATCH,), generator=data_generator)
+            with torch.no_grad():
+                z, _ = flow.encode(dequantize(train.images[idx].to(dev), generator))
+            loss = (base.decoder(states[idx]) - z).square().mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    with torch.no_grad():  # sigma: the residual std per dimension (or its mean), floored
+        total = torch.zeros(flow.n_dims, device=dev)
+        for a in range(0, n, _BATCH):
+            idx = torch.arange(a, min(a + _BATCH, n))
+            z, _ = flow.encode(dequantize(train.images[idx].to(dev), generator))
+            total += (base.decoder(states[idx]) - z).square().sum(0)
+        var = total / n
+        if base.sigma_mode != "fixed":
+            std = var.sqrt() if base.sigma_mode == "diag" else var.mean().sqrt().reshape(1)
+            excess = (std - base.sigma_floor).clamp_min(1e-3)
+            base.sigma_raw.copy_(excess + torch.log(-torch.expm1(-excess)))
+    return float(var.mean())
+
+
+def pretrain_from_ae_kf(
+    model: Any,
+    train: SplitData,
+    val: SplitData,
+    cfg: NFPFConfig,
+    *,
+    generator: torch.Generator,
+    data_generator: torch.Generator,
+    progress: bool = False,
+) -> dict[str, float]:
+    """Stages 1-5 of the module docstring on an untrained `NFPFModel` (flow at identity).
+
+    Arguments:
+        model: the NFPF model, pre-scaling already initialized. train, val: splits (images and
+            controls are used; val only by the autoencoder's validation error).
+        cfg: NFPF settings (`latent_dim`, `ae_epochs`, `ae_checkpoint`, `base_steps`, `seed`).
+        generator: dequantization noise (on the model's device). data_generator: batch order.
+
+    Returns:
+        numbers to log: the mu_phi regression's residual mean square (`base_mse`).
+    """
+    if model.flow.active:
+        raise UsageError("nfpf: pretrain=ae-kf needs flow_warmup >= 1 (Glow blocks at identity)")
+    device = next(model.parameters()).device
+    ae = _autoencoder(train, val, cfg, device, progress)
+    states_np, params = smoothed_codes_state(ae, train, device)
+    v = _set_dynamics(model, params, states_np)
+    states = torch.as_tensor(states_np @ v, dtype=torch.float32, device=device)  # x' = V^T x
+    position = model.flow.base.decoder[0]
+    if cfg.base_input == "position":
+        assert isinstance(position, nn.Linear)
+        with torch.no_grad():
+            position.weight.copy_(torch.as_tensor(params.C @ v, dtype=torch.float32))
+            position.bias.copy_(torch.as_tensor(params.c, dtype=torch.float32))
+    if cfg.proposal == "codes":  # the proposal encodes frames with this autoencoder
+        _set_code_proposal(model, ae, params, v)
+    mse = _fit_base(model, train, states, cfg.base_steps, generator, data_generator)
+    LOG.info("nfpf: pretrain=ae-kf: mu_phi regression residual %.4f per dimension", mse)
+    return {"base_mse": mse}

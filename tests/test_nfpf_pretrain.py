@@ -1,0 +1,180 @@
+"""NFPF's staged start (`pretrain=ae-kf`) and its "codes" proposal (methods/nfpf/pretrain.py)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import dot_split
+from latentbench import kalman
+from latentbench.errors import UsageError
+from latentbench.methods.ae_kf.config import AEKFConfig
+from latentbench.methods.ae_kf.train import encode_split, load_ae_kf, train_ae_kf
+from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.methods.nfpf.train import load_nfpf, train_nfpf
+from latentbench.models.flow import dequantize
+
+AE_CFG = AEKFConfig(
+    enc_width=8, dec_channels=16, dec_layers=2, batch=32, epochs=6, lr=3e-3, em_iters=20
+)
+CFG = NFPFConfig(
+    pretrain="ae-kf",
+    proposal="codes",
+    base_input="position",
+    epochs=0,
+    flow_warmup=1,
+    levels=1,
+    blocks=1,
+    hidden_channels=8,
+    decoder_width=64,
+    base_steps=300,
+    val_particles=32,
+    val_segments=2,
+    val_length=20,
+)
+
+
+@pytest.fixture(scope="module")
+def dots():
+    return dot_split(12, 40, 0), dot_split(2, 40, 1)
+
+
+@pytest.fixture(scope="module")
+def ae_path(dots, tmp_path_factory):
+    torch.set_num_threads(1)
+    path = tmp_path_factory.mktemp("pre") / "ae.pt"
+    train_ae_kf(dots[0].without_states(), dots[1].without_states(), AE_CFG, out=path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def pretrained(dots, ae_path, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pre") / "nfpf.pt"
+    cfg = replace(CFG, ae_checkpoint=str(ae_path))
+    return train_nfpf(dots[0].without_states(), dots[1], cfg, out=out), out
+
+
+def test_dynamics_are_the_code_model_in_rotated_coordinates(pretrained, dots, ae_path) -> None:
+    """x' = V^T x: NFPF's one-step mean of the Kalman-filtered latent is the Kalman filter's
+    prediction, its code map gives the same codes, and its Q is diagonal with Q's eigenvalues."""
+    trainer, _ = pretrained
+    model = trainer.model
+    ae, _ = load_ae_kf(ae_path)
+    params = ae.lgssm()
+    codes = encode_split(ae, dots[0])[:3]
+    lengths = np.array([len(a) for a in codes])
+    u = kalman.pad(dots[0].controls.double().numpy()[: lengths.sum()], lengths)
+    res = kalman.kalman_filter(params, kalman.pad(np.concatenate(codes), lengths), u, lengths)
+    q, v = np.linalg.eigh(0.5 * (params.Q + params.Q.T))  # what pretrain rotates by
+    x = torch.as_tensor(res.means @ v, dtype=torch.float32)  # (N, T, d) in NFPF coordinates
+    u_prev = torch.as_tensor(u[:, :-1]).reshape(-1, 1).float()
+    with torch.no_grad():
+        nxt = model.dynamics.mean(x[:, :-1].reshape(-1, 1, 4), u_prev)
+    want = res.pred_means[:, 1:].reshape(-1, 4) @ v
+    np.testing.assert_allclose(nxt[:, 0].double().numpy(), want, atol=2e-4)
+    with torch.no_grad():
+        code = x @ model.code_C.T + model.code_c
+    np.testing.assert_allclose(code.double().numpy(), res.means @ params.C.T + params.c, atol=2e-4)
+    np.testing.assert_allclose(
+        model.dynamics.q_var().detach().double().numpy(),
+        np.maximum(q, 2 * model.dynamics.q_floor),
+        rtol=1e-3,
+    )
+
+
+def test_code_proposal_is_the_exact_conditional() -> None:
+    """With the code model N(a_t; C x + c, R_t) as the observation model, the "codes" proposal
+    is the exact posterior of x_t given x_{t-1}: every particle drawn from the same x_{t-1} gets
+    the same weight, the predictive density N(a_t; C m + c, C Q C^T + R_t); R_t full, per frame."""
+    torch.manual_seed(0)
+    model = NFPFModel(CFG, (1, 16, 16), replace(AE_CFG, code_dim=2))
+    with torch.no_grad():
+        model.dynamics.A_raw.copy_(torch.eye(4) + 0.1 * torch.randn(4, 4))
+        model.dynamics.B_raw.normal_()
+        model.dynamics.drift.normal_(std=0.1)
+        model.dynamics.q_raw.copy_(torch.tensor([-3.0, -1.0, -4.0, 0.0]))
+        model.code_C.normal_()
+        model.code_c.normal_()
+    n, m = 3, 64
+    codes = torch.randn(n, 2, 2)
+    root = 0.3 * torch.randn(n, 2, 2, 2)
+    cov = root @ root.transpose(-1, -2) + 0.05 * torch.eye(2)  # (N, T, p, p) SPD
+    gen = torch.Generator().manual_seed(1)
+    feats = torch.cat([codes, cov.flatten(-2)], -1)
+    prop, _ = model.proposal_parts(gen).make(feats, None, None)
+    x_prev = torch.randn(n, 1, 4).expand(n, m, 4)
+    u = torch.tensor([[1.0], [-1.0], [1.0]])
+    with torch.no_grad():
+        x, log_q = prop.sample(x_prev, u, 1)
+        C, c = model.code_map()
+        code_dist = torch.distributions.MultivariateNormal(x @ C.T + c, cov[:, 1, None])
+        log_a = code_dist.log_prob(codes[:, 1, None])
+        trans = model.dynamics.transition(gen).log_prob(x, x_prev, u, 1)
+        log_w = (log_a + trans - log_q).double()
+        mean = model.dynamics.mean(x_prev[:, :1], u)[:, 0]
+        pred_cov = C @ torch.diag(model.dynamics.q_var()) @ C.T + cov[:, 1]
+        pred = torch.distributions.MultivariateNormal(mean @ C.T + c, pred_cov).log_prob(
+            codes[:, 1]
+        )
+    assert float(log_w.std(1).max()) < 1e-3
+    np.testing.assert_allclose(log_w.mean(1).numpy(), pred.double().numpy(), atol=2e-3)
+
+
+def test_laplace_refinement_finds_the_likelihood_mode() -> None:
+    """Gauss-Newton from a perturbed position reaches the p whose mu_phi(p) made the frame's
+    flow output, and the curvature is that of the Gaussian in p (J^T J / sigma^2)."""
+    torch.manual_seed(0)
+    cfg = replace(CFG, laplace_steps=8, fourier=2)
+    model = NFPFModel(cfg, (1, 16, 16), replace(AE_CFG, code_dim=2))
+    mu = model.flow.base.decoder[1:]
+    with torch.no_grad():
+        p_true = torch.randn(5, 2)
+        z = mu(p_true)  # a noise-free flow output at p_true
+        mode, cov = model._laplace(z, p_true + 0.05 * torch.randn(5, 2))
+    torch.testing.assert_close(mode, p_true, atol=1e-3, rtol=0)
+    jac = torch.func.vmap(torch.func.jacrev(lambda q: mu(q[None])[0]))(p_true)  # (5, D, 2)
+    sigma = model.flow.base.sigma().detach()
+    hess = (jac / sigma[None, :, None]).transpose(1, 2) @ (jac / sigma[None, :, None])
+    torch.testing.assert_close(torch.linalg.inv(cov), hess, rtol=1e-2, atol=1e-2)
+
+
+def test_mu_phi_regression_explains_the_frames(pretrained, dots) -> None:
+    """mu_phi of the smoothed codes explains most of the flow outputs' variance on train frames,
+    and the base sigma is the residual's standard deviation."""
+    trainer, _ = pretrained
+    model = trainer.model
+    with torch.no_grad():
+        y = dequantize(dots[0].images[:512], torch.Generator().manual_seed(0))
+        z, _ = model.flow.encode(y)
+    mse = trainer.pretrain_stats["base_mse"]
+    assert mse < 0.5 * float(z.var(0).mean())
+    sigma = model.flow.base.sigma().detach()
+    assert math.isclose(float(sigma.square().mean()), mse, rel_tol=0.3)
+
+
+def test_checkpoint_round_trip(pretrained, dots) -> None:
+    """The checkpoint rebuilds the codes proposal's autoencoder: the same evidence."""
+    trainer, path = pretrained
+    loaded, _ = load_nfpf(path)
+    obs = dots[1].segments(20)
+    out = []
+    for model in (trainer.model.eval(), loaded):
+        gen = torch.Generator().manual_seed(3)
+        with torch.no_grad():
+            res = model.evidence(obs, particles=16, generator=gen, proposal=True)
+        out.append(res.log_evidence)
+    torch.testing.assert_close(out[0], out[1])
+
+
+def test_bad_settings_are_usage_errors() -> None:
+    with pytest.raises(UsageError, match="codes needs pretrain"):
+        NFPFConfig(proposal="codes").validate()
+    with pytest.raises(UsageError, match="even latent_dim"):
+        NFPFConfig(pretrain="ae-kf", latent_dim=3).validate()
+    with pytest.raises(UsageError, match="code_dim"):
+        NFPFModel(CFG, (1, 16, 16), replace(AE_CFG, code_dim=3))
