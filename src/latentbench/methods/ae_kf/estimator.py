@@ -110,7 +110,7 @@ class AEKFEstimator(Estimator):
 
         return FilterOutput(
             means=means,
-            covariances=torch.from_numpy(np.ascontiguousarray(res.covs)),
+            covariances=torch.from_numpy(np.array(res.covs)),  # writable copy of a broadcast
             predict=predict,
         )
 
