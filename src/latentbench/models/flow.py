@@ -171,10 +171,17 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         assert isinstance(last, nn.Linear)
         last.weight.mul_(0.01)
         last.bias.copy_(z.mean(0))
-        if self.sigma_mode != "fixed":
-            std = z.std(0) if self.sigma_mode == "diag" else z.std(0).mean().reshape(1)
-            excess = (std - self.sigma_floor).clamp_min(1e-3)
-            self.sigma_raw.copy_(excess + torch.log(-torch.expm1(-excess)))
+        self.set_sigma(z.std(0))
+
+    @torch.no_grad()
+    def set_sigma(self, std: Tensor) -> None:
+        """Set sigma (above its floor) to `std` (D,) per dimension, or to its mean for a scalar
+        sigma; a fixed sigma stays."""
+        if self.sigma_mode == "fixed":
+            return
+        std = std if self.sigma_mode == "diag" else std.mean().reshape(1)
+        excess = (std - self.sigma_floor).clamp_min(1e-3)
+        self.sigma_raw.copy_(excess + torch.log(-torch.expm1(-excess)))
 
     def sigma(self) -> Tensor:
         """Base standard deviations, (D,) or (1,)."""

@@ -186,20 +186,21 @@ class NFPFModel(nn.Module):
             self.code_C = nn.Parameter(torch.eye(p, d))
             self.code_c = nn.Parameter(torch.zeros(p))
             self.code_r_raw = nn.Parameter(torch.zeros(p))
-        self.features = FrameEncoder(
-            (c * cfg.proposal_frames, h, w_px), f, hidden=(e,), activation="silu",
-            out_activation=True,
-        )  # fmt: skip
-        self.step_net = nn.Sequential(
-            nn.Linear(f + d + 1, e // 2), nn.SiLU(), nn.Linear(e // 2, 2 * d)
-        )
-        self.init_net = nn.Sequential(nn.Linear(f, e // 2), nn.SiLU(), nn.Linear(e // 2, 2 * d))
-        with torch.no_grad():  # start the proposal narrow: its scale learns slowly under Adam
-            for net in (self.step_net, self.init_net):
-                last = net[-1]
-                assert isinstance(last, nn.Linear)
-                last.weight[d:].mul_(0.1)
-                last.bias[d:].fill_(math.log(math.expm1(cfg.proposal_std)))
+        else:  # the amortized encoder proposal (bootstrap too: validation reports its bound)
+            self.features = FrameEncoder(
+                (c * cfg.proposal_frames, h, w_px), f, hidden=(e,), activation="silu",
+                out_activation=True,
+            )  # fmt: skip
+            self.step_net = nn.Sequential(
+                nn.Linear(f + d + 1, e // 2), nn.SiLU(), nn.Linear(e // 2, 2 * d)
+            )
+            self.init_net = nn.Sequential(nn.Linear(f, e // 2), nn.SiLU(), nn.Linear(e // 2, 2 * d))
+            with torch.no_grad():  # start the proposal narrow: its scale learns slowly under Adam
+                for net in (self.step_net, self.init_net):
+                    last = net[-1]
+                    assert isinstance(last, nn.Linear)
+                    last.weight[d:].mul_(0.1)
+                    last.bias[d:].fill_(math.log(math.expm1(cfg.proposal_std)))
         if cfg.flow_warmup > 0:
             self.flow.reset_to_identity()
             self.flow.active = False

@@ -167,17 +167,14 @@ def _fit_base(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-    with torch.no_grad():  # sigma: the residual std per dimension (or its mean), floored
+    with torch.no_grad():  # sigma: the residual std per dimension
         total = torch.zeros(flow.n_dims, device=dev)
         for a in range(0, n, _BATCH):
             idx = torch.arange(a, min(a + _BATCH, n))
             z, _ = flow.encode(dequantize(train.images[idx].to(dev), generator))
             total += (base.decoder(states[idx]) - z).square().sum(0)
         var = total / n
-        if base.sigma_mode != "fixed":
-            std = var.sqrt() if base.sigma_mode == "diag" else var.mean().sqrt().reshape(1)
-            excess = (std - base.sigma_floor).clamp_min(1e-3)
-            base.sigma_raw.copy_(excess + torch.log(-torch.expm1(-excess)))
+        base.set_sigma(var.sqrt())
     return float(var.mean())
 
 
