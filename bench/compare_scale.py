@@ -31,8 +31,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument(
         "--methods",
-        default="nfpf[epochs=8,flow_warmup=2,beta_epochs=2,particles=300],"
-        "sindy-ae[epochs=12,threshold_start=4,threshold_every=2,refine_epochs=2]",
+        default="nfpf[epochs=8,flow_warmup=2,beta_epochs=2,particles=300],sindy-ae[epochs=6]",
     )
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:

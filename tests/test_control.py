@@ -29,9 +29,6 @@ from latentbench.methods.cnfpf.model import CNFPFModel
 from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.methods.nfpf.estimator import NFPFEstimator
 from latentbench.methods.nfpf.model import NFPFModel
-from latentbench.methods.sindy_ae.config import SindyAEConfig
-from latentbench.methods.sindy_ae.estimator import SindyAEEstimator
-from latentbench.methods.sindy_ae.model import SindyAE
 from latentbench.metrics import Probe
 from latentbench.online import OnlineFilter, step_through
 from latentbench.torch_settings import flush_denormal
@@ -105,18 +102,6 @@ def test_readout_online_equals_filter() -> None:
     est = ReadoutEstimator(model="ridge", frames=3)
     est.fit(_split(4, 1), _split(1, 2).without_states(), seed=0, device="cpu")
     _check_online(est, _split(2, 3).segments(30).without_states(), atol=1e-12)  # float64 rounding
-
-
-@pytest.mark.parametrize("smooth", [0.0, 0.3])
-def test_sindy_ae_online_equals_filter(smooth: float) -> None:
-    torch.manual_seed(0)
-    cfg = SindyAEConfig(latent_dim=2, frames=1, poly_order=1, include_sine=False, width=8)
-    est = SindyAEEstimator(smooth=smooth)
-    est.model = SindyAE(cfg, (1, 16, 16)).eval()
-    with torch.no_grad():
-        est.model.refit.coefficients.normal_(0, 0.1)
-    # the conv encoder rounds a batch of one frame differently from a batch of T (about 1e-6)
-    _check_online(est, _split(2, 4, size=16).segments(30).without_states(), atol=1e-5)
 
 
 def _nfpf_model() -> NFPFModel:

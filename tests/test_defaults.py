@@ -191,16 +191,7 @@ def test_summary_table_never_cuts_a_number(name: str, width: int) -> None:
 
 
 def test_bare_train_collects_the_default_dataset_and_writes_models(tmp_path: Path) -> None:
-    tiny = [
-        "--epochs",
-        "2",
-        "--threshold-start",
-        "1",
-        "--threshold-every",
-        "1",
-        "--refine-epochs",
-        "1",
-    ]
+    tiny = ["--epochs", "1", "--batch", "32", "--em-iters", "3"]
     res = bare(tmp_path, "train", "sindy-ae", *tiny)
     assert res.returncode == 0, res.stderr[-2000:]
     assert (tmp_path / "data" / "quick.h5").is_file()

@@ -1,4 +1,5 @@
-"""SINDy autoencoder: training on a pixel embedding of a known system, checkpoints, estimator."""
+"""SINDy autoencoder: training on frames of a known second-order system, equations, checkpoints,
+the estimator."""
 
 from __future__ import annotations
 
@@ -8,192 +9,150 @@ import numpy as np
 import pytest
 import torch
 
-from latentbench.data import SplitData
+from latentbench import metrics as M
+from latentbench.datatypes import SplitData
 from latentbench.errors import UsageError
 from latentbench.methods.sindy_ae.config import SindyAEConfig
 from latentbench.methods.sindy_ae.estimator import SindyAEEstimator
-from latentbench.methods.sindy_ae.train import encode_split, load_sindy_ae, train_sindy_ae
+from latentbench.methods.sindy_ae.train import load_sindy_ae, train_sindy_ae
 
-A_TRUE, B_TRUE, DT = -2.0, 1.5, 0.02
+SPRING, DAMPING, GAIN = -0.06, -0.1, 0.03  # per step^2 (dt = 1 step)
 
 
-def blob_split(n_ep: int, steps: int, seed: int, size: int = 16) -> SplitData:
-    """A blob at horizontal position p, p' = A p + B u (Euler, dt 0.02), drawn on size^2 px."""
+def dot1_split(n_ep: int, steps: int, seed: int, size: int = 16) -> SplitData:
+    """A Gaussian dot at horizontal position p (5 px per unit), by explicit Euler:
+    p' = p + v, v' = v + SPRING p + DAMPING v + GAIN u. States are (p, v, 0, 0)."""
     rng = np.random.default_rng(seed)
-    cols = np.arange(size)
-    rows = np.exp(-0.5 * ((cols - (size - 1) / 2) / 3) ** 2)
-    imgs, us, ps = [], [], []
+    grid = np.arange(size)
+    imgs, us, states = [], [], []
     for _ in range(n_ep):
-        p, u = rng.uniform(-0.8, 0.8), rng.choice([-1.0, 1.0])
+        p, v, u = rng.uniform(-0.5, 0.5), 0.0, rng.choice([-1.0, 1.0])
         for t in range(steps):
-            u = -u if rng.random() < 0.08 else u
-            ps.append(p)
+            u = -u if rng.random() < 0.15 else u
+            states.append([p, v, 0.0, 0.0])
             us.append(u if t < steps - 1 else 0.0)
-            centre = (size - 1) / 2 + p * (size / 2 - 3)
-            imgs.append(255 * np.outer(rows, np.exp(-0.5 * ((cols - centre) / 1.5) ** 2)))
-            p = p + DT * (A_TRUE * p + B_TRUE * u)
-    images = torch.from_numpy(np.stack(imgs).astype(np.uint8))[:, None]
-    states = torch.tensor(np.stack([ps, np.zeros(len(ps)), ps, np.zeros(len(ps))], 1))
+            cx, cy = (size - 1) / 2 + p * (size / 2 - 3), (size - 1) / 2
+            d2 = (grid[None] - cx) ** 2 + (grid[:, None] - cy) ** 2
+            imgs.append(255 * np.exp(-0.5 * d2 / 1.5**2))
+            p, v = p + v, v + SPRING * p + DAMPING * v + GAIN * u
     return SplitData(
-        images,
+        torch.from_numpy(np.stack(imgs).astype(np.uint8))[:, None],
         torch.tensor(us, dtype=torch.float32)[:, None],
         torch.full((n_ep,), steps),
-        states,
-        name="blob",
+        torch.tensor(states),
+        name="dot1",
     )
 
 
-BLOB_CFG = SindyAEConfig(
-    latent_dim=1,
-    frames=1,
-    poly_order=1,
-    include_sine=False,
-    width=8,
-    window=8,
-    batch_size=16,
-    epochs=30,
-    lr=1e-3,
-    threshold=0.5,
-    threshold_start=15,
-    threshold_every=5,
-    refine_epochs=5,
-    refit_threshold=0.5,
+DOT_CFG = SindyAEConfig(
+    code_dim=1,
+    enc_width=8,
+    dec_channels=16,
+    dec_layers=2,
+    batch=32,
+    epochs=15,
+    lr=3e-3,
+    em_iters=40,
+    dt=1.0,
+    threshold=0.01,
+    threshold_start=20,
 )
 
 
 @pytest.fixture(scope="module")
-def blob() -> tuple[SplitData, SplitData]:
-    return blob_split(20, 50, 0), blob_split(3, 50, 1)
+def dots() -> tuple[SplitData, SplitData, SplitData]:
+    return dot1_split(20, 60, 0), dot1_split(3, 60, 1), dot1_split(6, 60, 2)
 
 
 @pytest.fixture(scope="module")
-def trained(blob):
+def trained(dots, tmp_path_factory):
     torch.set_num_threads(1)
-    train, val = blob
-    return train_sindy_ae(
-        train,
-        val,
-        BLOB_CFG,
-        dataset_checksum="abc",
-        out=None,
-        resume=False,
-        device="cpu",
-        progress=False,
+    path = tmp_path_factory.mktemp("sindy") / "sindy-ae.pt"
+    trainer = train_sindy_ae(
+        dots[0].without_states(), dots[1], DOT_CFG, out=path, dataset_checksum="abc"
     )
+    return trainer, path
 
 
-def test_recovers_active_terms_and_signs(trained, blob):
-    lib_names = trained.model.library.names
-    xi = trained.model.refit.coefficients.detach().numpy()[:, 0]
-    # z = s p + c: z' = A z + s B u - A c; the constant is there exactly when c != 0.
-    z = torch.cat(encode_split(trained.model, blob[0]))[:, 0].numpy()
-    s, c = np.polyfit(blob[0].states[:, 0].numpy(), z, 1)
-    active = {lib_names[i] for i in np.flatnonzero(xi)} - {"1"}
-    assert active == {"z0", "1 u0"}, trained.model.refit.equations()
-    assert xi[lib_names.index("z0")] == pytest.approx(A_TRUE, rel=0.15)
-    assert xi[lib_names.index("1 u0")] / s == pytest.approx(B_TRUE, rel=0.15)
-    assert xi[lib_names.index("1")] == pytest.approx(-A_TRUE * c, abs=0.3)
+def test_recovers_the_active_terms_and_their_values(trained, dots) -> None:
+    trainer, _ = trained
+    model = trainer.model
+    xi, mask = model.xi.numpy()[:, 0], model.mask.numpy()[:, 0]
+    # terms [1, z0, z0', u]: the constant is gone, the rest active. Spring and damping do not
+    # depend on the code's scale or sign; the gain does (z = s p + c), so compare its sign
+    # with the slope s of the codes on the true position
+    assert mask.tolist() == [False, True, True, True], trainer.summary()
+    assert xi[1] == pytest.approx(SPRING, rel=0.3) and xi[2] == pytest.approx(DAMPING, rel=0.3)
+    est = SindyAEEstimator()
+    est.model = model
+    train = dots[0]
+    codes = est.encode(train.segments(60).without_states())[..., 0].ravel()
+    slope = np.polyfit(train.states[:, 0].numpy(), codes, 1)[0]
+    assert xi[3] == pytest.approx(GAIN * slope, rel=0.3), (xi, slope)
+    assert "(z0)'' =" in trainer.summary() and "3 active terms" in trainer.summary()
+    hist = np.array(trainer.em_history)
+    before = hist[: DOT_CFG.threshold_start + 1]  # EM with all terms: never lowers it
+    assert np.all(np.diff(before) >= -1e-7 * np.abs(before[1:]))
 
 
-def test_thresholding_removes_terms_and_refinement_keeps_mask(trained):
-    hist = trained.history
-    active = [h["active"] for h in hist]
-    assert active[0] == trained.model.library.n_terms
-    assert all(b <= a for a, b in zip(active, active[1:], strict=False))
-    scheduled = [h["epoch"] for h in hist if "removed" in h]
-    assert scheduled == [15, 20, 25]  # threshold_start 15, every 5, none in refinement
-    refine = active[-BLOB_CFG.refine_epochs - 1 :]
-    assert len(set(refine)) == 1  # the mask is fixed from the last threshold on
-    xi, mask = trained.model.sindy.xi.detach(), trained.model.sindy.mask
-    assert torch.all(xi[mask == 0] == 0) and all(h["l1"] == 0 for h in hist[-4:])
-
-
-def test_checkpoint_round_trip_resume_and_tampering(tmp_path, blob):
-    train, val = blob
-    cfg = replace(BLOB_CFG, epochs=3, refine_epochs=1, threshold_start=2, threshold_every=2)
-    path = tmp_path / "sindy.pt"
-    res = train_sindy_ae(
-        train,
-        val,
-        cfg,
-        dataset_checksum="abc",
-        out=path,
-        resume=False,
-        device="cpu",
-        progress=False,
-    )
-    model, ckpt = load_sindy_ae(path)
-    state = ckpt.state
-    assert model.cfg == cfg and state["done"] and ckpt.dataset_checksum == "abc"
-    obs = train.episode(0)
-    x = obs.float_images()
-    torch.testing.assert_close(model.ae.encode(x), res.model.ae.encode(x), rtol=0, atol=0)
-    torch.testing.assert_close(model.refit.xi, res.model.refit.xi, rtol=0, atol=0)
-    assert state["refit_equations"] == res.model.refit.equations()
-    again = train_sindy_ae(
-        train, val, cfg, dataset_checksum="abc", out=path, resume=True, device="cpu", progress=False
-    )
-    assert again.history == res.history  # finished: nothing re-trained
-    with pytest.raises(UsageError, match="another dataset"):
-        train_sindy_ae(
-            train,
-            val,
-            cfg,
-            dataset_checksum="xyz",
-            out=path,
-            resume=True,
-            device="cpu",
-            progress=False,
-        )
-    raw = bytearray(path.read_bytes())
-    raw[len(raw) // 2] ^= 0xFF
-    path.write_bytes(bytes(raw))
-    with pytest.raises(UsageError):
-        load_sindy_ae(path)
-
-
-def test_estimator_fit_filter_shapes(blob):
-    train, val = blob
-    est = SindyAEEstimator(
-        latent_dim=2,
-        frames=2,
-        epochs=2,
-        refine_epochs=1,
-        threshold_start=1,
-        threshold_every=1,
-        width=8,
-        window=4,
-        smooth=0.5,
-    )
-    est.fit(train, val, seed=0, device="cpu")
-    obs = train.segments(20).without_states()
-    out = est.filter(obs, seed=0)
-    n = obs.n_traj
-    out.validate(n, 20)
-    assert out.means.shape == (n, 20, 2)
-    assert out.log_evidence is None and out.covariances is None and out.particles is None
-    assert out.predict is not None and out.predict(5).shape == (n, 15, 2)
-    torch.testing.assert_close(out.predict(0), out.means)
-    dyn = est.model.refit
-    torch.testing.assert_close(out.predict(1), dyn.step(out.means[:, :-1], obs.controls[:, :-1]))
-    raw = est.model.ae.encode(obs.float_images())
-    torch.testing.assert_close(out.means[:, 0], raw[:, 0])
-    expect1 = 0.5 * raw[:, 1] + 0.5 * dyn.step(raw[:, 0], obs.controls[:, 0])
-    torch.testing.assert_close(out.means[:, 1], expect1)
+def test_kalman_latent_recovers_position_and_velocity(trained, dots) -> None:
+    trainer, _ = trained
+    train, _, test = dots
+    est = SindyAEEstimator()
+    est.model = trainer.model
+    seg_a, seg_b = train.segments(60), test.segments(60)
+    out_a, out_b = (est.filter(s.without_states(), seed=0) for s in (seg_a, seg_b))
+    mask_a, mask_b = (M.burn_in_mask(s.n_traj, 60, 5) for s in (seg_a, seg_b))
+    probe = M.fit_probe(out_a.means.numpy()[mask_a], seg_a.states.numpy()[mask_a][:, :2])
+    pred = probe.apply(out_b.means.numpy())[mask_b]
+    r2 = M.r2_per_dim(pred, seg_b.states.numpy()[mask_b][:, :2])
+    assert r2.min() >= 0.9, r2
+    n = seg_b.n_traj
+    assert out_b.covariances.shape == (n, 60, 2, 2) and out_b.log_evidence is None
+    torch.testing.assert_close(out_b.predict(0), out_b.means)
+    # predict steps the sparse model: z + dt z', z' + dt Theta Xi
     a, b = est.dynamics_matrices()
-    lin = dyn.coefficients.detach().double().numpy()
-    names = dyn.library.names
-    rows = [names.index(f"z{i}") for i in range(2)]
-    np.testing.assert_allclose(a, np.eye(2) + DT * lin[rows].T, atol=1e-12)
-    np.testing.assert_allclose(b[:, 0], DT * lin[names.index("1 u0")], atol=1e-12)
+    params = trainer.model.lgssm()
+    one = out_b.means[:, :-1].numpy() @ a.T + seg_b.controls[:, :-1].numpy() @ b.T
+    np.testing.assert_allclose(out_b.predict(1).numpy(), one + params.drift, atol=1e-12)
+    xi = trainer.model.xi.numpy()[:, 0]
+    np.testing.assert_allclose(a, [[1, 1], [xi[1], 1 + xi[2]]], atol=1e-12)
     cols = est.extra_columns()
-    assert cols["sindy_active_terms"] == dyn.n_active
-    assert cols["sindy_equations"].startswith("(z0)' =")
+    assert cols["sindy_active_terms"] == 3 and cols["sindy_equations"].startswith("(z0)'' =")
 
 
-def test_estimator_rejects_bad_params():
-    with pytest.raises(UsageError):
-        SindyAEEstimator(smooth=1.0)
-    with pytest.raises(UsageError):
-        SindyAEEstimator(frames=3)
-    assert SindyAEEstimator().skip({"image_size": 30}) is not None
+def test_checkpoint_round_trip_and_joint_finetuning(trained, dots, tmp_path) -> None:
+    trainer, path = trained
+    model, ckpt = load_sindy_ae(path)
+    assert ckpt.kind == "sindy-ae" and ckpt.dataset_checksum == "abc"
+    assert model.equations() == trainer.model.equations()
+    torch.testing.assert_close(model.mask, trainer.model.mask, rtol=0, atol=0)
+    obs = dots[2].segments(30).without_states()
+    est_a, est_b = SindyAEEstimator(), SindyAEEstimator()
+    est_a.model = trainer.model
+    est_b.load_checkpoint(path, device="cpu")
+    torch.testing.assert_close(est_b.filter(obs, seed=0).means, est_a.filter(obs, seed=0).means)
+    # the joint epochs score windows with the sparse model's Kalman likelihood
+    cfg = replace(DOT_CFG, epochs=3, finetune_epochs=1, window=8, em_iters=5)
+    joint = train_sindy_ae(dots[0].without_states(), dots[1].without_states(), cfg)
+    assert "kf_nll" in joint.history[-1] and joint.model.ssm_fitted
+
+
+def test_bad_settings_are_usage_errors() -> None:
+    for bad in ({"threshold": -1.0}, {"dt": 0.0}, {"threshold_start": -1}, {"code_dim": 0}):
+        with pytest.raises(UsageError, match="sindy-ae"):
+            SindyAEEstimator(**bad)
+    assert SindyAEEstimator().skip({"image_size": 4}) is not None
+
+
+def test_online_filter_equals_filter(trained, dots) -> None:
+    from latentbench.online import step_through
+
+    est = SindyAEEstimator()
+    est.model = trained[0].model
+    obs = dots[2].segments(30).without_states()
+    online = est.online(5)
+    one = type(obs)(obs.images[:1], obs.controls[:1])
+    want = est.filter(one, seed=5).means[0]
+    # a conv encoder rounds a prefix batch differently from the whole trajectory (~1e-6)
+    torch.testing.assert_close(step_through(online, one).to(want.dtype), want, rtol=0, atol=1e-5)

@@ -15,16 +15,7 @@ CLI = [sys.executable, "-m", "latentbench", "train"]
 
 TINY = {
     "nfpf": ["--epochs", "1", "--flow-warmup", "0", "--val-segments", "2", "--val-particles", "8"],
-    "sindy-ae": [
-        "--epochs",
-        "2",
-        "--threshold-start",
-        "1",
-        "--threshold-every",
-        "1",
-        "--refine-epochs",
-        "1",
-    ],
+    "sindy-ae": ["--epochs", "1", "--batch", "32", "--em-iters", "3", "--threshold-start", "1"],
     "cnfpf": ["--epochs", "1", "--nfpf-epochs", "1"],
     "ae-kf": ["--epochs", "1", "--batch", "32", "--em-iters", "3"],
 }
@@ -44,7 +35,7 @@ def test_train_writes_a_loadable_checkpoint(
     assert res.returncode == 0, res.stderr[-2000:]
     assert "wrote checkpoint" in res.stdout
     if method == "sindy-ae":  # the discovered equations are printed
-        assert "discovered equations" in res.stdout and "(z0)' =" in res.stdout
+        assert "discovered equations" in res.stdout and "(z0)'' =" in res.stdout
     if method == "ae-kf":  # the fitted model of the codes is printed
         assert "A =" in res.stdout and "EM: 3 iterations" in res.stdout
     ckpt = load_checkpoint(out)

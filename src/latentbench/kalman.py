@@ -29,6 +29,7 @@ Public API:
     kalman_filter(params, y, u, lengths=None) -> FilterResult(means, covs, log_lik,
         pred_means, pred_covs)
     rts_smoother(params, filtered, lengths=None) -> SmootherResult(means, covs, cross_covs)
+    em_statistics(params, y, u, lengths) -> (EMStats, syy, log_lik)  (the E-step)
     em_step(params, y, u, lengths, *, noise="diag", r_floor=0.0) -> (LGSSMParams, log_lik)
     em_fit(params, y, u, lengths, *, iters, noise="diag", r_floor=0.0) -> (LGSSMParams, list)
     log_likelihood(params, y, u, lengths) -> (E,)
@@ -52,6 +53,8 @@ __all__ = [
     "SmootherResult",
     "kalman_filter",
     "rts_smoother",
+    "EMStats",
+    "em_statistics",
     "em_step",
     "em_fit",
     "log_likelihood",
@@ -332,7 +335,7 @@ def unpad(padded: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return padded[_mask(padded.shape[0], padded.shape[1], lengths)]
 
 
-class _Stats(NamedTuple):
+class EMStats(NamedTuple):
     """Sufficient statistics of one E-step (sums over valid steps)."""
 
     sxy: np.ndarray  # (d + 1, p) sum E[[x_t; 1]] y_t^T
@@ -353,7 +356,7 @@ def _expectations(
 
     Returns:
         smoothed means (N, T, d), the smoothed covariances at t = 0 (N, d, d), Sxx, Szz, Sxz,
-        Sxx_dyn (see _Stats) and the pair mask (N, T - 1).
+        Sxx_dyn (see EMStats) and the pair mask (N, T - 1).
     """
     n, t_total, d = filtered.means.shape
     mask = _mask(n, t_total, lengths)
@@ -396,7 +399,7 @@ def _expectations(
 
 def _m_step(
     params: LGSSMParams,
-    st: _Stats,
+    st: EMStats,
     syy: np.ndarray,
     *,
     noise: str,
@@ -460,6 +463,38 @@ def log_likelihood(
     return _filter_flat(params, y, u, lengths, chunk)[0].log_lik
 
 
+def em_statistics(
+    params: LGSSMParams,
+    y: np.ndarray,
+    u: np.ndarray,
+    lengths: np.ndarray,
+    *,
+    chunk: int = 4096,
+) -> tuple[EMStats, np.ndarray, np.ndarray]:
+    """The E-step: Kalman filter and RTS smoother, summed into sufficient statistics.
+
+    Arguments:
+        params: current model. y: (F, p) observations (frames concatenated episode after
+            episode, touched in chunks of rows); u: (F, m) controls; lengths: (E,) episodes.
+
+    Returns:
+        the statistics (`EMStats`), syy (p,) the sum of y_t^2 per dim, and the log-likelihood
+        (E,) of each episode under `params`.
+    """
+    filt, u_pad, lengths = _filter_flat(params, y, u, lengths, chunk)
+    n_frames = int(y.shape[0])
+    ms, p0s, sxx, szz, sxz, sxx_dyn, pair = _expectations(params, filt, u_pad, lengths)
+    ex = np.concatenate((unpad(ms, lengths), np.ones((n_frames, 1))), 1)  # (F, d + 1)
+    sxy = np.zeros((params.latent_dim + 1, params.obs_dim))
+    syy = np.zeros(params.obs_dim)
+    for a in range(0, n_frames, chunk):
+        yc = np.asarray(y[a : a + chunk], dtype=np.float64)
+        sxy += ex[a : a + chunk].T @ yc
+        syy += (yc * yc).sum(0)
+    st = EMStats(sxy, sxx, szz, sxz, sxx_dyn, ms[:, 0], p0s, n_frames, int(pair.sum()))
+    return st, syy, filt.log_lik
+
+
 def em_step(
     params: LGSSMParams,
     y: np.ndarray,
@@ -489,18 +524,8 @@ def em_step(
     """
     if noise not in ("diag", "isotropic"):
         raise ValueError(f"noise must be 'diag' or 'isotropic', got {noise!r}")
-    filt, u_pad, lengths = _filter_flat(params, y, u, lengths, chunk)
-    n_frames = int(y.shape[0])
-    ms, p0s, sxx, szz, sxz, sxx_dyn, pair = _expectations(params, filt, u_pad, lengths)
-    ex = np.concatenate((unpad(ms, lengths), np.ones((n_frames, 1))), 1)  # (F, d + 1)
-    sxy = np.zeros((params.latent_dim + 1, params.obs_dim))
-    syy = np.zeros(params.obs_dim)
-    for a in range(0, n_frames, chunk):
-        yc = np.asarray(y[a : a + chunk], dtype=np.float64)
-        sxy += ex[a : a + chunk].T @ yc
-        syy += (yc * yc).sum(0)
-    st = _Stats(sxy, sxx, szz, sxz, sxx_dyn, ms[:, 0], p0s, n_frames, int(pair.sum()))
-    return _m_step(params, st, syy, noise=noise, r_floor=r_floor), filt.log_lik
+    st, syy, log_lik = em_statistics(params, y, u, lengths, chunk=chunk)
+    return _m_step(params, st, syy, noise=noise, r_floor=r_floor), log_lik
 
 
 def em_fit(

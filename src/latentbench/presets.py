@@ -97,12 +97,8 @@ PRESETS: dict[str, Preset] = {
             # training budgets sized for the 2-hour standard run (about 15-20 min per seed)
             method_params={
                 "nfpf": {"epochs": 16, "flow_warmup": 6, "beta_epochs": 3},
-                "sindy-ae": {
-                    "epochs": 20,
-                    "threshold_start": 6,
-                    "threshold_every": 3,
-                    "refine_epochs": 3,
-                },
+                # ae-kf's budget; the joint epochs use the sparse model (docs/sindy_ae.md)
+                "sindy-ae": {"epochs": 7, "finetune_epochs": 2},
                 # 7 passes of 558 steps (batch 64, cosine learning rate), the last 2 jointly
                 # with the codes' Kalman likelihood (docs/ae_kf.md: it is what makes the code
                 # linear in the pole angle); the angle enters the code only after ~3k steps

@@ -32,6 +32,9 @@ class TrainerEntry:
 
     config: str
     train: str
+    #: "module:function(trainer, split with states) -> str", printed after training when the
+    #: dataset's train split has true states (a diagnostic, never a training signal)
+    report: str | None = None
 
     def load_config(self) -> type:
         return _attr(self.config)
@@ -47,6 +50,7 @@ TRAINERS: dict[str, TrainerEntry] = {
     "sindy-ae": TrainerEntry(
         "latentbench.methods.sindy_ae.config:SindyAEConfig",
         "latentbench.methods.sindy_ae.train:train_sindy_ae",
+        "latentbench.methods.sindy_ae.train:training_report",
     ),
     "cnfpf": TrainerEntry(
         "latentbench.methods.cnfpf.config:CNFPFConfig",
@@ -89,7 +93,9 @@ def run_training(
     """Build the method's config with `overrides`, load `data`, train, save to `out`.
 
     `data` None is the default dataset (`data/quick.h5`, collected first when missing); `out`
-    None is `models/<method>.pt`; `say` prints the explicit form of the defaults used.
+    None is `models/<method>.pt`; `say` prints the explicit form of the defaults used, the
+    trainer's summary and, for a method with a report and a train split with true states, the
+    report (SINDy-AE: its physics in physical units).
 
     Returns:
         the trained `latentbench.training.Trainer` (`.model`, `.history`, `.summary()`) and
@@ -125,6 +131,12 @@ def run_training(
         progress=True,
         dataset_checksum=ds.checksum,
     )
+    text = trainer.summary()
+    if text:
+        say(text)
+    train = ds.split("train")
+    if entry.report is not None and train.states is not None:
+        say(_attr(entry.report)(trainer, train))
     return trainer, out
 
 
@@ -194,9 +206,6 @@ def _command(method: str, console: Console) -> Any:
             overrides,
             say=say,
         )
-        text = trainer.summary()
-        if text:
-            say(text)
         if trainer.history:
             last = trainer.history[-1]
             shown = ", ".join(f"{k} {v:.4g}" for k, v in last.items() if isinstance(v, float))

@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["FrameEncoder"]
+__all__ = ["FrameEncoder", "stack_frames"]
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {"elu": nn.ELU, "silu": nn.SiLU}
 
@@ -67,3 +67,21 @@ class FrameEncoder(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         """(B, C, H, W) -> (B, E)."""
         return self.net(x)
+
+
+def stack_frames(images: Tensor, frames: int, previous: Tensor | None = None) -> Tensor:
+    """Encoder inputs for every frame of a sequence.
+
+    Arguments:
+        images: (B, K, C, H, W) float frames.
+        frames: 1 (frame t alone) or 2 (frame t and x_t - x_{t-1}).
+        previous: (B, C, H, W) the frame before images[:, 0], or None (zero difference).
+
+    Returns:
+        (B, K, C * frames, H, W).
+    """
+    if frames == 1:
+        return images
+    first = images[:, :1] if previous is None else previous[:, None]
+    prev = torch.cat([first, images[:, :-1]], 1)
+    return torch.cat([images, images - prev], 2)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 from latentbench.config import check_choices, option
 from latentbench.errors import UsageError
@@ -14,6 +15,8 @@ __all__ = ["AEKFConfig"]
 class AEKFConfig:
     """Settings of the autoencoder, its training and the state-space model on its codes
     (`latentbench train ae-kf`)."""
+
+    method: ClassVar[str] = "ae-kf"  #: the name in error messages (subclasses: their own)
 
     code_dim: int = option(2, "size of the code a_t (the latent state is 2 * code_dim)")
     frames: int = option(1, "encoder input: 1 frame, or 2 (frame t and its difference)", (1, 2))
@@ -44,7 +47,7 @@ class AEKFConfig:
 
     def validate(self) -> None:
         """Raise UsageError naming the first impossible setting."""
-        check_choices(self, "ae-kf")
+        check_choices(self, self.method)
         for name in (
             "code_dim",
             "enc_width",
@@ -55,24 +58,27 @@ class AEKFConfig:
             "max_bad_steps",
         ):
             if getattr(self, name) < 1:
+                flag = name.replace("_", "-")
                 raise UsageError(
-                    f"ae-kf: --{name.replace('_', '-')} must be positive, got {getattr(self, name)}"
+                    f"{self.method}: --{flag} must be positive, got {getattr(self, name)}"
                 )
         if self.em_iters < 0:
-            raise UsageError(f"ae-kf: --em-iters must be >= 0, got {self.em_iters}")
+            raise UsageError(f"{self.method}: --em-iters must be >= 0, got {self.em_iters}")
         for name in ("lr", "pixel_eps", "r_floor"):
             if not getattr(self, name) > 0:
+                flag = name.replace("_", "-")
                 raise UsageError(
-                    f"ae-kf: --{name.replace('_', '-')} must be positive, got {getattr(self, name)}"
+                    f"{self.method}: --{flag} must be positive, got {getattr(self, name)}"
                 )
         if not 0 <= self.finetune_epochs < self.epochs:
             raise UsageError(
-                f"ae-kf: --finetune-epochs must be in [0, epochs), got {self.finetune_epochs}"
+                f"{self.method}: --finetune-epochs must be in [0, epochs), "
+                f"got {self.finetune_epochs}"
             )
         if self.window < 3:
-            raise UsageError(f"ae-kf: --window must be at least 3, got {self.window}")
+            raise UsageError(f"{self.method}: --window must be at least 3, got {self.window}")
         for name in ("w_kf", "w_norm"):
             if getattr(self, name) < 0:
-                raise UsageError(f"ae-kf: --{name.replace('_', '-')} must be >= 0")
+                raise UsageError(f"{self.method}: --{name.replace('_', '-')} must be >= 0")
         if self.grad_clip < 0:
-            raise UsageError(f"ae-kf: --grad-clip must be >= 0, got {self.grad_clip}")
+            raise UsageError(f"{self.method}: --grad-clip must be >= 0, got {self.grad_clip}")

@@ -43,6 +43,7 @@ class AEKFEstimator(Estimator):
     )
     params: ClassVar[dict[str, ParamSpec]] = config_params(AEKFConfig)
     flush_denormal: ClassVar[bool] = True  # ELU activations underflow (see AEKFTrainer)
+    config_class: ClassVar[type[AEKFConfig]] = AEKFConfig
 
     def __init__(self, **params: Any) -> None:
         super().__init__(**params)
@@ -51,7 +52,7 @@ class AEKFEstimator(Estimator):
 
     def config_for(self, seed: int) -> AEKFConfig:
         """The training config these parameters describe."""
-        return config_from_params(AEKFConfig, self.hparams, seed=int(seed))
+        return config_from_params(self.config_class, self.hparams, seed=int(seed))
 
     def skip(self, data_attrs: dict[str, Any]) -> str | None:
         """Decline frames smaller than 8 px (three stride-2 convolutions)."""
@@ -62,21 +63,25 @@ class AEKFEstimator(Estimator):
         """Train the autoencoder and fit the state-space model on the train split."""
         self.device = torch.device(device)
         cfg = self.config_for(seed)
-        self.model = train_ae_kf(
-            train.without_states(),
-            val,
-            cfg,
-            device=device,  # val states: diagnostic probe
-        ).model
+        self.model = self._train(train.without_states(), val, cfg, device=device).model
+
+    @staticmethod
+    def _train(train: SplitData, val: SplitData, cfg: AEKFConfig, *, device: str) -> Any:
+        """The trainer after training (val keeps its states: the per-epoch diagnostic probe)."""
+        return train_ae_kf(train, val, cfg, device=device)
+
+    @staticmethod
+    def _load(path: Path, device: str) -> tuple[AEKF, Any]:
+        return load_ae_kf(path, device)
 
     def load_checkpoint(self, path: Path, *, device: str) -> None:
         """Load a model written by `latentbench train ae-kf` onto `device` instead of fitting."""
         self.device = torch.device(device)
-        self.model, _ = load_ae_kf(path, device)
+        self.model, _ = self._load(path, device)
 
     def _model(self) -> AEKF:
         if self.model is None:
-            raise WorkError("method 'ae-kf' used before fit")
+            raise WorkError(f"method '{self.name}' used before fit")
         return self.model
 
     @torch.no_grad()

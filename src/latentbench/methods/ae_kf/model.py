@@ -18,9 +18,8 @@ from torch import Tensor, nn
 from latentbench.errors import UsageError
 from latentbench.kalman import LGSSMParams
 from latentbench.methods.ae_kf.config import AEKFConfig
-from latentbench.models.autoencoder import stack_frames
 from latentbench.models.broadcast import SpatialBroadcastDecoder
-from latentbench.models.encoders import FrameEncoder
+from latentbench.models.encoders import FrameEncoder, stack_frames
 
 __all__ = ["AEKF", "SSM_FIELDS"]
 
@@ -46,7 +45,7 @@ class AEKF(nn.Module):
         super().__init__()
         c, h, w = (int(s) for s in image_shape)
         if h < 8 or w < 8:
-            raise UsageError(f"ae-kf: frames must be at least 8x8 px, got {h}x{w}")
+            raise UsageError(f"{cfg.method}: frames must be at least 8x8 px, got {h}x{w}")
         self.cfg, self.image_shape = cfg, (c, h, w)
         k = cfg.enc_width
         self.encoder = FrameEncoder(

@@ -256,6 +256,7 @@ class AEKFTrainer(Trainer):
     """
 
     kind = KIND
+    model_class: type[AEKF] = AEKF  #: what `build` makes (a subclass's model may add buffers)
     shared_generator = True  # one CPU stream: pixel statistics and batch order
     # ELU's exp of large negative pre-activations underflows to denormal floats; without
     # flush-to-zero an epoch on the standard preset slowed from 90 s to 260 s as training went on
@@ -265,7 +266,7 @@ class AEKFTrainer(Trainer):
         cfg.validate()
         if train.n_frames < cfg.batch:
             raise UsageError(
-                f"ae-kf: the train split has {train.n_frames} frames, fewer than --batch "
+                f"{cfg.method}: the train split has {train.n_frames} frames, fewer than --batch "
                 f"{cfg.batch}"
             )
         self.train, self.val = train.without_states(), val.without_states()
@@ -282,12 +283,13 @@ class AEKFTrainer(Trainer):
         self._starts = _window_starts(self.train, cfg.window)
         if cfg.finetune_epochs and len(self._starts) == 0:
             raise UsageError(
-                f"ae-kf: the train split has no episode of {cfg.window + 1} frames (--window)"
+                f"{cfg.method}: the train split has no episode of {cfg.window + 1} frames "
+                "(--window)"
             )
 
     def build(self, checkpoint: Checkpoint | None) -> None:
         with seeded(self.config.seed):
-            self.model = AEKF(self.config, self.image_shape).to(self.device)  # type: ignore[arg-type]
+            self.model = self.model_class(self.config, self.image_shape).to(self.device)  # type: ignore[arg-type]
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.config.lr)
 
     def initialize(self, gens: Generators) -> None:
@@ -369,7 +371,7 @@ class AEKFTrainer(Trainer):
     @torch.no_grad()
     def _fit_ssm(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Standardize the codes, fit the model of them; returns the codes and controls."""
-        cfg, model = self.config, self.model.eval()
+        model = self.model.eval()
         codes = encode_split(model, self.train, self.device)
         flat = torch.from_numpy(np.concatenate(codes))
         mean, std = flat.mean(0), flat.std(0)
@@ -378,11 +380,18 @@ class AEKFTrainer(Trainer):
         controls = [
             self.train.episode(i).controls[0].double().numpy() for i in range(self.train.n_episodes)
         ]
+        model.set_lgssm(self.fit_code_model(codes, controls))
+        return codes, controls
+
+    def fit_code_model(
+        self, codes: list[np.ndarray], controls: list[np.ndarray]
+    ) -> kalman.LGSSMParams:
+        """The state-space model of the standardized codes (`fit_code_ssm`); sets em_history."""
+        cfg = self.config
         params, self.em_history = fit_code_ssm(
             codes, controls, em_iters=cfg.em_iters, r_floor=cfg.r_floor
         )
-        model.set_lgssm(params)
-        return codes, controls
+        return params
 
     def extra_state(self) -> dict[str, Any]:
         """The EM log-likelihood history (nats, total over the train episodes)."""

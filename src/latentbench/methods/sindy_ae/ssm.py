@@ -1,0 +1,254 @@
+"""The second-order sparse (SINDy) model of the codes as a linear-Gaussian state-space model, and
+its fit by EM with sequentially thresholded least squares (STLSQ) as the M-step of Xi.
+
+The state is s_t = [z_t, z'_t] (d = 2p): z_t the position in code units and z'_t its rate in
+code units per second. The model integrates by explicit Euler, as CartPole-v1 does:
+
+    z_{t+1}  = z_t  + dt z'_t                         + q^z_t
+    z'_{t+1} = z'_t + dt Theta(z_t, z'_t, u_t) Xi     + q^v_t,     q ~ N(0, diag(q))
+    a_t      = z_t  + e_t,                                          e ~ N(0, diag(r))
+
+with a_t the autoencoder's code, u_t the control applied after frame t, and the library
+Theta = [1, z_0 .. z_{p-1}, z'_0 .. z'_{p-1}, u] (L = 2p + 2 columns; Xi is (L, p), column j
+the right side of (z_j)''). The library is linear in the state, so the Kalman filter and RTS
+smoother are exact, and with diagonal noise the M-step is exact too: row p + j of the dynamics
+depends only on Xi[:, j], and its maximizer is the least-squares regression of the smoothed
+(z'_{t+1, j} - z'_{t, j}) / dt on Theta under the smoothed second moments. STLSQ removes the
+coefficients below the threshold and solves again on the rest (Brunton et al. 2016); with a
+fixed mask, every EM iteration raises the likelihood of the codes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from latentbench import kalman
+from latentbench.errors import UsageError
+
+__all__ = [
+    "term_names",
+    "format_equations",
+    "to_lgssm",
+    "init_sparse_ssm",
+    "sparse_m_step",
+    "fit_sparse_ssm",
+]
+
+_Q_FLOOR = 1e-10  # process noise variances stay positive (the Kalman filter needs it)
+
+
+def term_names(p: int) -> list[str]:
+    """The L = 2p + 2 library columns: ["1", "z0", .., "z0'", .., "u"]."""
+    return ["1", *(f"z{i}" for i in range(p)), *(f"z{i}'" for i in range(p)), "u"]
+
+
+def format_equations(xi: np.ndarray, precision: int = 3) -> list[str]:
+    """One line per code: "(z0)'' = -0.500 z0 + 2.000 u" (zero coefficients left out).
+
+    Arguments:
+        xi: (L, p) coefficients, rows in `term_names(p)` order.
+    """
+    names = term_names(xi.shape[1])
+    out = []
+    for j in range(xi.shape[1]):
+        terms = [
+            f"{c:.{precision}f} {n}"
+            for c, n in zip(xi[:, j], names, strict=True)
+            if np.round(c, precision) != 0
+        ]
+        out.append(f"(z{j})'' = " + (" + ".join(terms) if terms else f"{0:.{precision}f}"))
+    return out
+
+
+def _theta_index(d: int) -> np.ndarray:
+    """(L,) where each library column sits in the EM regressor [s (d); u; 1]."""
+    return np.array([d + 1, *range(d), d])
+
+
+def _dynamics(xi: np.ndarray, dt: float) -> np.ndarray:
+    """W = [A B drift] (d, d + 2) in the EM regressor's order [s; u; 1]."""
+    p = xi.shape[1]
+    d = 2 * p
+    w = np.zeros((d, d + 2))
+    w[:d, :d] = np.eye(d)
+    w[:p, p:d] = dt * np.eye(p)
+    w[p:, _theta_index(d)] += dt * xi.T
+    return w
+
+
+def to_lgssm(
+    xi: np.ndarray,
+    q: np.ndarray,
+    r: np.ndarray,
+    mu0: np.ndarray,
+    p0: np.ndarray,
+    dt: float,
+) -> kalman.LGSSMParams:
+    """The state-space model of the module docstring.
+
+    Arguments:
+        xi: (L, p) coefficients; q: (2p,) process noise variances; r: (p,) code noise
+            variances; mu0 (2p,), p0 (2p, 2p): the state at an episode's first frame.
+        dt: seconds per step.
+    """
+    p = xi.shape[1]
+    d = 2 * p
+    w = _dynamics(xi, dt)
+    return kalman.LGSSMParams(
+        A=w[:, :d],
+        B=w[:, d : d + 1],
+        Q=np.diag(np.maximum(q, _Q_FLOOR)),
+        C=np.eye(p, d),
+        c=np.zeros(p),
+        R_diag=np.asarray(r, dtype=np.float64),
+        mu0=np.asarray(mu0, dtype=np.float64),
+        P0=np.asarray(p0, dtype=np.float64),
+        drift=w[:, d + 1].copy(),
+    )
+
+
+def _masked_lstsq(gram: np.ndarray, rhs: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """argmin over x with x[~keep] = 0 of x^T gram x - 2 rhs^T x (a tiny ridge for safety)."""
+    x = np.zeros(len(rhs))
+    if keep.any():
+        g = gram[np.ix_(keep, keep)]
+        ridge = 1e-10 * np.trace(g) / len(g)
+        x[keep] = np.linalg.solve(g + ridge * np.eye(len(g)), rhs[keep])
+    return x
+
+
+def _stlsq(
+    gram: np.ndarray, rhs: np.ndarray, keep: np.ndarray, threshold: float | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares on `keep`, then (threshold not None) drop |x| < threshold and solve again
+    until no coefficient falls below it. Returns (x, keep)."""
+    keep = keep.copy()
+    x = _masked_lstsq(gram, rhs, keep)
+    while threshold is not None:
+        small = keep & (np.abs(x) < threshold)
+        if not small.any():
+            break
+        keep &= ~small
+        x = _masked_lstsq(gram, rhs, keep)
+    return x, keep
+
+
+def sparse_m_step(
+    st: kalman.EMStats,
+    syy: np.ndarray,
+    mask: np.ndarray,
+    dt: float,
+    *,
+    r_floor: float,
+    threshold: float | None,
+) -> tuple[kalman.LGSSMParams, np.ndarray, np.ndarray]:
+    """Maximize the expected log-likelihood over Xi (within `mask`, then STLSQ), q, r, mu0, P0.
+
+    Arguments:
+        st, syy: the E-step's statistics (`kalman.em_statistics`) under the current model.
+        mask: (L, p) bool, the active terms. dt: seconds per step.
+        r_floor: lower bound of the code noise variances. threshold: STLSQ's, or None (mask kept).
+
+    Returns:
+        (params, xi (L, p), mask (L, p)).
+    """
+    p = mask.shape[1]
+    d = 2 * p
+    idx = _theta_index(d)
+    gram = st.szz[np.ix_(idx, idx)]
+    xi = np.zeros(mask.shape)
+    new_mask = np.zeros_like(mask)
+    for j in range(p):
+        rhs = (st.sxz[p + j, idx] - st.szz[p + j, idx]) / dt  # sum E[theta (z'_next - z') / dt]
+        xi[:, j], new_mask[:, j] = _stlsq(gram, rhs, mask[:, j], threshold)
+    w = _dynamics(xi, dt)
+    n = max(st.n_pairs, 1)
+    res = np.diag(st.sxx_dyn) - 2 * np.einsum("ik,ik->i", w, st.sxz)
+    res = res + np.einsum("ik,kl,il->i", w, st.szz, w)
+    q = np.maximum(res / n, _Q_FLOOR)
+    r = (syy - 2 * np.diag(st.sxy[:p, :p]) + np.diag(st.sxx[:p, :p])) / st.n_frames
+    r = np.maximum(r, max(r_floor, 1e-300))
+    mu0 = st.m0.mean(0)
+    dev = st.m0 - mu0
+    p0 = (st.p0 + dev[:, :, None] * dev[:, None, :]).mean(0)
+    p0 = 0.5 * (p0 + p0.T) + 1e-9 * np.eye(d)
+    return to_lgssm(xi, q, r, mu0, p0, dt), xi, new_mask
+
+
+def init_sparse_ssm(
+    codes: list[np.ndarray], controls: list[np.ndarray], dt: float, *, r_floor: float
+) -> tuple[kalman.LGSSMParams, np.ndarray]:
+    """A least-squares start from finite differences: z'_t = (a_{t+1} - a_t) / dt, Xi by least
+    squares of (z'_{t+1} - z'_t) / dt on Theta(a_t, z'_t, u_t) (all terms), the code noise a sixth
+    of the second differences' residual variance (that of white noise is 6 times its own).
+
+    Arguments:
+        codes: per episode (T_e, p) standardized codes; controls: per episode (T_e, 1).
+
+    Returns:
+        (params, xi (L, p)).
+
+    Raises:
+        UsageError: too few steps with a second difference to fit Xi.
+    """
+    p = codes[0].shape[1]
+    feats, targets, starts = [], [], []
+    for a, u in zip(codes, controls, strict=True):
+        if len(a) < 3:
+            continue
+        v = np.diff(a, axis=0) / dt  # (T - 1, p): z'_t for t < T - 1
+        n = len(v) - 1
+        feats.append(np.concatenate([np.ones((n, 1)), a[:n], v[:n], u[:n]], 1))
+        targets.append((v[1:] - v[:-1]) / dt)
+        starts.append(np.concatenate([a[0], v[0]]))
+    n_rows = sum(len(f) for f in feats)
+    n_terms = 2 * p + 2
+    if n_rows < 4 * n_terms:
+        raise UsageError(
+            f"sindy-ae: the train split has {n_rows} steps with a second difference of the "
+            f"codes; the model needs at least {4 * n_terms} (more or longer episodes)"
+        )
+    f, y = np.concatenate(feats), np.concatenate(targets)
+    xi = np.linalg.lstsq(f, y, rcond=None)[0]  # (L, p)
+    res = y - f @ xi
+    r = np.maximum(res.var(0) * dt**2 / 6.0, r_floor)
+    q = np.concatenate([0.1 * r, 0.1 * res.var(0) * dt**2])  # per-step variances
+    s0 = np.stack(starts)
+    p0 = np.atleast_2d(np.cov(s0.T, bias=True)) + 1e-6 * np.eye(2 * p)
+    return to_lgssm(xi, q, r, s0.mean(0), p0, dt), xi
+
+
+def fit_sparse_ssm(
+    codes: list[np.ndarray],
+    controls: list[np.ndarray],
+    dt: float,
+    *,
+    em_iters: int,
+    threshold: float,
+    threshold_start: int,
+    r_floor: float,
+) -> tuple[kalman.LGSSMParams, np.ndarray, np.ndarray, list[float]]:
+    """`init_sparse_ssm`, then `em_iters` EM iterations; from iteration `threshold_start` on,
+    each M-step thresholds Xi (STLSQ).
+
+    Arguments:
+        codes: per episode (T_e, p) standardized codes; controls: per episode (T_e, 1).
+
+    Returns:
+        (params, xi (L, p), mask (L, p) bool, history): history holds the total log-likelihood
+        of the codes (nats) under the start and after every iteration (em_iters + 1 values;
+        non-decreasing while the mask stays the same).
+    """
+    params, xi = init_sparse_ssm(codes, controls, dt, r_floor=r_floor)
+    mask = np.ones(xi.shape, dtype=bool)
+    y = np.concatenate(codes)
+    u = np.concatenate(controls).astype(np.float64)
+    lengths = np.array([len(a) for a in codes])
+    history = []
+    for it in range(em_iters):
+        st, syy, ll = kalman.em_statistics(params, y, u, lengths)
+        history.append(float(ll.sum()))
+        thr = threshold if it >= threshold_start else None
+        params, xi, mask = sparse_m_step(st, syy, mask, dt, r_floor=r_floor, threshold=thr)
+    history.append(float(kalman.log_likelihood(params, y, u, lengths).sum()))
+    return params, xi, mask, history
