@@ -39,7 +39,7 @@ class AEKFConfig:
         0, "last epochs trained jointly on reconstruction + the codes' Kalman likelihood (0: none)"
     )
     window: int = option(16, "frames per window in joint fine-tuning")
-    w_kf: float = option(0.1, "weight of the codes' Kalman NLL (per code value) in fine-tuning")
+    w_kf: float = option(0.3, "weight of the codes' Kalman NLL (per code value) in fine-tuning")
     w_norm: float = option(0.1, "weight of the code mean/variance penalty in fine-tuning")
     grad_clip: float = option(0.0, "max gradient norm (0: no clipping)")
     max_bad_steps: int = option(20, "consecutive non-finite steps before the run stops")
