@@ -102,3 +102,16 @@ def test_equations_and_bad_input() -> None:
     assert ssm.term_names(1) == ["1", "z0", "z0'", "u"]
     with pytest.raises(UsageError, match="second difference"):
         ssm.init_sparse_ssm([np.zeros((3, 2))], [np.zeros((3, 1))], DT, r_floor=1e-3)
+
+
+def test_smoothed_start_removes_the_damping_bias_of_raw_differences() -> None:
+    # noisy codes (variance 1e-2): raw differences share the noise of a_{t+1} between z'_t and
+    # z'_{t+1} - z'_t, which reads as strong damping; the dense model's smoother removes most
+    codes, controls, _ = _simulate(40, 100, 3, r=1e-2)
+    _, raw = ssm.init_sparse_ssm(codes, controls, DT, r_floor=1e-6)
+    _, smooth = ssm.init_sparse_ssm(codes, controls, DT, r_floor=1e-6, smooth_iters=30)
+    rates = [3, 4]  # the z' rows of Xi
+    assert raw[rates].min() < -15 * np.abs(XI_TRUE[rates]).max()
+    err_raw = np.abs(raw - XI_TRUE).sum()
+    err_smooth = np.abs(smooth - XI_TRUE).sum()
+    assert err_smooth < 0.4 * err_raw, (err_smooth, err_raw)

@@ -29,6 +29,7 @@ __all__ = [
     "term_names",
     "format_equations",
     "to_lgssm",
+    "smoothed_codes",
     "init_sparse_ssm",
     "sparse_m_step",
     "fit_sparse_ssm",
@@ -175,12 +176,46 @@ def sparse_m_step(
     return to_lgssm(xi, q, r, mu0, p0, dt), xi, new_mask
 
 
+def smoothed_codes(
+    codes: list[np.ndarray], controls: list[np.ndarray], *, em_iters: int, r_floor: float
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """The codes as the RTS smoother of a dense linear-Gaussian model of them sees them.
+
+    The model is ae-kf's (`fit_code_ssm`: second-order least squares, then `em_iters` EM
+    iterations), with no sparsity and no structure imposed; only its smoothed codes
+    C E[x_t | all codes] + c and its code noise are used, as SINDy's start.
+
+    Returns:
+        (per episode (T_e, p) smoothed codes, (p,) the dense model's code noise variances).
+    """
+    from latentbench.methods.ae_kf.train import fit_code_ssm
+
+    dense, _ = fit_code_ssm(codes, controls, em_iters=em_iters, r_floor=r_floor)
+    lengths = np.array([len(a) for a in codes])
+    y = kalman.pad(np.concatenate(codes), lengths)
+    u = kalman.pad(np.concatenate(controls).astype(np.float64), lengths)
+    sm = kalman.rts_smoother(dense, kalman.kalman_filter(dense, y, u, lengths), lengths)
+    flat = kalman.unpad(sm.means, lengths) @ dense.C.T + dense.c
+    return np.split(flat, np.cumsum(lengths)[:-1]), dense.R_diag
+
+
 def init_sparse_ssm(
-    codes: list[np.ndarray], controls: list[np.ndarray], dt: float, *, r_floor: float
+    codes: list[np.ndarray],
+    controls: list[np.ndarray],
+    dt: float,
+    *,
+    r_floor: float,
+    smooth_iters: int = 0,
 ) -> tuple[kalman.LGSSMParams, np.ndarray]:
     """A least-squares start from finite differences: z'_t = (a_{t+1} - a_t) / dt, Xi by least
-    squares of (z'_{t+1} - z'_t) / dt on Theta(a_t, z'_t, u_t) (all terms), the code noise a sixth
-    of the second differences' residual variance (that of white noise is 6 times its own).
+    squares of (z'_{t+1} - z'_t) / dt on Theta(a_t, z'_t, u_t) (all terms).
+
+    On raw codes (`smooth_iters` 0) the code noise starts at a sixth of the second differences'
+    residual variance (that of white noise is 6 times its own). Raw differences share noise: the
+    e_{t+1} in z'_t = (a_{t+1} - a_t) / dt enters z'_{t+1} - z'_t with the opposite sign, which
+    biases the z' coefficients towards strong damping. With `smooth_iters` > 0 the differences
+    are taken of `smoothed_codes` (a dense model's RTS smoother, that many EM iterations), and
+    the code noise starts at that model's.
 
     Arguments:
         codes: per episode (T_e, p) standardized codes; controls: per episode (T_e, 1).
@@ -192,6 +227,16 @@ def init_sparse_ssm(
         UsageError: too few steps with a second difference to fit Xi.
     """
     p = codes[0].shape[1]
+    n_rows = sum(max(len(a) - 2, 0) for a in codes)
+    n_terms = 2 * p + 2
+    if n_rows < 4 * n_terms:
+        raise UsageError(
+            f"sindy-ae: the train split has {n_rows} steps with a second difference of the "
+            f"codes; the model needs at least {4 * n_terms} (more or longer episodes)"
+        )
+    r_dense = None
+    if smooth_iters > 0:
+        codes, r_dense = smoothed_codes(codes, controls, em_iters=smooth_iters, r_floor=r_floor)
     feats, targets, starts = [], [], []
     for a, u in zip(codes, controls, strict=True):
         if len(a) < 3:
@@ -201,17 +246,11 @@ def init_sparse_ssm(
         feats.append(np.concatenate([np.ones((n, 1)), a[:n], v[:n], u[:n]], 1))
         targets.append((v[1:] - v[:-1]) / dt)
         starts.append(np.concatenate([a[0], v[0]]))
-    n_rows = sum(len(f) for f in feats)
-    n_terms = 2 * p + 2
-    if n_rows < 4 * n_terms:
-        raise UsageError(
-            f"sindy-ae: the train split has {n_rows} steps with a second difference of the "
-            f"codes; the model needs at least {4 * n_terms} (more or longer episodes)"
-        )
     f, y = np.concatenate(feats), np.concatenate(targets)
     xi = np.linalg.lstsq(f, y, rcond=None)[0]  # (L, p)
     res = y - f @ xi
-    r = np.maximum(res.var(0) * dt**2 / 6.0, r_floor)
+    r = r_dense if r_dense is not None else res.var(0) * dt**2 / 6.0
+    r = np.maximum(r, r_floor)
     q = np.concatenate([0.1 * r, 0.1 * res.var(0) * dt**2])  # per-step variances
     s0 = np.stack(starts)
     p0 = np.atleast_2d(np.cov(s0.T, bias=True)) + 1e-6 * np.eye(2 * p)
@@ -227,9 +266,11 @@ def fit_sparse_ssm(
     threshold: float,
     threshold_start: int,
     r_floor: float,
+    smooth_start: bool = True,
 ) -> tuple[kalman.LGSSMParams, np.ndarray, np.ndarray, list[float]]:
-    """`init_sparse_ssm`, then `em_iters` EM iterations; from iteration `threshold_start` on,
-    each M-step thresholds Xi (STLSQ).
+    """`init_sparse_ssm` (on `smoothed_codes` with `em_iters` dense EM iterations when
+    `smooth_start`, else on the raw codes), then `em_iters` EM iterations of the sparse model;
+    from iteration `threshold_start` on, each M-step thresholds Xi (STLSQ).
 
     Arguments:
         codes: per episode (T_e, p) standardized codes; controls: per episode (T_e, 1).
@@ -239,7 +280,8 @@ def fit_sparse_ssm(
         of the codes (nats) under the start and after every iteration (em_iters + 1 values;
         non-decreasing while the mask stays the same).
     """
-    params, xi = init_sparse_ssm(codes, controls, dt, r_floor=r_floor)
+    smooth_iters = em_iters if smooth_start else 0
+    params, xi = init_sparse_ssm(codes, controls, dt, r_floor=r_floor, smooth_iters=smooth_iters)
     mask = np.ones(xi.shape, dtype=bool)
     y = np.concatenate(codes)
     u = np.concatenate(controls).astype(np.float64)
