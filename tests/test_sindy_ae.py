@@ -138,32 +138,8 @@ def test_checkpoint_round_trip_and_joint_finetuning(trained, dots, tmp_path) -> 
     assert "kf_nll" in joint.history[-1] and joint.model.ssm_fitted
 
 
-def test_dense_joint_model_trains_ae_kfs_autoencoder(dots) -> None:
-    # joint_model=dense: the joint epochs use ae-kf's dense model, so the autoencoder is ae-kf's
-    # to the last bit; the sparse model is still what the estimator ends with
-    from latentbench.methods.ae_kf.config import AEKFConfig
-    from latentbench.methods.ae_kf.train import train_ae_kf
-
-    cfg = replace(DOT_CFG, epochs=3, finetune_epochs=1, window=8, em_iters=5)
-    sindy = train_sindy_ae(
-        dots[0].without_states(), dots[1].without_states(), replace(cfg, joint_model="dense")
-    )
-    fields = {k: v for k, v in vars(cfg).items() if k in AEKFConfig.__dataclass_fields__}
-    aekf = train_ae_kf(dots[0].without_states(), dots[1].without_states(), AEKFConfig(**fields))
-    for (name, a), (_, b) in zip(
-        sindy.model.encoder.state_dict().items(),
-        aekf.model.encoder.state_dict().items(),
-        strict=True,
-    ):
-        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
-    params = sindy.model.lgssm()
-    np.testing.assert_array_equal(params.C, np.eye(1, 2))  # the sparse model's C = [I 0]
-    assert sindy.model.n_active == int(sindy.model.mask.sum()) >= 1
-
-
 def test_bad_settings_are_usage_errors() -> None:
-    bads = ({"threshold": -1.0}, {"dt": 0.0}, {"threshold_start": -1}, {"code_dim": 0})
-    for bad in (*bads, {"joint_model": "both"}):
+    for bad in ({"threshold": -1.0}, {"dt": 0.0}, {"threshold_start": -1}, {"code_dim": 0}):
         with pytest.raises(UsageError, match="sindy-ae"):
             SindyAEEstimator(**bad)
     assert SindyAEEstimator().skip({"image_size": 4}) is not None

@@ -31,12 +31,6 @@ class SindyAEConfig(AEKFConfig):
     threshold_start: int = option(
         50, "EM iteration from which thresholding runs in every M-step (>= em_iters: never)"
     )
-    joint_model: str = option(
-        "sparse",
-        "model of the codes that the joint epochs score windows with: the sparse one, or "
-        "ae-kf's dense one (the sparse model is then fitted only at the end)",
-        ("sparse", "dense"),
-    )
 
     def validate(self) -> None:
         """Raise UsageError naming the first impossible setting."""

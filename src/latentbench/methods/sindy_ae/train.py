@@ -29,7 +29,7 @@ from latentbench.methods.ae_kf.train import AEKFTrainer
 from latentbench.methods.sindy_ae.config import SindyAEConfig
 from latentbench.methods.sindy_ae.model import SindyAE
 from latentbench.methods.sindy_ae.ssm import fit_sparse_ssm
-from latentbench.training import Generators, fit, load_trained
+from latentbench.training import fit, load_trained
 
 __all__ = ["KIND", "SindyAETrainer", "train_sindy_ae", "load_sindy_ae", "training_report"]
 
@@ -51,21 +51,12 @@ class SindyAETrainer(AEKFTrainer):
 
     def __init__(self, train: SplitData, val: SplitData, cfg: SindyAEConfig, device: str) -> None:
         super().__init__(train, val, cfg, device)
-        self._final = False  # set by finish: the sparse model is fitted whatever joint_model
-
-    def finish(self, gens: Generators) -> None:
-        """The sparse model of the final codes (whatever the joint epochs used)."""
-        self._final = True
-        super().finish(gens)
 
     def fit_code_model(
         self, codes: list[np.ndarray], controls: list[np.ndarray]
     ) -> kalman.LGSSMParams:
-        """The sparse second-order model of the standardized codes; stores Xi and its mask.
-        With `joint_model=dense`, the joint epochs' model is ae-kf's dense one instead."""
+        """The sparse second-order model of the standardized codes; stores Xi and its mask."""
         cfg = self.config
-        if cfg.joint_model == "dense" and not self._final:
-            return super().fit_code_model(codes, controls)
         params, xi, mask, self.em_history = fit_sparse_ssm(
             codes,
             controls,
