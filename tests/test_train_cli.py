@@ -36,6 +36,7 @@ def test_train_writes_a_loadable_checkpoint(
     assert "wrote checkpoint" in res.stdout
     if method == "sindy-ae":  # the discovered equations are printed
         assert "discovered equations" in res.stdout and "(z0)'' =" in res.stdout
+        assert "phys_err" in res.stdout  # the physics through a probe of the train split
     if method == "ae-kf":  # the fitted model of the codes is printed
         assert "A =" in res.stdout and "EM: 3 iterations" in res.stdout
     ckpt = load_checkpoint(out)

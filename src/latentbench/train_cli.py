@@ -50,7 +50,7 @@ TRAINERS: dict[str, TrainerEntry] = {
     "sindy-ae": TrainerEntry(
         "latentbench.methods.sindy_ae.config:SindyAEConfig",
         "latentbench.methods.sindy_ae.train:train_sindy_ae",
-        "latentbench.methods.sindy_ae.train:training_report",
+        "latentbench.methods.sindy_ae.estimator:training_report",
     ),
     "cnfpf": TrainerEntry(
         "latentbench.methods.cnfpf.config:CNFPFConfig",

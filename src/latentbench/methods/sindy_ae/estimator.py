@@ -16,9 +16,9 @@ from latentbench.datatypes import SplitData
 from latentbench.methods.ae_kf.estimator import AEKFEstimator
 from latentbench.methods.sindy_ae.config import SindyAEConfig
 from latentbench.methods.sindy_ae.model import SindyAE
-from latentbench.methods.sindy_ae.train import load_sindy_ae, train_sindy_ae
+from latentbench.methods.sindy_ae.train import SindyAETrainer, load_sindy_ae, train_sindy_ae
 
-__all__ = ["SindyAEEstimator"]
+__all__ = ["SindyAEEstimator", "physics_report", "training_report"]
 
 
 class SindyAEEstimator(AEKFEstimator):
@@ -56,7 +56,8 @@ def physics_report(est: SindyAEEstimator, split: SplitData, length: int = 50) ->
     harness's `phys_*` columns), for `train sindy-ae` on a split with true states.
 
     The probe is fitted on the filtered latent of every `length`-frame segment of `split`
-    (the first 5 frames of each left out), as the harness fits it on train segments.
+    (shorter if no episode is that long; the first 5 frames of each left out), as the harness
+    fits it on train segments.
     """
     from latentbench.envs.cartpole import PARAMS
     from latentbench.metrics import (
@@ -68,6 +69,9 @@ def physics_report(est: SindyAEEstimator, split: SplitData, length: int = 50) ->
         true_physics,
     )
 
+    length = min(length, int(split.lengths.max()))
+    if length <= 10:
+        return "physics: no train episode is long enough to fit a probe"
     seg = split.segments(length)
     means = est.filter(seg.without_states(), seed=0).means.numpy()
     keep = burn_in_mask(seg.n_traj, length, 5)
@@ -79,3 +83,10 @@ def physics_report(est: SindyAEEstimator, split: SplitData, length: int = 50) ->
     lines += [f"  {c}: {learned[c]:.3f} / {true[c]:.3f}" for c, _, _ in PHYSICS_COLUMNS]
     lines.append(f"  phys_err {physics_error(learned, true):.3f} (largest relative error)")
     return "\n".join(lines)
+
+
+def training_report(trainer: SindyAETrainer, split: SplitData) -> str:
+    """`train sindy-ae`'s physics lines (`physics_report`) for a split with true states."""
+    est = SindyAEEstimator()
+    est.model = trainer.model.eval()
+    return physics_report(est, split)

@@ -31,7 +31,7 @@ from latentbench.methods.sindy_ae.model import SindyAE
 from latentbench.methods.sindy_ae.ssm import fit_sparse_ssm
 from latentbench.training import fit, load_trained
 
-__all__ = ["KIND", "SindyAETrainer", "train_sindy_ae", "load_sindy_ae", "training_report"]
+__all__ = ["KIND", "SindyAETrainer", "train_sindy_ae", "load_sindy_ae"]
 
 KIND = "sindy-ae"
 
@@ -119,12 +119,3 @@ def load_sindy_ae(path: Path, device: str = "cpu") -> tuple[SindyAE, Checkpoint]
     if not model.ssm_fitted:
         raise UsageError(f"{path}: checkpoint has no fitted sparse model")
     return model, ckpt
-
-
-def training_report(trainer: SindyAETrainer, split: SplitData) -> str:
-    """`train sindy-ae`'s physics lines (`estimator.physics_report`) for a split with states."""
-    from latentbench.methods.sindy_ae.estimator import SindyAEEstimator, physics_report
-
-    est = SindyAEEstimator()
-    est.model = trainer.model.eval()
-    return physics_report(est, split)
