@@ -73,6 +73,8 @@ def physics_report(est: SindyAEEstimator, split: SplitData, length: int = 50) ->
     if length <= 10:
         return "physics: no train episode is long enough to fit a probe"
     seg = split.segments(length)
+    if seg.states is None:
+        return "physics: the split has no true states"
     means = est.filter(seg.without_states(), seed=0).means.numpy()
     keep = burn_in_mask(seg.n_traj, length, 5)
     probe = fit_probe(means[keep], seg.states.numpy()[keep])
