@@ -55,6 +55,7 @@ __all__ = [
     "rts_smoother",
     "EMStats",
     "em_statistics",
+    "initial_state_m_step",
     "em_step",
     "em_fit",
     "log_likelihood",
@@ -417,10 +418,15 @@ def _m_step(
     w = np.linalg.solve(st.szz, st.sxz.T).T  # (d, d + m + 1)
     k = params.B.shape[1]
     q = _sym((st.sxx_dyn - w @ st.sxz.T) / max(st.n_pairs, 1))
+    mu0, p0 = initial_state_m_step(st)
+    return _unstack(w, ctil, d, k, q=q, r=r, mu0=mu0, p0=p0)
+
+
+def initial_state_m_step(st: EMStats) -> tuple[np.ndarray, np.ndarray]:
+    """The M-step of the initial state: (mu0 (d,), P0 (d, d)) from the smoothed starts."""
     mu0 = st.m0.mean(0)
     dev = st.m0 - mu0
-    p0 = _sym((st.p0 + dev[:, :, None] * dev[:, None, :]).mean(0))
-    return _unstack(w, ctil, d, k, q=q, r=r, mu0=mu0, p0=p0)
+    return mu0, _sym((st.p0 + dev[:, :, None] * dev[:, None, :]).mean(0))
 
 
 def _filter_flat(

@@ -587,6 +587,16 @@ def physics_error(learned: dict, true: dict) -> float:
     return max(abs(learned[c] - true[c]) / abs(true[c]) for c, _, _ in PHYSICS_COLUMNS)
 
 
+def physics_columns(a: np.ndarray, b: np.ndarray, linear: np.ndarray) -> dict:
+    """The harness's physics-recovery columns: the four `physics_coefficients` of (A, B) read
+    through the probe's linear part (CartPole-v1's time step) and `phys_err` against
+    `true_physics()`."""
+    from latentbench.envs.cartpole import PARAMS
+
+    learned = physics_coefficients(a, b, linear, PARAMS.tau)
+    return {**learned, "phys_err": physics_error(learned, true_physics())}
+
+
 def controllability_rank(a: np.ndarray, b: np.ndarray, *, tol: float | None = None) -> int:
     """Numerical rank of the controllability matrix `[B, AB, ..., A^(d-1) B]`.
 

@@ -402,11 +402,9 @@ def _run_estimator(
 
 def _physics(a: np.ndarray, b: np.ndarray, probe: Any) -> dict[str, float]:
     """The physics-recovery columns: (A, B) read through the probe against the true ones."""
-    from latentbench.envs.cartpole import PARAMS
-    from latentbench.metrics import physics_coefficients, physics_error, true_physics
+    from latentbench.metrics import physics_columns
 
-    learned = physics_coefficients(a, b, probe.linear, PARAMS.tau)
-    return {**learned, "phys_err": physics_error(learned, true_physics())}
+    return physics_columns(a, b, probe.linear)
 
 
 def store_run(row: dict[str, Any], traj: dict[str, Any], out_dir: str | Path) -> None:

@@ -59,13 +59,11 @@ def physics_report(est: SindyAEEstimator, split: SplitData, length: int = 50) ->
     (shorter if no episode is that long; the first 5 frames of each left out), as the harness
     fits it on train segments.
     """
-    from latentbench.envs.cartpole import PARAMS
     from latentbench.metrics import (
         PHYSICS_COLUMNS,
         burn_in_mask,
         fit_probe,
-        physics_coefficients,
-        physics_error,
+        physics_columns,
         true_physics,
     )
 
@@ -79,11 +77,10 @@ def physics_report(est: SindyAEEstimator, split: SplitData, length: int = 50) ->
     keep = burn_in_mask(seg.n_traj, length, 5)
     probe = fit_probe(means[keep], seg.states.numpy()[keep])
     a, b = est.dynamics_matrices()  # type: ignore[misc]
-    learned = physics_coefficients(a, b, probe.linear, PARAMS.tau)
-    true = true_physics()
+    learned, true = physics_columns(a, b, probe.linear), true_physics()
     lines = ["physics through a probe of the train split (learned / CartPole at upright):"]
     lines += [f"  {c}: {learned[c]:.3f} / {true[c]:.3f}" for c, _, _ in PHYSICS_COLUMNS]
-    lines.append(f"  phys_err {physics_error(learned, true):.3f} (largest relative error)")
+    lines.append(f"  phys_err {learned['phys_err']:.3f} (largest relative error)")
     return "\n".join(lines)
 
 

@@ -169,10 +169,8 @@ def sparse_m_step(
     q = np.maximum(res / n, _Q_FLOOR)
     r = (syy - 2 * np.diag(st.sxy[:p, :p]) + np.diag(st.sxx[:p, :p])) / st.n_frames
     r = np.maximum(r, max(r_floor, 1e-300))
-    mu0 = st.m0.mean(0)
-    dev = st.m0 - mu0
-    p0 = (st.p0 + dev[:, :, None] * dev[:, None, :]).mean(0)
-    p0 = 0.5 * (p0 + p0.T) + 1e-9 * np.eye(d)
+    mu0, p0 = kalman.initial_state_m_step(st)
+    p0 = p0 + 1e-9 * np.eye(d)
     return to_lgssm(xi, q, r, mu0, p0, dt), xi, new_mask
 
 

@@ -49,9 +49,6 @@ class SindyAETrainer(AEKFTrainer):
     config: SindyAEConfig
     model: SindyAE
 
-    def __init__(self, train: SplitData, val: SplitData, cfg: SindyAEConfig, device: str) -> None:
-        super().__init__(train, val, cfg, device)
-
     def fit_code_model(
         self, codes: list[np.ndarray], controls: list[np.ndarray]
     ) -> kalman.LGSSMParams:
