@@ -64,7 +64,7 @@ def test_stlsq_matches_pysindy() -> None:
 
 def test_em_never_lowers_the_likelihood_with_a_fixed_mask() -> None:
     codes, controls, _ = _simulate(20, 80, 0)
-    _, _, mask, hist = ssm.fit_sparse_ssm(
+    _, _, mask, hist, _, _ = ssm.fit_sparse_ssm(
         codes, controls, DT, em_iters=15, threshold=0.3, threshold_start=15, r_floor=1e-6
     )
     assert mask.all() and len(hist) == 16
@@ -74,7 +74,7 @@ def test_em_never_lowers_the_likelihood_with_a_fixed_mask() -> None:
 
 def test_em_with_stlsq_recovers_the_active_terms_and_the_state() -> None:
     codes, controls, states = _simulate(40, 100, 1)
-    params, xi, mask, _ = ssm.fit_sparse_ssm(
+    params, xi, mask, _, _, _ = ssm.fit_sparse_ssm(
         codes, controls, DT, em_iters=40, threshold=0.3, threshold_start=20, r_floor=1e-6
     )
     np.testing.assert_array_equal(mask, XI_TRUE != 0)
@@ -115,3 +115,20 @@ def test_smoothed_start_removes_the_damping_bias_of_raw_differences() -> None:
     err_raw = np.abs(raw - XI_TRUE).sum()
     err_smooth = np.abs(smooth - XI_TRUE).sum()
     assert err_smooth < 0.4 * err_raw, (err_smooth, err_raw)
+
+
+def test_several_starts_keep_the_fit_with_the_highest_code_likelihood() -> None:
+    codes, controls, _ = _simulate(10, 60, 2)
+    kw = dict(em_iters=8, threshold=0.3, threshold_start=4, r_floor=1e-6)
+    both = ssm.fit_sparse_ssm(codes, controls, DT, starts=("smooth", "raw"), **kw)
+    single = {
+        a: ssm.fit_sparse_ssm(codes, controls, DT, starts=(a,), **kw) for a in ("smooth", "raw")
+    }
+    assert both.final == {a: f.history[-1] for a, f in single.items()}
+    assert both.final["smooth"] != both.final["raw"]  # the two starts end in different fits
+    winner = max(single, key=lambda a: single[a].history[-1])
+    assert both.start == winner
+    np.testing.assert_array_equal(both.xi, single[winner].xi)
+    assert both.history == single[winner].history
+    with pytest.raises(UsageError, match="EM starts"):
+        ssm.fit_sparse_ssm(codes, controls, DT, starts=("dense",), **kw)

@@ -31,6 +31,12 @@ class SindyAEConfig(AEKFConfig):
     threshold_start: int = option(
         50, "EM iteration from which thresholding runs in every M-step (>= em_iters: never)"
     )
+    em_starts: str = option(
+        "smooth,raw",
+        "EM starts, comma-separated: smooth (differences of a dense model's smoothed codes), raw "
+        "(of the codes); the fit with the highest code likelihood is kept",
+        ("smooth,raw", "smooth", "raw"),
+    )
 
     def validate(self) -> None:
         """Raise UsageError naming the first impossible setting."""

@@ -20,6 +20,8 @@ fixed mask, every EM iteration raises the likelihood of the codes.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from latentbench import kalman
@@ -33,7 +35,11 @@ __all__ = [
     "init_sparse_ssm",
     "sparse_m_step",
     "fit_sparse_ssm",
+    "SparseFit",
+    "EM_STARTS",
 ]
+
+EM_STARTS = ("smooth", "raw")  #: the EM starts `fit_sparse_ssm` knows (`init_sparse_ssm`)
 
 _Q_FLOOR = 1e-10  # process noise variances stay positive (the Kalman filter needs it)
 
@@ -255,6 +261,24 @@ def init_sparse_ssm(
     return to_lgssm(xi, q, r, s0.mean(0), p0, dt), xi
 
 
+class SparseFit(NamedTuple):
+    """`fit_sparse_ssm`'s result: the winning start's fit and every start's final score.
+
+    Attributes:
+        params: the state-space model. xi: (L, p) coefficients. mask: (L, p) bool active terms.
+        history: the codes' total log-likelihood (nats) under the winner's start and after every
+            EM iteration (em_iters + 1 values; non-decreasing while the mask stays the same).
+        start: the winner's name. final: start -> its final total log-likelihood.
+    """
+
+    params: kalman.LGSSMParams
+    xi: np.ndarray
+    mask: np.ndarray
+    history: list[float]
+    start: str
+    final: dict[str, float]
+
+
 def fit_sparse_ssm(
     codes: list[np.ndarray],
     controls: list[np.ndarray],
@@ -264,31 +288,49 @@ def fit_sparse_ssm(
     threshold: float,
     threshold_start: int,
     r_floor: float,
-    smooth_start: bool = True,
-) -> tuple[kalman.LGSSMParams, np.ndarray, np.ndarray, list[float]]:
-    """`init_sparse_ssm` (on `smoothed_codes` with `em_iters` dense EM iterations when
-    `smooth_start`, else on the raw codes), then `em_iters` EM iterations of the sparse model;
-    from iteration `threshold_start` on, each M-step thresholds Xi (STLSQ).
+    starts: tuple[str, ...] = EM_STARTS,
+) -> SparseFit:
+    """EM of the sparse model from each start in `starts`; the fit whose codes' log-likelihood
+    is highest wins (unsupervised: only the codes are used).
+
+    A start is "smooth" (`init_sparse_ssm` on `smoothed_codes` with `em_iters` dense EM
+    iterations) or "raw" (on the raw codes). From each, `em_iters` EM iterations of the sparse
+    model follow; from iteration `threshold_start` on, each M-step thresholds Xi (STLSQ).
 
     Arguments:
         codes: per episode (T_e, p) standardized codes; controls: per episode (T_e, 1).
 
-    Returns:
-        (params, xi (L, p), mask (L, p) bool, history): history holds the total log-likelihood
-        of the codes (nats) under the start and after every iteration (em_iters + 1 values;
-        non-decreasing while the mask stays the same).
+    Raises:
+        UsageError: an unknown or no start.
     """
-    smooth_iters = em_iters if smooth_start else 0
-    params, xi = init_sparse_ssm(codes, controls, dt, r_floor=r_floor, smooth_iters=smooth_iters)
-    mask = np.ones(xi.shape, dtype=bool)
+    if not starts or any(a not in EM_STARTS for a in starts):
+        raise UsageError(f"sindy-ae: EM starts must be among {list(EM_STARTS)}, got {list(starts)}")
     y = np.concatenate(codes)
     u = np.concatenate(controls).astype(np.float64)
     lengths = np.array([len(a) for a in codes])
-    history = []
-    for it in range(em_iters):
-        st, syy, ll = kalman.em_statistics(params, y, u, lengths)
-        history.append(float(ll.sum()))
-        thr = threshold if it >= threshold_start else None
-        params, xi, mask = sparse_m_step(st, syy, mask, dt, r_floor=r_floor, threshold=thr)
-    history.append(float(kalman.log_likelihood(params, y, u, lengths).sum()))
-    return params, xi, mask, history
+    best: SparseFit | None = None
+    final: dict[str, float] = {}
+    for start in starts:
+        smooth_iters = em_iters if start == "smooth" else 0
+        params, xi = init_sparse_ssm(
+            codes, controls, dt, r_floor=r_floor, smooth_iters=smooth_iters
+        )
+        mask = np.ones(xi.shape, dtype=bool)
+        history = []
+        for it in range(em_iters):
+            st, syy, ll = kalman.em_statistics(params, y, u, lengths)
+            history.append(float(ll.sum()))
+            params, xi, mask = sparse_m_step(
+                st,
+                syy,
+                mask,
+                dt,
+                r_floor=r_floor,
+                threshold=threshold if it >= threshold_start else None,
+            )
+        history.append(float(kalman.log_likelihood(params, y, u, lengths).sum()))
+        final[start] = history[-1]
+        if best is None or history[-1] > best.history[-1]:
+            best = SparseFit(params, xi, mask, history, start, final)
+    assert best is not None
+    return best

@@ -54,7 +54,7 @@ class SindyAETrainer(AEKFTrainer):
     ) -> kalman.LGSSMParams:
         """The sparse second-order model of the standardized codes; stores Xi and its mask."""
         cfg = self.config
-        params, xi, mask, self.em_history = fit_sparse_ssm(
+        fitted = fit_sparse_ssm(
             codes,
             controls,
             cfg.dt,
@@ -62,9 +62,12 @@ class SindyAETrainer(AEKFTrainer):
             threshold=cfg.threshold,
             threshold_start=cfg.threshold_start,
             r_floor=cfg.r_floor,
+            starts=tuple(cfg.em_starts.split(",")),
         )
-        self.model.set_sparse(xi, mask)
-        return params
+        self.em_history, self.em_final = fitted.history, fitted.final
+        self.em_start = fitted.start
+        self.model.set_sparse(fitted.xi, fitted.mask)
+        return fitted.params
 
     def summary(self) -> str:
         """The discovered equations, the noise and the EM log-likelihood."""
@@ -81,6 +84,12 @@ class SindyAETrainer(AEKFTrainer):
             lines.append(
                 f"EM: {len(hist) - 1} iterations, log-likelihood per frame "
                 f"{hist[0] / n:.4f} -> {hist[-1] / n:.4f} nats"
+            )
+        final = getattr(self, "em_final", {})  # not kept in a resumed checkpoint
+        if final:
+            scores = ", ".join(f"{k} {v / n:.4f}" for k, v in final.items())
+            lines.append(
+                f"EM starts, final log-likelihood per frame: {scores} (kept: {self.em_start})"
             )
         return "\n".join(lines)
 
