@@ -32,10 +32,10 @@ class SindyAEConfig(AEKFConfig):
         50, "EM iteration from which thresholding runs in every M-step (>= em_iters: never)"
     )
     em_starts: str = option(
-        "smooth,raw",
-        "EM starts, comma-separated: smooth (differences of a dense model's smoothed codes), raw "
-        "(of the codes); the fit with the highest code likelihood is kept",
-        ("smooth,raw", "smooth", "raw"),
+        "smooth",
+        "EM start: smooth (differences of a dense model's smoothed codes), raw (of the codes), "
+        "or smooth,raw (both; the fit with the higher code likelihood is kept)",
+        ("smooth", "raw", "smooth,raw"),
     )
 
     def validate(self) -> None:

@@ -288,7 +288,7 @@ def fit_sparse_ssm(
     threshold: float,
     threshold_start: int,
     r_floor: float,
-    starts: tuple[str, ...] = EM_STARTS,
+    starts: tuple[str, ...] = ("smooth",),
 ) -> SparseFit:
     """EM of the sparse model from each start in `starts`; the fit whose codes' log-likelihood
     is highest wins (unsupervised: only the codes are used).
