@@ -106,3 +106,43 @@ def test_position_input_and_fourier_features() -> None:
     want = torch.cat([p, torch.sin(p[0, 0] * w)[None], torch.sin(p[0, 1] * w)[None]], 1)
     torch.testing.assert_close(f[:, :8], want)
     torch.testing.assert_close(f[:, 8:11], torch.cos(p[0, 0] * w)[None])
+
+
+def test_position_noise_base_is_the_full_gaussian_with_j_s_jt_added() -> None:
+    """log_prob with position_noise equals the dense N(mu(p), diag sigma^2 + J S J^T), J the
+    exact (autograd) Jacobian of mu_phi at each particle's p; S = 0 is the plain base; samples
+    have that covariance."""
+    from latentbench.models.flow import StateGaussianBase
+
+    torch.manual_seed(1)
+    base = StateGaussianBase(4, 6, hidden=(8,), position_dim=2, position_noise=True).double()
+    plain = StateGaussianBase(4, 6, hidden=(8,), position_dim=2).double()
+    plain.load_state_dict({k: v for k, v in base.state_dict().items() if k != "position_chol"})
+    with torch.no_grad():
+        base.sigma_raw.copy_(torch.randn(6, dtype=torch.float64))
+        plain.sigma_raw.copy_(base.sigma_raw)
+    z, x = torch.randn(3, 6, dtype=torch.float64), torch.randn(3, 5, 4, dtype=torch.float64)
+    torch.testing.assert_close(base.log_prob(z, x), plain.log_prob(z, x), rtol=0, atol=1e-12)
+    with torch.no_grad():
+        base.position_chol.copy_(torch.tensor([[0.4, 0.0], [-0.3, 0.2]], dtype=torch.float64))
+    s = base.position_cov()
+    mlp = base.decoder[1:]
+    want = torch.empty(3, 5, dtype=torch.float64)
+    for i in range(3):
+        for m in range(5):
+            p = base.decoder[0](x[i, m])
+            jac = torch.autograd.functional.jacobian(mlp, p)  # (D, k)
+            cov = torch.diag(base.sigma().square()) + jac @ s @ jac.T
+            dist = torch.distributions.MultivariateNormal(mlp(p), covariance_matrix=cov)
+            want[i, m] = dist.log_prob(z[i])
+    got = base.log_prob(z, x)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+    assert (got - plain.log_prob(z, x)).abs().min() > 1e-3  # S changes it
+    # samples at one state: empirical covariance = diag sigma^2 + J S J^T
+    gen = torch.Generator().manual_seed(0)
+    draws = base(x[0, :1].expand(40000, 4), gen)
+    p = base.decoder[0](x[0, 0])
+    jac = torch.autograd.functional.jacobian(mlp, p)
+    cov = (torch.diag(base.sigma().square()) + jac @ s @ jac.T).detach()
+    emp = torch.cov(draws.detach().T)
+    torch.testing.assert_close(emp, cov, rtol=0, atol=0.05 * float(cov.abs().max()))

@@ -171,7 +171,31 @@ def test_checkpoint_round_trip(pretrained, dots) -> None:
     torch.testing.assert_close(out[0], out[1])
 
 
+def test_position_noise_is_the_scatter_of_the_modes(dots, ae_path, tmp_path) -> None:
+    """position_noise=modes: S is positive definite and small against the positions' spread;
+    the codes proposal's R_t is the Laplace covariance plus S; S survives the checkpoint."""
+    cfg = replace(CFG, ae_checkpoint=str(ae_path), laplace_steps=3, position_noise="modes")
+    trainer = train_nfpf(dots[0].without_states(), dots[1], cfg, out=tmp_path / "m.pt")
+    base = trainer.model.flow.base
+    s = base.position_cov().detach()
+    assert torch.linalg.eigvalsh(s).min() > 0
+    with torch.no_grad():
+        y = dequantize(dots[0].images[:256], torch.Generator().manual_seed(0))
+        model = trainer.model.eval()
+        feats = model.code_features(y[None])[0]  # (F, p + p * p)
+        z, _ = model.flow.encode(y)
+        mode, cov = model._laplace(z, model.ae.encode(y[None])[0])
+        spread = mode.var(0)
+    torch.testing.assert_close(feats[:, :2], mode)
+    torch.testing.assert_close(feats[:, 2:].unflatten(-1, (2, 2)), cov + s)
+    assert bool((s.diagonal() < 0.25 * spread).all()), (s, spread)
+    loaded, _ = load_nfpf(tmp_path / "m.pt")
+    torch.testing.assert_close(loaded.flow.base.position_cov(), s)
+
+
 def test_bad_settings_are_usage_errors() -> None:
+    with pytest.raises(UsageError, match="position_noise=modes needs"):
+        replace(CFG, position_noise="modes").validate()
     with pytest.raises(UsageError, match="codes needs pretrain"):
         NFPFConfig(proposal="codes").validate()
     with pytest.raises(UsageError, match="even latent_dim"):

@@ -121,6 +121,16 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
             [I 0]): decoder = Linear(d, k) then the MLP k -> hidden... -> D.
         fourier: J > 0 puts `FourierFeatures(J)` before the MLP (on p, or on x without
             `position_dim`).
+        position_noise: with `position_dim`, an errors-in-variables base: the flow output is
+            mu_phi(p + delta) + eps with delta ~ N(0, S) (S = L L^T, k x k, learned; it starts
+            at 0, the plain base), linearized at p, so that
+
+                z ~ N(mu(p), diag sigma^2 + J S J^T),   J = d mu / d p (D, k) at p.
+
+            A mu_phi that draws the pole a little off (an error shared by all the pole's pixels)
+            then costs what a position error of covariance S costs, not what that many
+            independent pixel errors would: the precision the likelihood claims about p is
+            bounded by S^-1. It stays a normalized density of z for every state.
     """
 
     def __init__(
@@ -134,8 +144,11 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         sigma_floor: float = 0.01,
         position_dim: int | None = None,
         fourier: int = 0,
+        position_noise: bool = False,
     ) -> None:
         super().__init__()
+        if position_noise and position_dim is None:
+            raise ValueError("position_noise needs position_dim")
         if sigma not in SIGMA_MODES or sigma_init <= sigma_floor:
             raise ValueError(f"sigma must be in {SIGMA_MODES} and sigma_init > sigma_floor")
         layers: list[nn.Module] = []
@@ -160,6 +173,10 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         raw = math.log(math.expm1(sigma_init - sigma_floor))
         shape = (n_dims,) if sigma == "diag" else (1,)
         self.sigma_raw = nn.Parameter(torch.full(shape, raw), requires_grad=sigma != "fixed")
+        self.position_noise = position_noise
+        if position_noise:
+            assert position_dim is not None
+            self.position_chol = nn.Parameter(torch.zeros(position_dim, position_dim))
 
     @torch.no_grad()
     def initialize(self, z: Tensor) -> None:
@@ -187,19 +204,60 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         """Base standard deviations, (D,) or (1,)."""
         return self.sigma_floor + nn.functional.softplus(self.sigma_raw)
 
+    def position_cov(self) -> Tensor:
+        """S (k, k), the covariance of the position error (`position_noise`)."""
+        chol = torch.tril(self.position_chol)
+        return chol @ chol.T
+
+    def mean_and_jacobian(self, p: Tensor, h: float = 1e-3) -> tuple[Tensor, Tensor]:
+        """mu_phi as a function of the position, and its Jacobian by central differences.
+
+        Arguments:
+            p: (..., k) positions (the output of the input map `decoder[0]`).
+
+        Returns:
+            (mu (..., D), J (..., D, k)).
+        """
+        k = p.shape[-1]
+        step = h * torch.eye(k, device=p.device, dtype=p.dtype)
+        pts = torch.cat([p[..., None, :], p[..., None, :] + step, p[..., None, :] - step], -2)
+        out = self.decoder[1:](pts)  # (..., 1 + 2k, D)
+        jac = (out[..., 1 : 1 + k, :] - out[..., 1 + k :, :]) / (2 * h)
+        return out[..., 0, :], jac.transpose(-1, -2)
+
     def log_prob(self, z: Tensor, x: Tensor) -> Tensor:  # type: ignore[override]
-        """log N(z; mu_phi(x), sigma^2): z (N, D) once per frame, x (N, M, d) -> (N, M)."""
+        """log N(z; mu_phi(x), sigma^2 (+ J S J^T with `position_noise`)): z (N, D) once per
+        frame, x (N, M, d) -> (N, M)."""
         sigma = self.sigma()
-        mu = self.decoder(x)
-        r = (z[:, None, :] - mu) / sigma
         const = self.n_dims * _LOG2PI + 2.0 * torch.log(sigma).expand(self.n_dims).sum()
-        return -0.5 * (r.square().sum(-1) + const)
+        if not self.position_noise:
+            r = (z[:, None, :] - self.decoder(x)) / sigma
+            return -0.5 * (r.square().sum(-1) + const)
+        mu, jac = self.mean_and_jacobian(self.decoder[0](x))
+        r = (z[:, None, :] - mu) / sigma  # (N, M, D)
+        u = (jac / sigma[:, None]) @ torch.tril(self.position_chol)  # (N, M, D, k)
+        k = u.shape[-1]
+        # Woodbury and the determinant lemma on I + U U^T: only k x k systems
+        g = torch.eye(k, device=u.device, dtype=u.dtype) + u.transpose(-1, -2) @ u
+        chol = torch.linalg.cholesky(g)
+        b = u.transpose(-1, -2) @ r[..., None]  # (N, M, k, 1)
+        quad = r.square().sum(-1) - (b * torch.cholesky_solve(b, chol)).sum((-1, -2))
+        log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+        return -0.5 * (quad + log_det + const)
 
     def forward(self, x: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """Sample z ~ N(mu_phi(x), sigma^2): x (..., d) -> (..., D)."""
-        mu = self.decoder(x)
+        """Sample z ~ N(mu_phi(x), sigma^2 (+ J S J^T)): x (..., d) -> (..., D)."""
+        if not self.position_noise:
+            mu = self.decoder(x)
+            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+            return mu + eps * self.sigma()
+        mu, jac = self.mean_and_jacobian(self.decoder[0](x))
+        k = jac.shape[-1]
         eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
-        return mu + eps * self.sigma()
+        delta = torch.randn(
+            (*mu.shape[:-1], k, 1), generator=generator, dtype=mu.dtype, device=mu.device
+        )
+        return mu + eps * self.sigma() + (jac @ torch.tril(self.position_chol) @ delta)[..., 0]
 
 
 class ImageFlow(nn.Module):
@@ -209,8 +267,8 @@ class ImageFlow(nn.Module):
         image_shape: (C, H, W), H and W divisible by 2^levels.
         latent_dim: d. levels, blocks: multiscale levels and GlowBlocks per level.
         hidden_channels: width of the coupling networks. prescale, alpha: see `PreScale`.
-        decoder_hidden, sigma, sigma_init, sigma_floor, position_dim, fourier: see
-            `StateGaussianBase`.
+        decoder_hidden, sigma, sigma_init, sigma_floor, position_dim, fourier, position_noise:
+            see `StateGaussianBase`.
     """
 
     def __init__(
@@ -229,6 +287,7 @@ class ImageFlow(nn.Module):
         sigma_floor: float = 0.01,
         position_dim: int | None = None,
         fourier: int = 0,
+        position_noise: bool = False,
     ) -> None:
         super().__init__()
         c, h, w = image_shape
@@ -262,6 +321,7 @@ class ImageFlow(nn.Module):
             sigma_floor=sigma_floor,
             position_dim=position_dim,
             fourier=fourier,
+            position_noise=position_noise,
         )
 
     @torch.no_grad()

@@ -87,6 +87,13 @@ class NFPFConfig:
         "proposal=codes: Gauss-Newton steps from the autoencoder's code to the mode of "
         "log p(y | p), whose curvature sets the proposal's code noise (0: learned noise)",
     )
+    position_noise: str = option(
+        "none",
+        "mu_phi's position error: none, or modes (an errors-in-variables base whose position "
+        "covariance is the scatter of the Laplace modes around the smoothed codes; needs "
+        "laplace_steps; docs/nfpf.md)",
+        ("none", "modes"),
+    )
     grad_clip: float = option(10.0, "max gradient norm")
     max_bad_steps: int = option(20, "consecutive non-finite steps before the run stops")
     val_length: int = option(50, "frames per validation segment")
@@ -111,6 +118,10 @@ class NFPFConfig:
             raise UsageError("nfpf: proposal=codes needs pretrain=ae-kf (the codes' encoder)")
         if self.laplace_steps < 0 or (self.laplace_steps and self.base_input != "position"):
             raise UsageError("nfpf: laplace_steps must be >= 0 and needs base_input=position")
+        if self.position_noise != "none" and not (self.laplace_steps and self.proposal == "codes"):
+            raise UsageError(
+                "nfpf: position_noise=modes needs proposal=codes and laplace_steps >= 1"
+            )
         if self.fourier < 0:
             raise UsageError(f"nfpf: fourier must be >= 0, got {self.fourier}")
         if self.base_steps < 0:

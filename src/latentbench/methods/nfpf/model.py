@@ -162,6 +162,7 @@ class NFPFModel(nn.Module):
             sigma_floor=cfg.sigma_floor,
             position_dim=cfg.latent_dim // 2 if cfg.base_input == "position" else None,
             fourier=cfg.fourier,
+            position_noise=cfg.position_noise != "none",
         )
         self.dynamics = LinearDynamics(
             cfg.latent_dim,
@@ -235,25 +236,25 @@ class NFPFModel(nn.Module):
             else:
                 z, _ = self.flow.encode(y.flatten(0, 1))
                 mode, cov = self._laplace(z, a.reshape(n * t, p))
+                if self.flow.base.position_noise:  # the likelihood's curvature with S added
+                    cov = cov + self.flow.base.position_cov()
                 a, cov = mode.reshape(n, t, p), cov.reshape(n, t, p, p)
         return torch.cat([a, cov.flatten(-2)], -1)
 
     def _laplace(self, z: Tensor, p0: Tensor) -> tuple[Tensor, Tensor]:
         """Gauss-Newton on log N(z; mu(p), sigma^2) over p from p0, mu = mu_phi after its input
         map: z (F, D), p0 (F, p) -> mode (F, p), inverse curvature (F, p, p)."""
-        mu = self.flow.base.decoder[1:]  # mu_phi as a function of the position p
-        sigma = self.flow.base.sigma()
-        k, h = p0.shape[1], 1e-3
-        eye = torch.eye(k, device=p0.device, dtype=p0.dtype)
+        base = self.flow.base
+        sigma = base.sigma()
+        eye = torch.eye(p0.shape[1], device=p0.device, dtype=p0.dtype)
         p = p0
         for step in range(self.cfg.laplace_steps + 1):
-            shifted = torch.cat([p[:, None] + h * eye, p[:, None] - h * eye], 1)  # (F, 2k, p)
-            out = mu(torch.cat([p[:, None], shifted], 1))  # (F, 1 + 2k, D)
-            jac = ((out[:, 1 : 1 + k] - out[:, 1 + k :]) / (2 * h) / sigma).transpose(1, 2)
-            hess = jac.transpose(1, 2) @ jac  # (F, p, p): J^T J of the whitened residual
+            mu, jac = base.mean_and_jacobian(p)
+            jac = jac / sigma[:, None]  # (F, D, p): the whitened residual's Jacobian
+            hess = jac.transpose(1, 2) @ jac  # (F, p, p): its J^T J
             if step == self.cfg.laplace_steps:
                 break
-            grad = (jac.transpose(1, 2) @ ((z - out[:, 0]) / sigma)[..., None])[..., 0]
+            grad = (jac.transpose(1, 2) @ ((z - mu) / sigma)[..., None])[..., 0]
             damp = 1e-3 * hess.diagonal(dim1=1, dim2=2).mean(-1)[:, None, None] * eye
             p = p + torch.linalg.solve(hess + damp, grad)
         return p, torch.linalg.inv(hess + 1e-9 * eye)

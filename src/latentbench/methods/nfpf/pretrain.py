@@ -178,6 +178,40 @@ def _fit_base(
     return float(var.mean())
 
 
+@torch.no_grad()
+def _fit_position_noise(
+    model: Any,
+    train: SplitData,
+    states: Tensor,
+    generator: torch.Generator,
+    data_generator: torch.Generator,
+    frames: int = 2048,
+) -> np.ndarray:
+    """`position_noise=modes`: S <- the scatter of the Laplace modes of log p(y | p) (from the
+    autoencoder's codes) around the smoothed positions, less the modes' own Laplace covariance,
+    on `frames` random train frames; returns S (k, k).
+
+    Moment matching: if p* - p_hat ~ N(0, S + H^-1), S = E[(p* - p_hat)(p* - p_hat)^T] - E[H^-1]
+    (eigenvalues clipped at 1e-8). Unsupervised: the positions are the codes' smoothed ones.
+    """
+    base, flow = model.flow.base, model.flow
+    idx = torch.randperm(train.n_frames, generator=data_generator)[:frames].sort().values
+    outer, lap = [], []
+    for a in range(0, len(idx), _BATCH):
+        sub = idx[a : a + _BATCH]
+        y = dequantize(train.images[sub].to(states.device), generator)
+        z, _ = flow.encode(y)
+        mode, cov = model._laplace(z, model.ae.encode(y[None])[0])
+        err = mode - base.decoder[0](states[sub])
+        outer.append(err[:, :, None] * err[:, None, :])
+        lap.append(cov)
+    s = (torch.cat(outer).mean(0) - torch.cat(lap).mean(0)).double().cpu().numpy()
+    w, v = np.linalg.eigh(0.5 * (s + s.T))
+    s = (v * np.maximum(w, 1e-8)) @ v.T
+    base.position_chol.copy_(torch.as_tensor(np.linalg.cholesky(s), dtype=base.position_chol.dtype))
+    return s
+
+
 def pretrain_from_ae_kf(
     model: Any,
     train: SplitData,
@@ -216,4 +250,9 @@ def pretrain_from_ae_kf(
         _set_code_proposal(model, ae, params, v)
     mse = _fit_base(model, train, states, cfg.base_steps, generator, data_generator)
     LOG.info("nfpf: pretrain=ae-kf: mu_phi regression residual %.4f per dimension", mse)
-    return {"base_mse": mse}
+    out = {"base_mse": mse}
+    if cfg.position_noise == "modes":
+        s = _fit_position_noise(model, train, states, generator, data_generator)
+        LOG.info("nfpf: pretrain=ae-kf: position noise std %s", np.sqrt(np.diag(s)))
+        out["position_noise_std"] = float(np.sqrt(np.diag(s)).mean())
+    return out
