@@ -56,6 +56,9 @@ DOT_CFG = SindyAEConfig(
     dt=1.0,
     threshold=0.01,
     threshold_start=20,
+    # the blurred dot's codes have errors that are smooth in the state and read as motion under a
+    # lower floor (velocity R^2 0.70 at 1e-4); CartPole's codes support 1e-6 (docs/sindy_ae.md)
+    r_floor=1e-2,
 )
 
 

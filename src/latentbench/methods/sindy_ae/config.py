@@ -24,6 +24,11 @@ class SindyAEConfig(AEKFConfig):
 
     method: ClassVar[str] = "sindy-ae"
 
+    r_floor: float = option(
+        1e-6,
+        "floor of the code noise variances (the codes have unit variance; ae-kf's 1e-2 held the "
+        "sparse model's filter off codes that are far more precise: docs/sindy_ae.md, run 10)",
+    )
     dt: float = option(0.02, "seconds between frames (Xi is in code units per second squared)")
     threshold: float = option(
         0.05, "sequential thresholding: coefficients |Xi| below this are removed (units/s^2)"
