@@ -64,7 +64,7 @@ def test_stlsq_matches_pysindy() -> None:
 
 def test_em_never_lowers_the_likelihood_with_a_fixed_mask() -> None:
     codes, controls, _ = _simulate(20, 80, 0)
-    _, _, mask, hist, _, _ = ssm.fit_sparse_ssm(
+    _, _, mask, hist, _ = ssm.fit_sparse_ssm(
         codes, controls, DT, em_iters=15, threshold=0.3, threshold_start=15, r_floor=1e-6
     )
     assert mask.all() and len(hist) == 16
@@ -74,7 +74,7 @@ def test_em_never_lowers_the_likelihood_with_a_fixed_mask() -> None:
 
 def test_em_with_stlsq_recovers_the_active_terms_and_the_state() -> None:
     codes, controls, states = _simulate(40, 100, 1)
-    params, xi, mask, _, _, _ = ssm.fit_sparse_ssm(
+    params, xi, mask, _, _ = ssm.fit_sparse_ssm(
         codes, controls, DT, em_iters=40, threshold=0.3, threshold_start=20, r_floor=1e-6
     )
     np.testing.assert_array_equal(mask, XI_TRUE != 0)

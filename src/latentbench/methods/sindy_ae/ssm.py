@@ -268,15 +268,19 @@ class SparseFit(NamedTuple):
         params: the state-space model. xi: (L, p) coefficients. mask: (L, p) bool active terms.
         history: the codes' total log-likelihood (nats) under the winner's start and after every
             EM iteration (em_iters + 1 values; non-decreasing while the mask stays the same).
-        start: the winner's name. final: start -> its final total log-likelihood.
+        final: start -> its final total log-likelihood (the winner's is the highest).
     """
 
     params: kalman.LGSSMParams
     xi: np.ndarray
     mask: np.ndarray
     history: list[float]
-    start: str
     final: dict[str, float]
+
+    @property
+    def start(self) -> str:
+        """The winner's start."""
+        return max(self.final, key=self.final.__getitem__)
 
 
 def fit_sparse_ssm(
@@ -331,6 +335,6 @@ def fit_sparse_ssm(
         history.append(float(kalman.log_likelihood(params, y, u, lengths).sum()))
         final[start] = history[-1]
         if best is None or history[-1] > best.history[-1]:
-            best = SparseFit(params, xi, mask, history, start, final)
+            best = SparseFit(params, xi, mask, history, final)
     assert best is not None
     return best

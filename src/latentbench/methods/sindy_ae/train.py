@@ -65,7 +65,6 @@ class SindyAETrainer(AEKFTrainer):
             starts=tuple(cfg.em_starts.split(",")),
         )
         self.em_history, self.em_final = fitted.history, fitted.final
-        self.em_start = fitted.start
         self.model.set_sparse(fitted.xi, fitted.mask)
         return fitted.params
 
@@ -88,9 +87,8 @@ class SindyAETrainer(AEKFTrainer):
         final = getattr(self, "em_final", {})  # not kept in a resumed checkpoint
         if final:
             scores = ", ".join(f"{k} {v / n:.4f}" for k, v in final.items())
-            lines.append(
-                f"EM starts, final log-likelihood per frame: {scores} (kept: {self.em_start})"
-            )
+            kept = max(final, key=final.__getitem__)
+            lines.append(f"EM starts, final log-likelihood per frame: {scores} (kept: {kept})")
         return "\n".join(lines)
 
 
