@@ -7,6 +7,7 @@ dequantized image density on [0, 1]^D (uniform dequantization drawn from the fil
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
@@ -21,6 +22,7 @@ from latentbench.estimators.base import Estimator
 from latentbench.filtering import PFResult, chunked_filter
 from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.methods.nfpf.model import DEQUANT_SEED_OFFSET, FlowOnline, NFPFModel
+from latentbench.methods.nfpf.rao_blackwell import mixture_covariance
 from latentbench.methods.nfpf.train import load_nfpf, train_nfpf
 from latentbench.online import OnlineFilter
 from latentbench.torch_settings import flush_denormal
@@ -41,6 +43,11 @@ class NFPFEstimator(Estimator):
         "particles": ParamSpec(1000, "particles of the bootstrap filter at test time"),
         "filter_proposal": ParamSpec(
             "bootstrap", "test-time proposal (encoder: diagnostic only)", ("bootstrap", "encoder")
+        ),
+        "rao_blackwell": ParamSpec(
+            False,
+            "test-time filter with particles over the position p only and an exact Kalman "
+            "filter per particle for the rest (needs base_input=position)",
         ),
         **config_params(NFPFConfig),
     }
@@ -101,6 +108,7 @@ class NFPFEstimator(Estimator):
             keep=True,
             proposal=proposal,
             dequant_generator=dequant,
+            rao_blackwell=bool(self.hparams.get("rao_blackwell", False)),
         )
 
     def online_parts(
@@ -115,6 +123,13 @@ class NFPFEstimator(Estimator):
         """The test-time particle filter one frame at a time: `filter`'s means on CPU."""
         self._require().eval()
         transition, proposals = self.online_parts()
+        initial = None
+        if self.hparams.get("rao_blackwell", False):
+            model = self.flow_model()
+            use = self.hparams["filter_proposal"] == "encoder"
+            transition = lambda g: model.rb_parts(g)[0]  # noqa: E731
+            initial = lambda g: model.rb_parts(g)[1]  # noqa: E731
+            proposals = (lambda g: model.rb_parts(g)[2]) if use else (lambda _g: None)
         return FlowOnline(
             self.flow_model(),
             particles=int(self.hparams["particles"]),
@@ -122,6 +137,7 @@ class NFPFEstimator(Estimator):
             device=self.device,
             transition=transition,
             proposals=proposals,
+            initial=initial,
         )
 
     @torch.no_grad()
@@ -130,7 +146,7 @@ class NFPFEstimator(Estimator):
         model = self._require().eval()
         m = int(self.hparams["particles"])
         with flush_denormal():
-            return chunked_filter(
+            out = chunked_filter(
                 lambda sub, gen, dequant: self.evidence(sub, gen, m, dequant),
                 obs,
                 particles=m,
@@ -140,6 +156,14 @@ class NFPFEstimator(Estimator):
                 rollout=model.rollout,
                 dequant_offset=DEQUANT_SEED_OFFSET,
             )
+        if not self.hparams.get("rao_blackwell", False):
+            return out
+        # the particles are conditional means m_i; the posterior is sum_i W_i N(m_i, P_t)
+        assert out.particles is not None and out.log_weights is not None
+        cov = mixture_covariance(
+            out.particles, out.log_weights, self.flow_model().position_kalman()
+        )
+        return dataclasses.replace(out, particles=None, log_weights=None, covariances=cov)
 
     def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(A (d, d), B (d, 1)) of the linear dynamics; state-dependent ones at x = mu_0."""

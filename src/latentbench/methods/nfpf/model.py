@@ -25,6 +25,13 @@ from latentbench.filtering import ParticleFilterStep, particle_filter
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.model import AEKF
 from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.rao_blackwell import (
+    PositionKalman,
+    RBCodeInitialProposal,
+    RBCodeProposal,
+    RBInitial,
+    RBTransition,
+)
 from latentbench.models.dynamics import LinearDynamics
 from latentbench.models.encoders import FrameEncoder
 from latentbench.models.flow import ImageFlow, dequantize
@@ -280,6 +287,7 @@ class NFPFModel(nn.Module):
         differentiable: bool = False,
         keep: bool = False,
         dequant_generator: torch.Generator | None = None,
+        rao_blackwell: bool = False,
     ) -> Any:
         """Particle-filter estimate of log p(y_0:T-1 | u) (nats on [0, 1]^D).
 
@@ -288,21 +296,63 @@ class NFPFModel(nn.Module):
             particles: M. proposal: use the learned proposal (else bootstrap).
             beta: tempering of the Gaussian term. differentiable: keep the autograd graph.
             dequant_generator: the dequantization noise's own stream (None: `generator`).
+            rao_blackwell: particles over the position only, a Kalman filter for the rest
+                (`rao_blackwell.py`); the particles are then the conditional means m_t.
 
         Returns:
             the `PFResult` (log_evidence (N,), means (N, T, d), ...).
         """
+        if rao_blackwell:
+            transition, initial, parts = self.rb_parts(generator)
+        else:
+            transition, initial = self.dynamics.transition(generator), None
+            parts = self.proposal_parts(generator)
         return self.flow_filter(
             obs,
             particles=particles,
             generator=generator,
-            transition=self.dynamics.transition(generator),
-            proposals=self.proposal_parts(generator) if proposal else None,
+            transition=transition,
+            initial=initial,
+            proposals=parts if proposal else None,
             beta=beta,
             differentiable=differentiable,
             keep=keep,
             dequant_generator=dequant_generator,
         )
+
+    def position_kalman(self) -> PositionKalman:
+        """The Kalman half of the Rao-Blackwellized filter, on mu_phi's input map p = W x + b."""
+        if self.cfg.base_input != "position":
+            raise UsageError("nfpf: rao_blackwell needs base_input=position")
+        position = self.flow.base.decoder[0]
+        assert isinstance(position, nn.Linear)
+        return PositionKalman(self.dynamics, position.weight, position.bias)
+
+    def rb_parts(self, generator: torch.Generator) -> tuple[Any, Any, FlowProposals]:
+        """The Rao-Blackwellized filter's (transition, initial, proposal parts), sharing one
+        `PositionKalman`; the proposal conditions on the Laplace modes (`laplace_steps` > 0),
+        which live on the same p as the likelihood."""
+        kf = self.position_kalman()
+        k = kf.W.shape[0]
+
+        def make(feats: Tensor, _transition: Any, _initial: Any) -> tuple[Any, Any]:
+            if self.cfg.proposal != "codes" or self.cfg.laplace_steps == 0:
+                raise UsageError(
+                    "nfpf: the Rao-Blackwellized codes proposal needs proposal=codes and "
+                    "laplace_steps > 0 (codes on the likelihood's own position)"
+                )
+            codes, cov = feats[..., :k], feats[..., k:].unflatten(-1, (k, k))
+            return (
+                RBCodeProposal(kf, codes, cov, generator),
+                RBCodeInitialProposal(kf, codes, cov, generator),
+            )
+
+        embed = (
+            self.code_features
+            if self.cfg.proposal == "codes"
+            else self.proposal_parts(generator).embed
+        )
+        return RBTransition(kf, generator), RBInitial(kf, generator), FlowProposals(embed, make)
 
     def proposal_parts(self, generator: torch.Generator) -> FlowProposals:
         """The training proposal: frame features, then its (step, initial) objects."""
@@ -342,6 +392,7 @@ class NFPFModel(nn.Module):
         particles: int,
         generator: torch.Generator,
         transition: Any,
+        initial: Any = None,
         proposals: FlowProposals | None = None,
         beta: float = 1.0,
         differentiable: bool = False,
@@ -356,6 +407,7 @@ class NFPFModel(nn.Module):
         Arguments:
             obs: images (N, T, C, H, W) uint8 and controls (N, T, 1). particles: M.
             generator: dequantization and PF noise. transition: the filtering `Transition`.
+            initial: the filtering `Initial` (None: the dynamics' x_0 prior).
             proposals: the proposal's parts (`FlowProposals`), or None for the bootstrap filter.
             beta: tempering of the Gaussian term. differentiable: keep the autograd graph.
             keep: keep the particles and weights.
@@ -372,7 +424,8 @@ class NFPFModel(nn.Module):
         def log_lik(x: Tensor, t: int) -> Tensor:
             return self.frame_log_lik(z[:, t], log_det[:, t], x, beta)
 
-        initial = self.dynamics.initial(generator)
+        if initial is None:
+            initial = self.dynamics.initial(generator)
         prop = init = None
         if proposals is not None:
             prop, init = proposals.make(proposals.embed(y), transition, initial)
@@ -406,6 +459,7 @@ class FlowOnline:
         model: the NFPF model (flow and dynamics). particles: M. seed: as `filter`.
         transition: generator -> the filtering `Transition`.
         proposals: generator -> `FlowProposals`, or None for the bootstrap filter.
+        initial: generator -> the filtering `Initial` (None: the dynamics' x_0 prior).
     """
 
     def __init__(
@@ -417,9 +471,11 @@ class FlowOnline:
         device: torch.device,
         transition: Callable[[torch.Generator], Any],
         proposals: Callable[[torch.Generator], FlowProposals | None],
+        initial: Callable[[torch.Generator], Any] | None = None,
     ) -> None:
         self.model, self.particles, self.seed, self.device = model, particles, seed, device
         self._transition, self._proposals = transition, proposals
+        self._initial_of = initial or model.dynamics.initial
         self.reset()
 
     def reset(self) -> None:
@@ -429,7 +485,7 @@ class FlowOnline:
             self.seed + DEQUANT_SEED_OFFSET
         )
         self._trans = self._transition(gen)
-        self._initial = self.model.dynamics.initial(gen)
+        self._initial = self._initial_of(gen)
         self._parts = self._proposals(gen)
         self._z: Tensor | None = None
         self._log_det: Tensor | None = None
