@@ -11,6 +11,7 @@ import torch
 
 from conftest import dot_split
 from latentbench import kalman
+from latentbench.datatypes import Observations
 from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.train import encode_split, load_ae_kf, train_ae_kf
@@ -202,3 +203,64 @@ def test_bad_settings_are_usage_errors() -> None:
         NFPFConfig(pretrain="ae-kf", latent_dim=3).validate()
     with pytest.raises(UsageError, match="code_dim"):
         NFPFModel(CFG, (1, 16, 16), replace(AE_CFG, code_dim=3))
+
+
+@pytest.fixture(scope="module")
+def rb_estimator(dots, ae_path, tmp_path_factory):
+    """The staged model with the errors-in-variables base and a short flow fit (stage 6), in
+    the estimator with the Rao-Blackwellized filter and its codes proposal."""
+    from latentbench.methods.nfpf.estimator import NFPFEstimator
+
+    cfg = replace(
+        CFG, ae_checkpoint=str(ae_path), laplace_steps=3, position_noise="modes", flow_steps=60
+    )
+    out = tmp_path_factory.mktemp("rb") / "m.pt"
+    trainer = train_nfpf(dots[0].without_states(), dots[1], cfg, out=out)
+    est = NFPFEstimator(particles=64, filter_proposal="encoder", rao_blackwell=True)
+    est.load_checkpoint(out, device="cpu")
+    return trainer, est
+
+
+def test_flow_fit_releases_the_glow_blocks_and_raises_the_likelihood(rb_estimator, pretrained):
+    trainer, est = rb_estimator
+    stats = trainer.pretrain_stats
+    assert trainer.model.flow.active and est.model.flow.active
+    assert stats["flow_bpd"] < stats["flow_bpd_start"], stats
+    # mu_phi's input map (the codes' observation map, which the filter's p is) is not trained
+    for a, b in zip(
+        trainer.model.flow.base.decoder[0].parameters(),
+        pretrained[0].model.flow.base.decoder[0].parameters(),
+        strict=True,
+    ):
+        torch.testing.assert_close(a, b)
+
+
+def test_rao_blackwellized_estimator_reports_the_mixture(rb_estimator, dots) -> None:
+    """filter(): the means are the weighted conditional means, the covariances the mixture's
+    (at least the shared Kalman covariance P_t), no particles; online() steps to the same."""
+    from latentbench.online import step_through
+
+    _, est = rb_estimator
+    obs = dots[1].segments(20).without_states()
+    out = est.filter(obs, seed=4)
+    assert out.particles is None and out.log_weights is None and out.covariances is not None
+    n, t, d = out.means.shape
+    assert out.covariances.shape == (n, t, d, d)
+    kf = est.model.position_kalman()
+    P = torch.stack([kf.covariance(i).detach() for i in range(t)])
+    excess = torch.linalg.eigvalsh(out.covariances - P[None])
+    assert excess.min() > -1e-9
+    assert torch.isfinite(out.log_evidence).all()
+    online = est.online(4)  # the codes round differently in a batch (conv features, Laplace)
+    for i in range(n):
+        one = Observations(obs.images[i : i + 1], obs.controls[i : i + 1])
+        want = est.filter(one, seed=4).means[0]
+        torch.testing.assert_close(
+            step_through(online, one).to(want.dtype), want, atol=1e-3, rtol=0
+        )
+
+
+def test_rao_blackwell_needs_the_position_base(dots) -> None:
+    model = NFPFModel(NFPFConfig(), (1, 16, 16))
+    with pytest.raises(UsageError, match="base_input=position"):
+        model.position_kalman()

@@ -76,6 +76,11 @@ class NFPFConfig:
     base_steps: int = option(
         2000, "pretrain=ae-kf: Adam steps (256 frames) of the mu_phi regression"
     )
+    flow_steps: int = option(
+        0,
+        "pretrain=ae-kf: Adam steps (64 frames) of maximum likelihood of the Glow blocks and "
+        "the base given the smoothed codes, before any PF training (0: Glow stays at identity)",
+    )
     base_input: str = option(
         "state",
         "mu_phi input: the whole state, or position (a learned linear map to d/2 numbers)",
@@ -124,8 +129,8 @@ class NFPFConfig:
             )
         if self.fourier < 0:
             raise UsageError(f"nfpf: fourier must be >= 0, got {self.fourier}")
-        if self.base_steps < 0:
-            raise UsageError(f"nfpf: base_steps must be >= 0, got {self.base_steps}")
+        if self.base_steps < 0 or self.flow_steps < 0:
+            raise UsageError("nfpf: base_steps and flow_steps must be >= 0")
         if self.val_particles < 1 or self.max_bad_steps < 1:
             raise UsageError("nfpf: val_particles and max_bad_steps must be at least 1")
         if self.lr <= 0 or not 0 < self.beta_start <= 1 or self.sigma_init <= self.sigma_floor:

@@ -13,7 +13,12 @@ The Kalman VAE / NF-DPF recipe (issue 14, idea 3), before the particle-filter tr
    a = C V x' + c;
 5. mu_phi <- least squares of the flow outputs z_t of the train frames (Glow blocks at
    identity: the pre-scaled pixels) on x_hat'_t, `base_steps` steps of Adam, and the base
-   sigma <- the per-dimension residual standard deviation (its maximum-likelihood value).
+   sigma <- the per-dimension residual standard deviation (its maximum-likelihood value);
+   with `position_noise=modes`, the position error S from the Laplace modes' scatter;
+6. with `flow_steps` > 0, the Glow blocks are released and trained with mu_phi (but its input
+   map), sigma and S by maximum likelihood of the train frames given their smoothed latents,
+   log p(y_t | x_hat'_t): a conditional density fit with the latent held where the codes put
+   it, so the flow can sharpen the image density without taking the state out of it.
 
 Only images and controls are used (the autoencoder and its model see no states).
 """
@@ -38,11 +43,13 @@ from latentbench.methods.ae_kf.model import AEKF
 from latentbench.methods.ae_kf.train import encode_split, load_ae_kf, train_ae_kf
 from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.models.flow import dequantize
+from latentbench.progress import Bar
 
 __all__ = ["ae_config_of", "pretrain_from_ae_kf", "smoothed_codes_state"]
 
 LOG = logging.getLogger("latentbench.nfpf")
 _BATCH = 256  # frames per step of the mu_phi regression
+_FLOW_BATCH = 64  # frames per step of the flow's maximum likelihood
 _LR = 1e-3
 
 
@@ -212,6 +219,48 @@ def _fit_position_noise(
     return s
 
 
+def _fit_flow(
+    model: Any,
+    train: SplitData,
+    states: Tensor,
+    steps: int,
+    generator: torch.Generator,
+    data_generator: torch.Generator,
+    progress: bool = False,
+) -> tuple[float, float]:
+    """Stage 6: release the Glow blocks and maximize log p(y_t | x_hat_t) over the blocks,
+    mu_phi after its input map, sigma and the position noise, `steps` Adam steps of
+    `_FLOW_BATCH` random train frames (cosine learning rate); returns the first and the last
+    50 steps' mean bits/dim (of the dequantized frames, given the smoothed latents)."""
+    flow, base = model.flow, model.flow.base
+    flow.active = True
+    position = (
+        {id(p) for p in base.decoder[0].parameters()}
+        if model.cfg.base_input == "position"
+        else set()
+    )
+    params = [p for p in flow.parameters() if p.requires_grad and id(p) not in position]
+    opt = torch.optim.Adam(params, lr=_LR)
+    n, dims, dev = train.n_frames, flow.n_dims, states.device
+    history: list[float] = []
+    with torch.enable_grad(), Bar("nfpf flow", steps, enabled=progress) as bar:
+        for step in range(steps):
+            for g in opt.param_groups:
+                g["lr"] = _LR * 0.5 * (1 + math.cos(math.pi * step / steps))
+            idx = torch.randint(n, (_FLOW_BATCH,), generator=data_generator)
+            y = dequantize(train.images[idx].to(dev), generator)
+            log_p = flow.log_prob(y, states[idx][:, None])[:, 0]
+            loss = -log_p.mean() / dims
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, model.cfg.grad_clip)
+            opt.step()
+            bpd = (loss.item() + math.log(256)) / math.log(2)  # nats on [0,1]^D -> bits on 0..255
+            history.append(bpd)
+            bar.advance(info=f"{bpd:.3f} bits/dim")
+    return float(np.mean(history[:50])), float(np.mean(history[-50:]))
+
+
 def pretrain_from_ae_kf(
     model: Any,
     train: SplitData,
@@ -255,4 +304,10 @@ def pretrain_from_ae_kf(
         s = _fit_position_noise(model, train, states, generator, data_generator)
         LOG.info("nfpf: pretrain=ae-kf: position noise std %s", np.sqrt(np.diag(s)))
         out["position_noise_std"] = float(np.sqrt(np.diag(s)).mean())
+    if cfg.flow_steps > 0:
+        first, last = _fit_flow(
+            model, train, states, cfg.flow_steps, generator, data_generator, progress
+        )
+        LOG.info("nfpf: pretrain=ae-kf: flow %.3f -> %.3f bits/dim given the codes", first, last)
+        out["flow_bpd_start"], out["flow_bpd"] = first, last
     return out
