@@ -209,8 +209,25 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         chol = torch.tril(self.position_chol)
         return chol @ chol.T
 
+    def hidden_and_jacobian(self, p: Tensor, h: float = 1e-3) -> tuple[Tensor, Tensor]:
+        """mu_phi's last hidden layer as a function of the position, and its Jacobian by
+        central differences (mu = last(hidden), so d mu / d p = last.weight @ that Jacobian).
+
+        Arguments:
+            p: (..., k) positions (the output of the input map `decoder[0]`).
+
+        Returns:
+            (hidden (..., H), its Jacobian (..., H, k)).
+        """
+        k = p.shape[-1]
+        step = h * torch.eye(k, device=p.device, dtype=p.dtype)
+        pts = torch.cat([p[..., None, :], p[..., None, :] + step, p[..., None, :] - step], -2)
+        out = self.decoder[1:-1](pts)  # (..., 1 + 2k, H)
+        jac = (out[..., 1 : 1 + k, :] - out[..., 1 + k :, :]) / (2 * h)
+        return out[..., 0, :], jac.transpose(-1, -2)
+
     def mean_and_jacobian(self, p: Tensor, h: float = 1e-3) -> tuple[Tensor, Tensor]:
-        """mu_phi as a function of the position, and its Jacobian by central differences.
+        """mu_phi as a function of the position, and its Jacobian (central differences).
 
         Arguments:
             p: (..., k) positions (the output of the input map `decoder[0]`).
@@ -218,30 +235,58 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         Returns:
             (mu (..., D), J (..., D, k)).
         """
-        k = p.shape[-1]
-        step = h * torch.eye(k, device=p.device, dtype=p.dtype)
-        pts = torch.cat([p[..., None, :], p[..., None, :] + step, p[..., None, :] - step], -2)
-        out = self.decoder[1:](pts)  # (..., 1 + 2k, D)
-        jac = (out[..., 1 : 1 + k, :] - out[..., 1 + k :, :]) / (2 * h)
-        return out[..., 0, :], jac.transpose(-1, -2)
+        hidden, jac = self.hidden_and_jacobian(p, h)
+        last = self.decoder[-1]
+        assert isinstance(last, nn.Linear)
+        return last(hidden), last.weight @ jac
 
     def log_prob(self, z: Tensor, x: Tensor) -> Tensor:  # type: ignore[override]
         """log N(z; mu_phi(x), sigma^2 (+ J S J^T with `position_noise`)): z (N, D) once per
-        frame, x (N, M, d) -> (N, M)."""
+        frame, x (N, M, d) -> (N, M).
+
+        With `position_noise` every quadratic form is taken in the space of mu_phi's last
+        hidden layer (H numbers; mu = W h + b is linear in it), so no D-sized vector is formed
+        per particle: with G = W^T diag(sigma^-2) W + eps I = L L^T (H, H) and
+        h* = G^-1 W^T ((z - b) / sigma^2), once per frame in float64,
+
+            |r|^2 = r*^2 + |L^T (h - h*)|^2 - eps |h|^2,   U^T r = -(L^T dh S^1/2)^T L^T (h - h*),
+
+        with r*^2 = |(z - b) / sigma|^2 - h*^T G h* the residual at the frame's best hidden
+        state: per particle only H x H products of small differences, in the model's dtype.
+        """
         sigma = self.sigma()
         const = self.n_dims * _LOG2PI + 2.0 * torch.log(sigma).expand(self.n_dims).sum()
         if not self.position_noise:
             r = (z[:, None, :] - self.decoder(x)) / sigma
             return -0.5 * (r.square().sum(-1) + const)
-        mu, jac = self.mean_and_jacobian(self.decoder[0](x))
-        r = (z[:, None, :] - mu) / sigma  # (N, M, D)
-        u = (jac / sigma[:, None]) @ torch.tril(self.position_chol)  # (N, M, D, k)
-        k = u.shape[-1]
-        # Woodbury and the determinant lemma on I + U U^T: only k x k systems
-        g = torch.eye(k, device=u.device, dtype=u.dtype) + u.transpose(-1, -2) @ u
+        last = self.decoder[-1]
+        assert isinstance(last, nn.Linear)
+        hidden, dh = self.hidden_and_jacobian(self.decoder[0](x))  # (N, M, H), (N, M, H, k)
+        n, m, width = hidden.shape
+        k = dh.shape[-1]
+        f64, dtype = torch.float64, hidden.dtype
+        W = last.weight.to(f64)
+        inv_var = sigma.to(f64).expand(self.n_dims).square().reciprocal()
+        G = W.T @ (inv_var[:, None] * W)  # (H, H)
+        eps = 1e-9 * G.diagonal().mean().detach()
+        G = G + eps * torch.eye(width, dtype=f64, device=G.device)
+        L = torch.linalg.cholesky(G)
+        centred = z.to(f64) - last.bias.to(f64)  # (N, D)
+        c = (centred * inv_var) @ W  # (N, H)
+        best = torch.cholesky_solve(c.T, L).T  # (N, H): h* = G^-1 c
+        r_best = (centred.square() * inv_var).sum(-1) - (c * best).sum(-1)  # (N,)
+        L32 = L.to(dtype)
+        v = ((hidden - best[:, None].to(dtype)).reshape(-1, width) @ L32).reshape(n, m, width)
+        dl = dh @ torch.tril(self.position_chol)  # (N, M, H, k)
+        a = (dl.transpose(-1, -2).reshape(-1, width) @ L32).reshape(n, m, k, width)
+        r2 = (
+            r_best[:, None].to(dtype) + v.square().sum(-1) - eps.to(dtype) * hidden.square().sum(-1)
+        )
+        ur = -(a @ v[..., None])  # (N, M, k, 1)
+        g = torch.eye(k, device=a.device, dtype=dtype) + a @ a.transpose(-1, -2)
         chol = torch.linalg.cholesky(g)
-        b = u.transpose(-1, -2) @ r[..., None]  # (N, M, k, 1)
-        quad = r.square().sum(-1) - (b * torch.cholesky_solve(b, chol)).sum((-1, -2))
+        # Woodbury and the determinant lemma on I + U^T U: only k x k systems
+        quad = r2 - (ur * torch.cholesky_solve(ur, chol)).sum((-1, -2))
         log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
         return -0.5 * (quad + log_det + const)
 
