@@ -4,7 +4,8 @@ Prints numbers; not a test (tests/test_flow.py checks both against the dense Gau
 is NFPF's `position_noise` base at the standard preset's size (D = 1024 outputs, mu_phi
 2 -> Fourier(6) -> 128 -> 256 -> D), evaluated for N trajectories x M particles as the filter
 does once per step. The direct form builds the D-sized mean and its Jacobian for every particle
-(five D-sized decoder outputs) and reduces them; the hidden-space form (the one in
+(three D-sized outputs: the value and two forward-mode tangents) and reduces them; the
+hidden-space form (the one in
 `StateGaussianBase.log_prob`) takes every quadratic form in the 256-d hidden layer. Both run in
 the same process, alternating, best of `--repeats`.
 

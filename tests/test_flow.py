@@ -108,15 +108,17 @@ def test_position_input_and_fourier_features() -> None:
     torch.testing.assert_close(f[:, 8:11], torch.cos(p[0, 0] * w)[None])
 
 
-def test_position_noise_base_is_the_full_gaussian_with_j_s_jt_added() -> None:
+@pytest.mark.parametrize("fourier", [0, 3])
+def test_position_noise_base_is_the_full_gaussian_with_j_s_jt_added(fourier: int) -> None:
     """log_prob with position_noise equals the dense N(mu(p), diag sigma^2 + J S J^T), J the
     exact (autograd) Jacobian of mu_phi at each particle's p; S = 0 is the plain base; samples
     have that covariance."""
     from latentbench.models.flow import StateGaussianBase
 
     torch.manual_seed(1)
-    base = StateGaussianBase(4, 6, hidden=(8,), position_dim=2, position_noise=True).double()
-    plain = StateGaussianBase(4, 6, hidden=(8,), position_dim=2).double()
+    kw = dict(hidden=(8,), position_dim=2, fourier=fourier)
+    base = StateGaussianBase(4, 6, position_noise=True, **kw).double()
+    plain = StateGaussianBase(4, 6, **kw).double()
     plain.load_state_dict({k: v for k, v in base.state_dict().items() if k != "position_chol"})
     with torch.no_grad():
         base.sigma_raw.copy_(torch.randn(6, dtype=torch.float64))
@@ -136,7 +138,7 @@ def test_position_noise_base_is_the_full_gaussian_with_j_s_jt_added() -> None:
             dist = torch.distributions.MultivariateNormal(mlp(p), covariance_matrix=cov)
             want[i, m] = dist.log_prob(z[i])
     got = base.log_prob(z, x)
-    torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-9)  # exact Jacobian (forward mode)
     assert (got - plain.log_prob(z, x)).abs().min() > 1e-3  # S changes it
     # samples at one state: empirical covariance = diag sigma^2 + J S J^T
     gen = torch.Generator().manual_seed(0)

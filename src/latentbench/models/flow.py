@@ -209,9 +209,11 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         chol = torch.tril(self.position_chol)
         return chol @ chol.T
 
-    def hidden_and_jacobian(self, p: Tensor, h: float = 1e-3) -> tuple[Tensor, Tensor]:
-        """mu_phi's last hidden layer as a function of the position, and its Jacobian by
-        central differences (mu = last(hidden), so d mu / d p = last.weight @ that Jacobian).
+    def hidden_and_jacobian(self, p: Tensor) -> tuple[Tensor, Tensor]:
+        """mu_phi's last hidden layer as a function of the position, and its exact Jacobian by
+        forward-mode differentiation through the layers (mu = last(hidden), so d mu / d p =
+        last.weight @ that Jacobian): one pass for the value and one matrix product per layer
+        for the k tangents, about 3/5 of the work of central differences.
 
         Arguments:
             p: (..., k) positions (the output of the input map `decoder[0]`).
@@ -220,14 +222,33 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
             (hidden (..., H), its Jacobian (..., H, k)).
         """
         k = p.shape[-1]
-        step = h * torch.eye(k, device=p.device, dtype=p.dtype)
-        pts = torch.cat([p[..., None, :], p[..., None, :] + step, p[..., None, :] - step], -2)
-        out = self.decoder[1:-1](pts)  # (..., 1 + 2k, H)
-        jac = (out[..., 1 : 1 + k, :] - out[..., 1 + k :, :]) / (2 * h)
-        return out[..., 0, :], jac.transpose(-1, -2)
+        v = p
+        tan = torch.eye(k, device=p.device, dtype=p.dtype).expand(*p.shape[:-1], k, k)
+        for layer in self.decoder[1:-1]:  # tan: (..., k directions, width)
+            if isinstance(layer, nn.Linear):
+                v, tan = layer(v), tan @ layer.weight.T
+            elif isinstance(layer, nn.SiLU):
+                sig = torch.sigmoid(v)
+                tan = tan * (sig * (1 + v * (1 - sig)))[..., None, :]
+                v = v * sig
+            elif isinstance(layer, FourierFeatures):
+                arg = (v[..., :, None] * layer.freqs).flatten(-2)  # (..., k * J)
+                d_arg = (tan[..., :, :, None] * layer.freqs).flatten(-2)  # (..., k, k * J)
+                tan = torch.cat(
+                    [
+                        tan,
+                        torch.cos(arg)[..., None, :] * d_arg,
+                        -torch.sin(arg)[..., None, :] * d_arg,
+                    ],
+                    -1,
+                )
+                v = layer(v)
+            else:
+                raise TypeError(f"hidden_and_jacobian: no tangent rule for {type(layer).__name__}")
+        return v, tan.transpose(-1, -2)
 
-    def mean_and_jacobian(self, p: Tensor, h: float = 1e-3) -> tuple[Tensor, Tensor]:
-        """mu_phi as a function of the position, and its Jacobian (central differences).
+    def mean_and_jacobian(self, p: Tensor) -> tuple[Tensor, Tensor]:
+        """mu_phi as a function of the position, and its exact Jacobian (forward mode).
 
         Arguments:
             p: (..., k) positions (the output of the input map `decoder[0]`).
@@ -235,7 +256,7 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         Returns:
             (mu (..., D), J (..., D, k)).
         """
-        hidden, jac = self.hidden_and_jacobian(p, h)
+        hidden, jac = self.hidden_and_jacobian(p)
         last = self.decoder[-1]
         assert isinstance(last, nn.Linear)
         return last(hidden), last.weight @ jac
