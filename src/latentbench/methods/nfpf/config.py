@@ -70,11 +70,22 @@ class NFPFConfig:
         ("none", "ae-kf"),
     )
     ae_epochs: int = option(7, "pretrain=ae-kf: epochs of the autoencoder")
+    ae_finetune_epochs: int = option(
+        0,
+        "pretrain=ae-kf: last autoencoder epochs trained jointly with its codes' Kalman "
+        "likelihood (ae-kf's finetune_epochs; the standard preset sets 2, as for ae-kf)",
+    )
     ae_checkpoint: str = option(
         "", "pretrain=ae-kf: start from this trained ae-kf checkpoint instead of training one"
     )
     base_steps: int = option(
         2000, "pretrain=ae-kf: Adam steps (256 frames) of the mu_phi regression"
+    )
+    q_min: float = option(
+        0.0,
+        "pretrain=ae-kf: lower bound of the process noise variances copied from the codes' model "
+        "(EM's are 1e-6 to 1e-4 per step, too confident for a particle filter to recover from "
+        "a wrong start; docs/nfpf.md)",
     )
     flow_steps: int = option(
         0,
@@ -114,6 +125,10 @@ class NFPFConfig:
                 raise UsageError(
                     f"nfpf: {name} must be at least {least}, got {getattr(self, name)}"
                 )
+        if not 0 <= self.ae_finetune_epochs < max(self.ae_epochs, 1):
+            raise UsageError(
+                f"nfpf: ae_finetune_epochs must be in [0, ae_epochs), got {self.ae_finetune_epochs}"
+            )
         if self.pretrain != "none" and (self.latent_dim % 2 or self.ae_epochs < 1):
             raise UsageError(
                 "nfpf: pretrain=ae-kf needs an even latent_dim (codes and their velocities) "
@@ -129,8 +144,8 @@ class NFPFConfig:
             )
         if self.fourier < 0:
             raise UsageError(f"nfpf: fourier must be >= 0, got {self.fourier}")
-        if self.base_steps < 0 or self.flow_steps < 0:
-            raise UsageError("nfpf: base_steps and flow_steps must be >= 0")
+        if self.base_steps < 0 or self.flow_steps < 0 or self.q_min < 0:
+            raise UsageError("nfpf: base_steps, flow_steps and q_min must be >= 0")
         if self.val_particles < 1 or self.max_bad_steps < 1:
             raise UsageError("nfpf: val_particles and max_bad_steps must be at least 1")
         if self.lr <= 0 or not 0 < self.beta_start <= 1 or self.sigma_init <= self.sigma_floor:

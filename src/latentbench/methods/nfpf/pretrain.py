@@ -55,12 +55,17 @@ _LR = 1e-3
 
 def ae_config_of(cfg: NFPFConfig) -> AEKFConfig:
     """The autoencoder `pretrain=ae-kf` uses: `ae_checkpoint`'s, or ae-kf's defaults with
-    code_dim = latent_dim / 2, `ae_epochs` and the seed."""
+    code_dim = latent_dim / 2, `ae_epochs`, `ae_finetune_epochs` and the seed."""
     if cfg.ae_checkpoint:
         path = Path(cfg.ae_checkpoint)
         ckpt = load_checkpoint(path, kind="ae-kf")
         return config_from_dict(AEKFConfig, ckpt.config["method"], source=path)
-    return AEKFConfig(code_dim=cfg.latent_dim // 2, epochs=cfg.ae_epochs, seed=cfg.seed)
+    return AEKFConfig(
+        code_dim=cfg.latent_dim // 2,
+        epochs=cfg.ae_epochs,
+        finetune_epochs=cfg.ae_finetune_epochs,
+        seed=cfg.seed,
+    )
 
 
 def _autoencoder(
@@ -106,6 +111,7 @@ def smoothed_codes_state(
 def _set_dynamics(model: Any, params: kalman.LGSSMParams, states: np.ndarray) -> np.ndarray:
     """Copy the codes' model into NFPF's dynamics in coordinates where Q is diagonal.
 
+    The process noise variances are bounded below by `q_min` (and twice the dynamics' floor).
     The x_0 prior is the spread of the smoothed states `states` (F, d) over all train frames,
     not the model's own (mu_0, P_0): training windows and test segments start anywhere in an
     episode, and a particle filter, unlike the Kalman filter, cannot recover from a prior that
@@ -129,7 +135,8 @@ def _set_dynamics(model: Any, params: kalman.LGSSMParams, states: np.ndarray) ->
         dyn.A_raw.copy_(t(v.T @ params.A @ v))
         dyn.B_raw.copy_(t(v.T @ params.B))
         dyn.drift.copy_(t(v.T @ params.drift_or_zero()))
-        dyn.q_raw.copy_(t(softplus_inv(np.maximum(q, 2 * floor) - floor)))
+        q = np.maximum(q, max(2 * floor, model.cfg.q_min))
+        dyn.q_raw.copy_(t(softplus_inv(q - floor)))
         rotated = states @ v
         dyn.mu0.copy_(t(rotated.mean(0)))
         s0 = rotated.var(0)
