@@ -148,3 +148,25 @@ def test_position_noise_base_is_the_full_gaussian_with_j_s_jt_added(fourier: int
     cov = (torch.diag(base.sigma().square()) + jac @ s @ jac.T).detach()
     emp = torch.cov(draws.detach().T)
     torch.testing.assert_close(emp, cov, rtol=0, atol=0.05 * float(cov.abs().max()))
+
+
+def test_position_noise_metric_cache_follows_the_parameters() -> None:
+    """Without autograd the hidden-space metric is reused across calls; an in-place change of
+    mu_phi's last layer or of sigma (an optimizer step, a checkpoint load) invalidates it."""
+    from latentbench.models.flow import StateGaussianBase
+
+    torch.manual_seed(2)
+    base = StateGaussianBase(4, 6, hidden=(8,), position_dim=2, position_noise=True).double()
+    with torch.no_grad():
+        base.position_chol.copy_(torch.tensor([[0.3, 0.0], [0.1, 0.2]], dtype=torch.float64))
+    z, x = torch.randn(2, 6, dtype=torch.float64), torch.randn(2, 3, 4, dtype=torch.float64)
+    with torch.no_grad():
+        first = base.log_prob(z, x)
+        torch.testing.assert_close(base.log_prob(z, x), first, rtol=0, atol=0)
+        for param in (base.decoder[-1].weight, base.sigma_raw):
+            param.add_(0.3)
+            cached = base.log_prob(z, x)
+            with torch.enable_grad():
+                fresh = base.log_prob(z, x).detach()  # computed without the cache
+            torch.testing.assert_close(cached, fresh, rtol=0, atol=1e-12)
+            assert (cached - first).abs().max() > 1e-3

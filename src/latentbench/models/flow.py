@@ -224,7 +224,7 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         k = p.shape[-1]
         v = p
         tan = torch.eye(k, device=p.device, dtype=p.dtype).expand(*p.shape[:-1], k, k)
-        for layer in self.decoder[1:-1]:  # tan: (..., k directions, width)
+        for layer in list(self.decoder.children())[1:-1]:  # tan: (..., k directions, width)
             if isinstance(layer, nn.Linear):
                 v, tan = layer(v), tan @ layer.weight.T
             elif isinstance(layer, nn.SiLU):
@@ -286,12 +286,7 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         n, m, width = hidden.shape
         k = dh.shape[-1]
         f64, dtype = torch.float64, hidden.dtype
-        W = last.weight.to(f64)
-        inv_var = sigma.to(f64).expand(self.n_dims).square().reciprocal()
-        G = W.T @ (inv_var[:, None] * W)  # (H, H)
-        eps = 1e-9 * G.diagonal().mean().detach()
-        G = G + eps * torch.eye(width, dtype=f64, device=G.device)
-        L = torch.linalg.cholesky(G)
+        W, inv_var, L, eps = self._hidden_metric(last.weight, sigma)
         centred = z.to(f64) - last.bias.to(f64)  # (N, D)
         c = (centred * inv_var) @ W  # (N, H)
         best = torch.cholesky_solve(c.T, L).T  # (N, H): h* = G^-1 c
@@ -310,6 +305,27 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         quad = r2 - (ur * torch.cholesky_solve(ur, chol)).sum((-1, -2))
         log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
         return -0.5 * (quad + log_det + const)
+
+    def _hidden_metric(self, weight: Tensor, sigma: Tensor) -> tuple[Tensor, ...]:
+        """(W, sigma^-2 (D,), L (H, H), eps) in float64, G = W^T diag(sigma^-2) W + eps I = L L^T.
+
+        It depends on the parameters only, so without autograd (filtering) it is kept until a
+        parameter changes instead of recomputed every step (a 256 x 1024 x 256 float64 product
+        and a Cholesky, which would dominate a one-trajectory online step).
+        """
+        key = tuple((t.data_ptr(), t._version) for t in (weight, self.sigma_raw))
+        cached = getattr(self, "_metric_cache", None)
+        if not torch.is_grad_enabled() and cached is not None and cached[0] == key:
+            return cached[1]
+        f64 = torch.float64
+        W = weight.to(f64)
+        inv_var = sigma.to(f64).expand(self.n_dims).square().reciprocal()
+        G = W.T @ (inv_var[:, None] * W)  # (H, H)
+        eps = 1e-9 * G.diagonal().mean().detach()
+        G = G + eps * torch.eye(G.shape[0], dtype=f64, device=G.device)
+        out = (W, inv_var, torch.linalg.cholesky(G), eps)
+        self._metric_cache = None if torch.is_grad_enabled() else (key, out)
+        return out
 
     def forward(self, x: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Sample z ~ N(mu_phi(x), sigma^2 (+ J S J^T)): x (..., d) -> (..., D)."""
