@@ -15,7 +15,7 @@ from latentbench.methods.cnfpf.config import CNFPFConfig
 from latentbench.methods.cnfpf.estimator import CNFPFEstimator
 from latentbench.methods.cnfpf.model import CNFPFModel
 from latentbench.methods.cnfpf.train import load_cnfpf, train_cnfpf
-from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.config import FROM_SCRATCH, NFPFConfig
 from latentbench.methods.nfpf.model import NFPFModel
 from latentbench.methods.nfpf.train import load_nfpf, train_nfpf
 from latentbench.models.encoders import FrameEncoder
@@ -64,7 +64,11 @@ def _split(episodes: int, seed: int, length: int = 24) -> SplitData:
 def _untrained(dynamics: str = "linear") -> CNFPFModel:
     """A CNFPF model over a data-initialized (untrained) tiny NFPF model."""
     torch.manual_seed(0)
-    nfpf = NFPFModel(NFPFConfig(levels=1, blocks=1, hidden_channels=8, flow_warmup=0), (1, 8, 8))
+    cfg = dataclasses.replace(
+        NFPFConfig(**FROM_SCRATCH),  # type: ignore[arg-type]
+        levels=1, blocks=1, hidden_channels=8, flow_warmup=0,
+    )  # fmt: skip
+    nfpf = NFPFModel(cfg, (1, 8, 8))
     nfpf.flow.initialize(_split(2, 5).images.float().div(255) + 0.002)
     return CNFPFModel(dataclasses.replace(TINY, dynamics=dynamics), nfpf).eval()
 

@@ -26,7 +26,7 @@ from latentbench.estimators.readout import ReadoutEstimator
 from latentbench.methods.cnfpf.config import CNFPFConfig
 from latentbench.methods.cnfpf.estimator import CNFPFEstimator
 from latentbench.methods.cnfpf.model import CNFPFModel
-from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.config import FROM_SCRATCH, NFPFConfig
 from latentbench.methods.nfpf.estimator import NFPFEstimator
 from latentbench.methods.nfpf.model import NFPFModel
 from latentbench.metrics import Probe
@@ -106,7 +106,10 @@ def test_readout_online_equals_filter() -> None:
 
 def _nfpf_model() -> NFPFModel:
     torch.manual_seed(0)
-    cfg = NFPFConfig(levels=1, blocks=1, hidden_channels=8, flow_warmup=0, proposal_frames=2)
+    cfg = dataclasses.replace(
+        NFPFConfig(**FROM_SCRATCH),  # type: ignore[arg-type]
+        levels=1, blocks=1, hidden_channels=8, flow_warmup=0, proposal_frames=2,
+    )  # fmt: skip
     model = NFPFModel(cfg, (1, 8, 8))
     model.flow.initialize(_split(2, 5).images.float().div(255) + 0.002)
     return model.eval()

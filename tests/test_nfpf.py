@@ -12,13 +12,15 @@ from latentbench.checkpoint import load_checkpoint, save_checkpoint
 from latentbench.data import SplitData
 from latentbench.errors import UsageError, WorkError
 from latentbench.estimators.base import Observations
-from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.config import FROM_SCRATCH, NFPFConfig
 from latentbench.methods.nfpf.estimator import NFPFEstimator
 from latentbench.methods.nfpf.model import DEQUANT_SEED_OFFSET, NFPFModel
 from latentbench.methods.nfpf.train import NFPFTrainer, evidence_bpd, load_nfpf, train_nfpf
 from latentbench.models.flow import dequantize
 
-TINY = NFPFConfig(
+# the from-scratch recipe, trained on the PF bound (the staged default: test_nfpf_pretrain.py)
+TINY = dataclasses.replace(
+    NFPFConfig(**FROM_SCRATCH),  # type: ignore[arg-type]
     epochs=3,
     window=8,
     batch=8,

@@ -15,7 +15,7 @@ from latentbench.datatypes import Observations
 from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.train import encode_split, load_ae_kf, train_ae_kf
-from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.config import FROM_SCRATCH, NFPFConfig
 from latentbench.methods.nfpf.model import NFPFModel
 from latentbench.methods.nfpf.train import load_nfpf, train_nfpf
 from latentbench.models.flow import dequantize
@@ -34,6 +34,11 @@ CFG = NFPFConfig(
     hidden_channels=8,
     decoder_width=64,
     base_steps=300,
+    fourier=0,  # the plain staged start; the default's settings are tested one by one below
+    laplace_steps=0,
+    position_noise="none",
+    q_min=0.0,
+    flow_steps=0,
     val_particles=32,
     val_segments=2,
     val_length=20,
@@ -198,7 +203,7 @@ def test_bad_settings_are_usage_errors() -> None:
     with pytest.raises(UsageError, match="position_noise=modes needs"):
         replace(CFG, position_noise="modes").validate()
     with pytest.raises(UsageError, match="codes needs pretrain"):
-        NFPFConfig(proposal="codes").validate()
+        NFPFConfig(pretrain="none", epochs=1).validate()
     with pytest.raises(UsageError, match="even latent_dim"):
         NFPFConfig(pretrain="ae-kf", latent_dim=3).validate()
     with pytest.raises(UsageError, match="code_dim"):
@@ -212,11 +217,16 @@ def rb_estimator(dots, ae_path, tmp_path_factory):
     from latentbench.methods.nfpf.estimator import NFPFEstimator
 
     cfg = replace(
-        CFG, ae_checkpoint=str(ae_path), laplace_steps=3, position_noise="modes", flow_steps=60
+        CFG,
+        ae_checkpoint=str(ae_path),
+        laplace_steps=3,
+        position_noise="modes",
+        flow_steps=60,
+        q_min=1e-3,
     )
     out = tmp_path_factory.mktemp("rb") / "m.pt"
     trainer = train_nfpf(dots[0].without_states(), dots[1], cfg, out=out)
-    est = NFPFEstimator(particles=64, filter_proposal="encoder", rao_blackwell=True)
+    est = NFPFEstimator(particles=64)  # auto: the codes proposal, Rao-Blackwellized
     est.load_checkpoint(out, device="cpu")
     return trainer, est
 
@@ -224,6 +234,8 @@ def rb_estimator(dots, ae_path, tmp_path_factory):
 def test_flow_fit_releases_the_glow_blocks_and_raises_the_likelihood(rb_estimator, pretrained):
     trainer, est = rb_estimator
     stats = trainer.pretrain_stats
+    q, q_em = trainer.model.dynamics.q_var(), pretrained[0].model.dynamics.q_var()
+    assert bool((q >= 1e-3 * (1 - 1e-5)).all()) and bool((q_em < 1e-3).any()), (q, q_em)
     assert trainer.model.flow.active and est.model.flow.active
     assert stats["flow_bpd"] < stats["flow_bpd_start"], stats
     # mu_phi's input map (the codes' observation map, which the filter's p is) is not trained
@@ -261,6 +273,24 @@ def test_rao_blackwellized_estimator_reports_the_mixture(rb_estimator, dots) -> 
 
 
 def test_rao_blackwell_needs_the_position_base(dots) -> None:
-    model = NFPFModel(NFPFConfig(), (1, 16, 16))
+    model = NFPFModel(NFPFConfig(**FROM_SCRATCH), (1, 16, 16))  # type: ignore[arg-type]
     with pytest.raises(UsageError, match="base_input=position"):
         model.position_kalman()
+
+
+@pytest.mark.parametrize("preset", ["quick", "standard"])
+def test_the_default_is_the_staged_recipe_on_every_preset(preset: str) -> None:
+    from latentbench.methods.nfpf.estimator import NFPFEstimator
+    from latentbench.presets import PRESETS
+
+    est = NFPFEstimator(**PRESETS[preset].compare.method_params.get("nfpf", {}))
+    cfg = est.config(0)
+    cfg.validate()
+    assert (cfg.pretrain, cfg.proposal, cfg.base_input, cfg.epochs) == (
+        "ae-kf",
+        "codes",
+        "position",
+        0,
+    )
+    assert cfg.flow_steps > 0 and cfg.q_min > 0 and cfg.position_noise == "modes"
+    assert est.hparams["rao_blackwell"] == est.hparams["filter_proposal"] == "auto"

@@ -14,7 +14,8 @@ from latentbench.checkpoint import load_checkpoint
 CLI = [sys.executable, "-m", "latentbench", "train"]
 
 TINY = {
-    "nfpf": ["--epochs", "1", "--flow-warmup", "0", "--val-segments", "2", "--val-particles", "8"],
+    # the staged default with tiny stages (no PF-bound epochs)
+    "nfpf": ["--ae-epochs", "1", "--base-steps", "20", "--flow-steps", "10", "--val-segments", "2"],
     "sindy-ae": ["--epochs", "1", "--batch", "32", "--em-iters", "3", "--threshold-start", "1"],
     "cnfpf": ["--epochs", "1", "--nfpf-epochs", "1"],
     "ae-kf": ["--epochs", "1", "--batch", "32", "--em-iters", "3"],

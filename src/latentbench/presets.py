@@ -84,7 +84,12 @@ PRESETS: dict[str, Preset] = {
         name="quick",
         description="seconds to collect, minutes to compare: tests and `make demo`",
         collect=CollectConfig(episodes=40, max_steps=150),
-        compare=CompareConfig(eval_length=50, probe_segments=40, method_params={}),
+        compare=CompareConfig(
+            eval_length=50,
+            probe_segments=40,
+            # half of NFPF's flow fit (docs/nfpf.md)
+            method_params={"nfpf": {"flow_steps": 1000}},
+        ),
     ),
     "standard": Preset(
         name="standard",
@@ -96,7 +101,8 @@ PRESETS: dict[str, Preset] = {
             control_episodes=20,
             # training budgets sized for the 2-hour standard run (about 15-20 min per seed)
             method_params={
-                "nfpf": {"epochs": 16, "flow_warmup": 6, "beta_epochs": 3},
+                # NFPF's staged start trains its autoencoder as ae-kf's is trained here
+                "nfpf": {"ae_finetune_epochs": 2},
                 # ae-kf's budget; the joint epochs use the sparse model (docs/sindy_ae.md)
                 "sindy-ae": {"epochs": 7, "finetune_epochs": 2},
                 # 7 passes of 558 steps (batch 64, cosine learning rate), the last 2 jointly

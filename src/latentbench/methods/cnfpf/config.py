@@ -7,7 +7,7 @@ from pathlib import Path
 
 from latentbench.config import check_choices, option
 from latentbench.errors import UsageError
-from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.config import FROM_SCRATCH, NFPFConfig
 
 __all__ = ["CNFPFConfig"]
 
@@ -59,8 +59,11 @@ class CNFPFConfig:
             raise UsageError(f"init_checkpoint {self.init_checkpoint}: no such checkpoint file")
 
     def nfpf_config(self) -> NFPFConfig:
-        """The NFPF pre-training config (NFPF defaults otherwise)."""
+        """The NFPF pre-training config: NFPF's from-scratch recipe (`FROM_SCRATCH`, trained on
+        the PF bound, which CNFPF continues), these budgets, NFPF's defaults otherwise."""
+        recipe = {k: v for k, v in FROM_SCRATCH.items() if k not in ("epochs", "flow_warmup")}
         return NFPFConfig(
+            **recipe,  # type: ignore[arg-type]
             epochs=self.nfpf_epochs,
             flow_warmup=self.nfpf_flow_warmup,
             beta_epochs=min(8, self.nfpf_epochs),

@@ -11,14 +11,35 @@ from dataclasses import dataclass
 from latentbench.config import check_choices, option
 from latentbench.errors import UsageError
 
-__all__ = ["NFPFConfig"]
+__all__ = ["NFPFConfig", "FROM_SCRATCH"]
+
+#: The defaults are the staged recipe (docs/nfpf.md, "A Rao-Blackwellized filter"): an ae-kf
+#: autoencoder's Kalman-smoothed codes place the latent and give the linear dynamics (process
+#: noise at least `q_min`); mu_phi (Fourier features of the position p) and the
+#: errors-in-variables base are fitted on them, then the Glow blocks by maximum likelihood given
+#: them (`flow_steps`); no particle-filter training (`epochs` 0). This is the recipe before it,
+#: trained end to end on the particle-filter bound from scratch (CNFPF pre-trains with it).
+FROM_SCRATCH: dict[str, object] = {
+    "pretrain": "none",
+    "proposal": "encoder",
+    "base_input": "state",
+    "fourier": 0,
+    "laplace_steps": 0,
+    "position_noise": "none",
+    "q_min": 0.0,
+    "epochs": 20,
+    "flow_warmup": 10,
+    "flow_steps": 0,
+}
 
 
 @dataclass
 class NFPFConfig:
     """Settings of the NFPF model and its training (`latentbench train nfpf`)."""
 
-    epochs: int = option(20, "passes over the train windows (raise on bigger presets)")
+    epochs: int = option(
+        0, "passes over the train windows on the PF bound (0: none, the staged recipe's choice)"
+    )
     window: int = option(16, "frames per training window (K)")
     batch: int = option(16, "windows per training step")
     train_particles: int = option(16, "particles of the training particle filter")
@@ -28,12 +49,14 @@ class NFPFConfig:
     scale_lr: float = option(10.0, "learning-rate factor of the noise scales (sigma, Q, P0)")
     seed: int = option(0, "seed of initialization, window order, dequantization and PF noise")
     proposal: str = option(
-        "encoder",
+        "codes",
         "training PF proposal: encoder (learned), bootstrap, or codes (the transition "
         "conditioned on an autoencoder's code; needs pretrain=ae-kf)",
         ("encoder", "bootstrap", "codes"),
     )
-    flow_warmup: int = option(10, "epochs with the Glow blocks held at identity (0: none)")
+    flow_warmup: int = option(
+        1, "epochs with the Glow blocks held at identity (0: none; pretrain=ae-kf needs >= 1)"
+    )
     beta_start: float = option(0.3, "initial likelihood temperature (1 disables tempering)")
     beta_epochs: int = option(8, "epochs to anneal the temperature linearly to 1")
     levels: int = option(2, "multiscale levels of the flow")
@@ -64,7 +87,7 @@ class NFPFConfig:
         1, "proposal input: frame t (1), or frame t and y_t - y_{t-1} (2)", (1, 2)
     )
     pretrain: str = option(
-        "none",
+        "ae-kf",
         "stage 1: none, or ae-kf (an autoencoder's Kalman-smoothed codes start the dynamics and "
         "mu_phi; docs/nfpf.md)",
         ("none", "ae-kf"),
@@ -82,29 +105,29 @@ class NFPFConfig:
         2000, "pretrain=ae-kf: Adam steps (256 frames) of the mu_phi regression"
     )
     q_min: float = option(
-        0.0,
+        1e-4,
         "pretrain=ae-kf: lower bound of the process noise variances copied from the codes' model "
         "(EM's are 1e-6 to 1e-4 per step, too confident for a particle filter to recover from "
         "a wrong start; docs/nfpf.md)",
     )
     flow_steps: int = option(
-        0,
+        2000,
         "pretrain=ae-kf: Adam steps (64 frames) of maximum likelihood of the Glow blocks and "
         "the base given the smoothed codes, before any PF training (0: Glow stays at identity)",
     )
     base_input: str = option(
-        "state",
+        "position",
         "mu_phi input: the whole state, or position (a learned linear map to d/2 numbers)",
         ("state", "position"),
     )
-    fourier: int = option(0, "sine/cosine frequencies of mu_phi's input (0: none)")
+    fourier: int = option(6, "sine/cosine frequencies of mu_phi's input (0: none)")
     laplace_steps: int = option(
-        0,
+        3,
         "proposal=codes: Gauss-Newton steps from the autoencoder's code to the mode of "
         "log p(y | p), whose curvature sets the proposal's code noise (0: learned noise)",
     )
     position_noise: str = option(
-        "none",
+        "modes",
         "mu_phi's position error: none, or modes (an errors-in-variables base whose position "
         "covariance is the scatter of the Laplace modes around the smoothed codes; needs "
         "laplace_steps; docs/nfpf.md)",

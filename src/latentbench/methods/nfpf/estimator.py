@@ -1,5 +1,8 @@
-"""NFPF as an estimator: `fit` trains with `latentbench.methods.nfpf.train`, `filter` runs the
-bootstrap particle filter (`latentbench.filtering`) with the learned flow likelihood.
+"""NFPF as an estimator: `fit` trains with `latentbench.methods.nfpf.train`, `filter` runs a
+particle filter (`latentbench.filtering`) with the learned flow likelihood: the bootstrap PF, the
+training proposal's (`filter_proposal=encoder`), or the Rao-Blackwellized filter over the
+position (`rao_blackwell`, `rao_blackwell.py`; with the defaults, the staged recipe, all three are
+`auto`matic).
 
 The flow runs once per frame; only mu_phi runs per particle. The log-evidence is in nats of the
 dequantized image density on [0, 1]^D (uniform dequantization drawn from the filter's seed).
@@ -36,18 +39,23 @@ class NFPFEstimator(Estimator):
     name: ClassVar[str] = "nfpf"
     description: ClassVar[str] = (
         "Glow image flow with a state-conditioned Gaussian base and linear latent dynamics, "
-        "trained with a differentiable PF bound, filtered by a bootstrap PF"
+        "trained with a differentiable PF bound or staged from ae-kf's codes, filtered by a PF"
     )
     flush_denormal: ClassVar[bool] = True
     params: ClassVar[dict[str, ParamSpec]] = {
         "particles": ParamSpec(1000, "particles of the bootstrap filter at test time"),
         "filter_proposal": ParamSpec(
-            "bootstrap", "test-time proposal (encoder: diagnostic only)", ("bootstrap", "encoder")
+            "auto",
+            "test-time proposal: bootstrap, encoder (the training proposal: the codes proposal "
+            "with proposal=codes), or auto (encoder for proposal=codes, else bootstrap)",
+            ("auto", "bootstrap", "encoder"),
         ),
         "rao_blackwell": ParamSpec(
-            False,
+            "auto",
             "test-time filter with particles over the position p only and an exact Kalman "
-            "filter per particle for the rest (needs base_input=position)",
+            "filter for the rest: on (needs base_input=position, dynamics=global), off, or auto "
+            "(on where the model allows it)",
+            ("auto", "on", "off"),
         ),
         **config_params(NFPFConfig),
     }
@@ -83,6 +91,21 @@ class NFPFEstimator(Estimator):
         self.model, ckpt = self.load_fn(Path(path), device)
         self.history = list(ckpt.state.get("history", []))
 
+    def use_proposal(self) -> bool:
+        """Whether the test filter uses the training proposal (`filter_proposal`)."""
+        choice = self.hparams["filter_proposal"]
+        if choice == "auto":
+            return bool(self.flow_model().cfg.proposal == "codes")
+        return bool(choice == "encoder")
+
+    def use_rao_blackwell(self) -> bool:
+        """Whether the test filter is the Rao-Blackwellized one (`rao_blackwell`)."""
+        choice = self.hparams.get("rao_blackwell", "off")
+        if choice == "auto":
+            cfg = self.flow_model().cfg
+            return bool(cfg.base_input == "position" and cfg.dynamics == "global")
+        return bool(choice == "on")
+
     def _require(self) -> Any:
         if self.model is None:
             raise UsageError(f"{self.name}: fit or load_checkpoint before filter")
@@ -100,15 +123,14 @@ class NFPFEstimator(Estimator):
         dequant: torch.Generator | None = None,
     ) -> PFResult:
         """The test-time particle filter on one chunk, particles kept."""
-        proposal = self.hparams["filter_proposal"] == "encoder"
         return self._require().evidence(
             sub,
             particles=particles,
             generator=gen,
             keep=True,
-            proposal=proposal,
+            proposal=self.use_proposal(),
             dequant_generator=dequant,
-            rao_blackwell=bool(self.hparams.get("rao_blackwell", False)),
+            rao_blackwell=self.use_rao_blackwell(),
         )
 
     def online_parts(
@@ -116,7 +138,7 @@ class NFPFEstimator(Estimator):
     ) -> tuple[Callable[[torch.Generator], Any], Callable[[torch.Generator], Any]]:
         """(generator -> transition, generator -> FlowProposals or None) of the test filter."""
         model = self.flow_model()
-        use = self.hparams["filter_proposal"] == "encoder"
+        use = self.use_proposal()
         return model.dynamics.transition, (model.proposal_parts if use else lambda _g: None)
 
     def online(self, seed: int) -> OnlineFilter:
@@ -124,9 +146,9 @@ class NFPFEstimator(Estimator):
         self._require().eval()
         transition, proposals = self.online_parts()
         initial = None
-        if self.hparams.get("rao_blackwell", False):
+        if self.use_rao_blackwell():
             model = self.flow_model()
-            use = self.hparams["filter_proposal"] == "encoder"
+            use = self.use_proposal()
             transition = lambda g: model.rb_parts(g)[0]  # noqa: E731
             initial = lambda g: model.rb_parts(g)[1]  # noqa: E731
             proposals = (lambda g: model.rb_parts(g)[2]) if use else (lambda _g: None)
@@ -156,7 +178,7 @@ class NFPFEstimator(Estimator):
                 rollout=model.rollout,
                 dequant_offset=DEQUANT_SEED_OFFSET,
             )
-        if not self.hparams.get("rao_blackwell", False):
+        if not self.use_rao_blackwell():
             return out
         # the particles are conditional means m_i; the posterior is sum_i W_i N(m_i, P_t)
         assert out.particles is not None and out.log_weights is not None
