@@ -11,6 +11,7 @@ dequantized image density on [0, 1]^D (uniform dequantization drawn from the fil
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
@@ -147,11 +148,11 @@ class NFPFEstimator(Estimator):
         transition, proposals = self.online_parts()
         initial = None
         if self.use_rao_blackwell():
-            model = self.flow_model()
-            use = self.use_proposal()
-            transition = lambda g: model.rb_parts(g)[0]  # noqa: E731
-            initial = lambda g: model.rb_parts(g)[1]  # noqa: E731
-            proposals = (lambda g: model.rb_parts(g)[2]) if use else (lambda _g: None)
+            # FlowOnline asks for the three with one generator per reset: build them once
+            parts = functools.lru_cache(maxsize=1)(self.flow_model().rb_parts)
+            transition = lambda g: parts(g)[0]  # noqa: E731
+            initial = lambda g: parts(g)[1]  # noqa: E731
+            proposals = (lambda g: parts(g)[2]) if self.use_proposal() else (lambda _g: None)
         return FlowOnline(
             self.flow_model(),
             particles=int(self.hparams["particles"]),

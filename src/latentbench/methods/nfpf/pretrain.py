@@ -155,6 +155,17 @@ def _set_code_proposal(model: Any, ae: AEKF, params: kalman.LGSSMParams, v: np.n
         model.code_r_raw.copy_((r + torch.log(-torch.expm1(-r))).to(dev))
 
 
+def _cosine_lr(opt: torch.optim.Optimizer, step: int, steps: int) -> None:
+    """Set every group's learning rate to `_LR` on a cosine from 1 at step 0 towards 0.
+
+    Not `training.cosine_factor`: it rounds pi * (step / steps) where this rounds
+    (pi * step) / steps, which would move the staged fits (and their published numbers) by
+    float noise.
+    """
+    for g in opt.param_groups:
+        g["lr"] = _LR * 0.5 * (1 + math.cos(math.pi * step / steps))
+
+
 def _fit_base(
     model: Any,
     train: SplitData,
@@ -172,8 +183,7 @@ def _fit_base(
     n = train.n_frames
     with torch.enable_grad():
         for step in range(steps):  # cosine learning rate, a fresh random batch each step
-            for g in opt.param_groups:
-                g["lr"] = _LR * 0.5 * (1 + math.cos(math.pi * step / steps))
+            _cosine_lr(opt, step, steps)
             idx = torch.randint(n, (_BATCH,), generator=data_generator)
             with torch.no_grad():
                 z, _ = flow.encode(dequantize(train.images[idx].to(dev), generator))
@@ -252,8 +262,7 @@ def _fit_flow(
     history: list[float] = []
     with torch.enable_grad(), Bar("nfpf flow", steps, enabled=progress) as bar:
         for step in range(steps):
-            for g in opt.param_groups:
-                g["lr"] = _LR * 0.5 * (1 + math.cos(math.pi * step / steps))
+            _cosine_lr(opt, step, steps)
             idx = torch.randint(n, (_FLOW_BATCH,), generator=data_generator)
             y = dequantize(train.images[idx].to(dev), generator)
             log_p = flow.log_prob(y, states[idx][:, None])[:, 0]
