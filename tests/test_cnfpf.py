@@ -23,7 +23,10 @@ from latentbench.models.flow import ImageFlow
 
 torch.set_num_threads(1)
 
-TINY = CNFPFConfig(
+TINY = CNFPFConfig(  # the PF-bound objective end to end on a from-scratch NFPF
+    nfpf_recipe="from-scratch",
+    freeze_model=False,
+    objective="bound",
     epochs=1,
     nfpf_epochs=1,
     nfpf_flow_warmup=0,
@@ -211,3 +214,54 @@ def test_estimator_params_map_to_the_config() -> None:
     assert (cfg.train_particles, cfg.freeze_model, cfg.dynamics, cfg.epochs, cfg.seed) == (
         7, True, "flow", 2, 5,
     )  # fmt: skip
+
+
+_DEVICES = [
+    "cpu",
+    pytest.param(
+        "cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+    ),
+]
+
+
+@pytest.mark.parametrize("objective", ["bound", "inclusive"])
+@pytest.mark.parametrize("device", _DEVICES)
+def test_every_tensor_of_a_training_step_is_on_the_configured_device(
+    device: str, objective: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every tensor an op of a training step (loss, backward, clipping, Adam) reads or writes,
+    and the noise generator, are on `device` (on a CUDA machine the same test runs on cuda)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils._pytree import tree_flatten
+
+    from latentbench import training
+
+    train, val = _split(6, 0), _split(2, 1)
+    init = tmp_path / "n.pt"
+    train_nfpf(train, val, TINY.nfpf_config(), out=init)
+    seen: set[str] = set()
+    generators: set[str] = set()
+
+    class Devices(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+            out = func(*args, **(kwargs or {}))
+            for t in tree_flatten((args, kwargs, out))[0]:
+                if isinstance(t, torch.Tensor):
+                    seen.add(t.device.type)
+            return out
+
+    step = training._step
+
+    def watched(trainer: object, batch: object, epoch: int, frac: float, gens: object) -> object:
+        generators.add(gens.noise.device.type)  # type: ignore[attr-defined]
+        with Devices():
+            return step(trainer, batch, epoch, frac, gens)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(training, "_step", watched)
+    cfg = dataclasses.replace(
+        TINY, init_checkpoint=str(init), freeze_model=objective == "inclusive",
+        objective=objective, defensive=0.1,
+    )  # fmt: skip
+    trainer = train_cnfpf(train, val, cfg, device=device)
+    assert trainer.history[-1]["skipped"] < trainer.steps_per_epoch()  # steps were taken
+    assert seen == {device} and generators == {device}, (seen, generators)

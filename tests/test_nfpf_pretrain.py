@@ -228,6 +228,7 @@ def rb_estimator(dots, ae_path, tmp_path_factory):
     trainer = train_nfpf(dots[0].without_states(), dots[1], cfg, out=out)
     est = NFPFEstimator(particles=64)  # auto: the codes proposal, Rao-Blackwellized
     est.load_checkpoint(out, device="cpu")
+    est.checkpoint_path = out  # for the CNFPF tests below
     return trainer, est
 
 
@@ -294,3 +295,56 @@ def test_the_default_is_the_staged_recipe_on_every_preset(preset: str) -> None:
     )
     assert cfg.flow_steps > 0 and cfg.q_min > 0 and cfg.position_noise == "modes"
     assert est.hparams["rao_blackwell"] == est.hparams["filter_proposal"] == "auto"
+
+
+@pytest.fixture(scope="module")
+def rb_cnfpf(rb_estimator, dots, tmp_path_factory):
+    """CNFPF on the staged model: frozen, the inclusive-KL objective, the codes in the
+    proposal's context, Rao-Blackwellized (auto); one short epoch."""
+    from latentbench.methods.cnfpf.config import CNFPFConfig
+    from latentbench.methods.cnfpf.train import train_cnfpf
+
+    _, est = rb_estimator
+    init = est.checkpoint_path
+    cfg = CNFPFConfig(
+        init_checkpoint=str(init), freeze_model=True, objective="inclusive", epochs=1,
+        proposal_context="frames+codes", window=8, batch=8, train_particles=8, embed_dim=8,
+        flow_layers=2, flow_hidden=16, val_length=20, val_segments=2,
+    )  # fmt: skip
+    out = tmp_path_factory.mktemp("cn") / "cnfpf.pt"
+    return train_cnfpf(dots[0].without_states(), dots[1], cfg, out=out), out, init
+
+
+def test_cnfpf_on_the_staged_model_filters_rao_blackwellized(rb_cnfpf, dots) -> None:
+    """The learned proposal acts on the k positions; NFPF stays as it was; the three test
+    proposals (flow, the bootstrap, NFPF's codes) run on the same model, the codes one exactly
+    as NFPF's own estimator; online() steps to filter()'s means."""
+    from latentbench.methods.cnfpf.estimator import CNFPFEstimator
+    from latentbench.methods.nfpf.estimator import NFPFEstimator
+    from latentbench.online import step_through
+
+    trainer, out, init = rb_cnfpf
+    model = trainer.model
+    k = model.nfpf.position_kalman().W.shape[0]
+    assert model.rao_blackwell and model.proposal.step_flow.layers[0].mask.shape == (k,)
+    before = load_nfpf(init)[0].state_dict()
+    for name, value in model.nfpf.state_dict().items():
+        assert torch.equal(value, before[name]), name
+    obs = dots[1].segments(20).without_states()
+    got = {}
+    for proposal in ("flow", "prior", "codes"):
+        est = CNFPFEstimator(particles=32, filter_proposal=proposal)
+        est.load_checkpoint(out, device="cpu")
+        got[proposal] = est.filter(obs, seed=4)
+        assert got[proposal].covariances is not None and got[proposal].particles is None
+        assert torch.isfinite(got[proposal].log_evidence).all()
+    assert not torch.equal(got["flow"].means, got["prior"].means)
+    nfpf = NFPFEstimator(particles=32)
+    nfpf.load_checkpoint(init, device="cpu")
+    torch.testing.assert_close(nfpf.filter(obs, seed=4).means, got["codes"].means)
+    est = CNFPFEstimator(particles=32)
+    est.load_checkpoint(out, device="cpu")
+    online = est.online(4)
+    one = Observations(obs.images[:1], obs.controls[:1])
+    want = est.filter(one, seed=4).means[0]
+    torch.testing.assert_close(step_through(online, one).to(want.dtype), want, atol=1e-3, rtol=0)

@@ -211,3 +211,38 @@ def test_ignoring_the_log_det_biases_the_evidence(monkeypatch: pytest.MonkeyPatc
     monkeypatch.setattr(ConditionalVectorFlow, "forward", no_log_det)
     bad = _log_evidence(_optimal_proposal(), ys, u, 2000, 8, seed=1)
     assert abs(_ratio_z(bad, exact)) > 4.0
+
+
+@pytest.mark.parametrize("defensive", [0.0, 0.3])
+def test_detached_draws_keep_the_same_density_and_give_the_score(defensive: float) -> None:
+    """``detach``: the same particles and log q (recomputed through the inverse), no gradient
+    through the particles, and the gradient of log q is the score at those fixed particles."""
+    t64 = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
+    prop = FlowProposal((1, 8, 8), 2, 1, embed_dim=3, layers=2, hidden=8, defensive=defensive)
+    prop = prop.double()
+    _randomize(prop, 6, 0.3)
+    feats = torch.randn(2, 4, 3, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+    out = {}
+    for detach in (False, True):
+        gen = torch.Generator().manual_seed(8)
+        trans = LinearGaussianTransition(t64(A), t64(B), t64(np.diag(Q)), generator=gen)
+        init = GaussianInitial(t64(MU0), t64(np.diag(S0)), generator=gen)
+        step, first = prop.filtering(
+            feats, trans, init, centre=trans.mean, initial_centre=init.mean, generator=gen,
+            detach=detach,
+        )  # fmt: skip
+        x0, lq0 = first.sample(2, 50)
+        x1, lq1 = step.sample(x0, torch.ones(2, 1, dtype=torch.float64), 1)
+        out[detach] = (x0, lq0, x1, lq1, step, first)
+    for a, b in zip(out[False][:4], out[True][:4], strict=False):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+    x0, lq0, x1, lq1, step, first = out[True]
+    assert not x0.requires_grad and not x1.requires_grad and lq1.requires_grad
+    # the score: d log q / d theta at fixed x equals autograd of log_prob with x a constant
+    params = list(prop.step_flow.parameters())
+    got = torch.autograd.grad(lq1.sum(), params)
+    u = torch.ones(2, 1, dtype=torch.float64)
+    ref = torch.autograd.grad(step.log_prob(x1.clone(), x0, u, 1).sum(), params)
+    for g, r in zip(got, ref, strict=True):
+        torch.testing.assert_close(g, r)
+    assert any(g.abs().max() > 1e-6 for g in got)

@@ -17,7 +17,7 @@ TINY = {
     # the staged default with tiny stages (no PF-bound epochs)
     "nfpf": ["--ae-epochs", "1", "--base-steps", "20", "--flow-steps", "10", "--val-segments", "2"],
     "sindy-ae": ["--epochs", "1", "--batch", "32", "--em-iters", "3", "--threshold-start", "1"],
-    "cnfpf": ["--epochs", "1", "--nfpf-epochs", "1"],
+    "cnfpf": ["--epochs", "1", "--nfpf-recipe", "from-scratch", "--nfpf-epochs", "1"],
     "ae-kf": ["--epochs", "1", "--batch", "32", "--em-iters", "3"],
 }
 
@@ -119,3 +119,25 @@ def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path
     assert list(rows["status"]) == ["ok", "ok"], rows["reason"].tolist()
     assert (rows["device"] == "cpu").all() and rows["r2_x"].notna().all()
     assert (rows["fit_s"] < 30).all()  # a load, not a training run
+    # the particle sweep on the same trained CNFPF (proposal at its one-epoch state)
+    sweep = tmp_path / "sweep"
+    args = ["--checkpoint", str(out), *data, "--out", str(sweep), "--counts", "4,8"]
+    args += ["--filter-seeds", "2", "--jobs", "2", "--quiet"]
+    res = subprocess.run(
+        [sys.executable, "-m", "latentbench", "particles", *args], capture_output=True, text=True
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    for name in ("runs.csv", "log_evidence.csv", "summary.csv", "summary.md", "particles.png"):
+        assert (sweep / name).is_file(), name
+    again = subprocess.run(
+        [sys.executable, "-m", "latentbench", "particles", *args], capture_output=True, text=True
+    )
+    assert again.returncode == 2 and "--force" in again.stderr and "Traceback" not in again.stderr
+    from latentbench.particle_sweep import SweepSettings, run_sweep
+
+    settings = SweepSettings(counts=(4, 8), filter_seeds=2, eval_length=50, probe_segments=40)
+    one = tmp_path / "sweep1"
+    run_sweep(out, tiny_dataset, one, settings, jobs=1, progress=False)
+    a, b = pd.read_csv(sweep / "runs.csv"), pd.read_csv(one / "runs.csv")
+    assert list(a["proposal"]) == ["flow"] * 4 + ["prior"] * 4 + ["codes"] * 4
+    pd.testing.assert_frame_equal(a.drop(columns="ms_per_step"), b.drop(columns="ms_per_step"))

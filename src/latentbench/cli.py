@@ -369,6 +369,69 @@ def compare(
         raise typer.Exit(1)
 
 
+@app.command()
+def particles(
+    checkpoint: Annotated[
+        Path, typer.Option("--checkpoint", help="A CNFPF checkpoint (latentbench train cnfpf).")
+    ],
+    data: DataOption = None,
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("results/particles"),
+    counts: Annotated[str, typer.Option(help="Comma-separated particle counts.")] = (
+        "10,30,100,300,1000"
+    ),
+    filter_seeds: Annotated[
+        int, typer.Option(help="Filter seeds per proposal and count (the variance of log Z).")
+    ] = 5,
+    segments: Annotated[int, typer.Option(help="The first this many test segments (0: all).")] = 0,
+    preset: Annotated[
+        str, typer.Option(help="quick or standard: eval length, burn-in and probe segments.")
+    ] = "quick",
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    jobs: Annotated[int, typer.Option(help="(proposal, count) cells run side by side.")] = 1,
+    threads: Annotated[
+        int | None, typer.Option(help="Torch threads per job.", show_default="cores / jobs")
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace the folder's sweep.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress display.")] = False,
+) -> None:
+    """Filter one CNFPF model with its learned proposal and with the bootstrap proposal on the
+    same model, over particle counts and filter seeds: R2, ESS/M, the variance of the
+    log-evidence across seeds, coverage90, ms/step; writes runs.csv, log_evidence.csv,
+    summary.csv, summary.md and particles.png."""
+    from latentbench.backends import threads_per_job
+    from latentbench.defaults import ensure_dataset
+    from latentbench.particle_sweep import SweepSettings, run_sweep
+    from latentbench.presets import get_preset
+
+    p = get_preset(preset)
+    check_device(device)
+    try:
+        count_list = tuple(int(c) for c in counts.split(",") if c.strip())
+    except ValueError:
+        raise UsageError(f"--counts takes comma-separated integers, got {counts!r}") from None
+    settings = SweepSettings(
+        counts=count_list,
+        filter_seeds=filter_seeds,
+        eval_length=p.compare.eval_length,
+        burn_in=p.compare.burn_in,
+        probe_segments=p.compare.probe_segments,
+        test_segments=segments,
+        device=device,
+        threads=threads_per_job(jobs) if threads is None else threads,
+    )
+    settings.validate()
+    if jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {jobs}")
+    if not checkpoint.is_file():
+        raise UsageError(f"--checkpoint: no such file {checkpoint}")
+    if (out / "runs.csv").exists() and not force:
+        raise UsageError(f"{out} already holds a sweep; add --force to replace it")
+    data = ensure_dataset(data, say=_say, preset=p.name)
+    run_sweep(checkpoint, data, out, settings, jobs=jobs, progress=not quiet)
+    _say((out / "summary.md").read_text())
+    console.print(f"wrote {out}/runs.csv, log_evidence.csv, summary.csv, summary.md, particles.png")
+
+
 @app.command("control")
 def control_cmd(
     method: Annotated[

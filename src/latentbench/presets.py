@@ -88,7 +88,7 @@ PRESETS: dict[str, Preset] = {
             eval_length=50,
             probe_segments=40,
             # half of NFPF's flow fit (docs/nfpf.md)
-            method_params={"nfpf": {"flow_steps": 1000}},
+            method_params={"nfpf": {"flow_steps": 1000}, "cnfpf": {"nfpf_flow_steps": 1000}},
         ),
     ),
     "standard": Preset(
@@ -103,6 +103,7 @@ PRESETS: dict[str, Preset] = {
             method_params={
                 # NFPF's staged start trains its autoencoder as ae-kf's is trained here
                 "nfpf": {"ae_finetune_epochs": 2},
+                "cnfpf": {"nfpf_ae_finetune_epochs": 2},
                 # ae-kf's budget; the joint epochs use the sparse model (docs/sindy_ae.md)
                 "sindy-ae": {"epochs": 7, "finetune_epochs": 2},
                 # 7 passes of 558 steps (batch 64, cosine learning rate), the last 2 jointly

@@ -300,7 +300,8 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         )
         ur = -(a @ v[..., None])  # (N, M, k, 1)
         g = torch.eye(k, device=a.device, dtype=dtype) + a @ a.transpose(-1, -2)
-        chol = torch.linalg.cholesky(g)
+        # a non-finite particle (a proposal gone astray) gives a NaN log-density, not an error
+        chol = torch.linalg.cholesky_ex(g.nan_to_num(nan=math.nan, posinf=math.nan))[0]
         # Woodbury and the determinant lemma on I + U^T U: only k x k systems
         quad = r2 - (ur * torch.cholesky_solve(ur, chol)).sum((-1, -2))
         log_det = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)

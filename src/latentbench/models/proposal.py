@@ -37,6 +37,7 @@ from latentbench.models.encoders import FrameEncoder
 __all__ = [
     "ConditionalAffineCoupling",
     "ConditionalVectorFlow",
+    "mix_log_prob",
     "FlowProposal",
     "FlowDynamics",
     "FlowTransition",
@@ -187,13 +188,17 @@ Centre = Callable[[Tensor, Tensor], Tensor]
 """``(x_prev (N, M, d), u_prev (N, c)) -> (N, M, d)``: the prior mean, the proposal's centre."""
 
 
-def _mix(log_flow: Tensor, log_prior: Tensor, alpha: float) -> Tensor:
+def mix_log_prob(log_flow: Tensor, log_prior: Tensor, alpha: float) -> Tensor:
     """log((1 - alpha) q_flow + alpha p): (N, M), (N, M) -> (N, M)."""
     return torch.logaddexp(log_flow + math.log1p(-alpha), log_prior + math.log(alpha))
 
 
 class _StepProposal:
-    """q(x_t | x_{t-1}, u_{t-1}, y_t) of a `FlowProposal` (filtering `Proposal` protocol)."""
+    """q(x_t | x_{t-1}, u_{t-1}, y_t) of a `FlowProposal` (filtering `Proposal` protocol).
+
+    With ``detach`` the draws carry no gradient and log q is recomputed at them through the
+    flow's inverse: the score of q at fixed particles, which the inclusive-KL objective needs.
+    """
 
     def __init__(
         self,
@@ -202,31 +207,57 @@ class _StepProposal:
         transition: Transition,
         centre: Centre | None,
         generator: torch.Generator | None,
+        detach: bool = False,
     ) -> None:
         self.owner, self.feats, self.transition = owner, feats, transition
-        self.centre, self.generator = centre, generator
+        self.centre, self.generator, self.detach = centre, generator, detach
 
-    def sample(self, x_prev: Tensor, u_prev: Tensor, t: int) -> tuple[Tensor, Tensor]:
-        """x_prev (N, M, d), u_prev (N, c) -> x_t (N, M, d), log q (N, M)."""
+    def _context(self, x_prev: Tensor, u_prev: Tensor, t: int) -> tuple[Tensor, Tensor | None]:
+        """The flow's context (N, M, K) and centre (N, M, d) or None."""
         n, m, _ = x_prev.shape
-        x0, log_p0 = prior_sample(self.transition, x_prev, u_prev, t)
         u = u_prev[:, None].expand(n, m, -1).to(x_prev.dtype)
         c = None if self.centre is None else self.centre(x_prev, u_prev)
         slot = torch.zeros_like(x_prev) if c is None else c
-        ctx = torch.cat([self.feats[:, t, None].expand(n, m, -1), x_prev, u, slot], -1)
+        return torch.cat([self.feats[:, t, None].expand(n, m, -1), x_prev, u, slot], -1), c
+
+    def log_prob(self, x: Tensor, x_prev: Tensor, u_prev: Tensor, t: int) -> Tensor:
+        """log q at given particles: x, x_prev (N, M, d), u_prev (N, c) -> (N, M)."""
+        ctx, c = self._context(x_prev, u_prev, t)
+        z, log_det_inv = self.owner.step_flow.inverse(x, ctx, c)
+        log_flow = self.transition.log_prob(z, x_prev, u_prev, t) + log_det_inv
+        alpha = self.owner.defensive
+        if alpha <= 0.0:
+            return log_flow
+        return mix_log_prob(log_flow, self.transition.log_prob(x, x_prev, u_prev, t), alpha)
+
+    def sample(self, x_prev: Tensor, u_prev: Tensor, t: int) -> tuple[Tensor, Tensor]:
+        """x_prev (N, M, d), u_prev (N, c) -> x_t (N, M, d), log q (N, M)."""
+        if self.detach:
+            with torch.no_grad():
+                x = self._draw(x_prev, u_prev, t)[0]
+            return x, self.log_prob(x, x_prev.detach(), u_prev, t)
+        return self._draw(x_prev, u_prev, t)
+
+    def _draw(self, x_prev: Tensor, u_prev: Tensor, t: int) -> tuple[Tensor, Tensor]:
+        """Reparameterized draws and their log q: (N, M, d), (N, M)."""
+        x0, log_p0 = prior_sample(self.transition, x_prev, u_prev, t)
+        ctx, c = self._context(x_prev, u_prev, t)
         flow, alpha = self.owner.step_flow, self.owner.defensive
         x1, log_det = flow(x0, ctx, c)
         if alpha <= 0.0:
             return x1, log_p0 - log_det
         pick = self.owner.pick_prior(x0, self.generator)
         z, log_det_inv = flow.inverse(x0, ctx, c)  # q_flow at the prior draws
-        log_q0 = _mix(self.transition.log_prob(z, x_prev, u_prev, t) + log_det_inv, log_p0, alpha)
-        log_q1 = _mix(log_p0 - log_det, self.transition.log_prob(x1, x_prev, u_prev, t), alpha)
+        log_flow0 = self.transition.log_prob(z, x_prev, u_prev, t) + log_det_inv
+        log_q0 = mix_log_prob(log_flow0, log_p0, alpha)
+        log_prior1 = self.transition.log_prob(x1, x_prev, u_prev, t)
+        log_q1 = mix_log_prob(log_p0 - log_det, log_prior1, alpha)
         return torch.where(pick[..., None], x0, x1), torch.where(pick, log_q0, log_q1)
 
 
 class _InitialProposal:
-    """q(x_0 | y_0) of a `FlowProposal` (filtering `InitialProposal` protocol)."""
+    """q(x_0 | y_0) of a `FlowProposal` (filtering `InitialProposal` protocol); ``detach`` as
+    for `_StepProposal`."""
 
     def __init__(
         self,
@@ -235,12 +266,32 @@ class _InitialProposal:
         initial: Initial,
         centre: Tensor | None,
         generator: torch.Generator | None,
+        detach: bool = False,
     ) -> None:
         self.owner, self.feats, self.initial = owner, feats, initial
-        self.centre, self.generator = centre, generator
+        self.centre, self.generator, self.detach = centre, generator, detach
+
+    def log_prob(self, x: Tensor) -> Tensor:
+        """log q at given particles: x (n, m, d) -> (n, m)."""
+        c = None if self.centre is None else self.centre.expand_as(x)
+        ctx = self.feats[:, 0, None].expand(*x.shape[:2], -1)
+        z, log_det_inv = self.owner.init_flow.inverse(x, ctx, c)
+        log_flow = self.initial.log_prob(z) + log_det_inv
+        alpha = self.owner.defensive
+        if alpha <= 0.0:
+            return log_flow
+        return mix_log_prob(log_flow, self.initial.log_prob(x), alpha)
 
     def sample(self, n: int, m: int) -> tuple[Tensor, Tensor]:
         """-> x_0 (n, m, d), log q (n, m)."""
+        if self.detach:
+            with torch.no_grad():
+                x = self._draw(n, m)[0]
+            return x, self.log_prob(x)
+        return self._draw(n, m)
+
+    def _draw(self, n: int, m: int) -> tuple[Tensor, Tensor]:
+        """Reparameterized draws and their log q: (n, m, d), (n, m)."""
         x0 = self.initial.sample(n, m)
         log_p0 = self.initial.log_prob(x0)
         c = None if self.centre is None else self.centre.expand_as(x0)
@@ -251,8 +302,8 @@ class _InitialProposal:
             return x1, log_p0 - log_det
         pick = self.owner.pick_prior(x0, self.generator)
         z, log_det_inv = flow.inverse(x0, ctx, c)
-        log_q0 = _mix(self.initial.log_prob(z) + log_det_inv, log_p0, alpha)
-        log_q1 = _mix(log_p0 - log_det, self.initial.log_prob(x1), alpha)
+        log_q0 = mix_log_prob(self.initial.log_prob(z) + log_det_inv, log_p0, alpha)
+        log_q1 = mix_log_prob(log_p0 - log_det, self.initial.log_prob(x1), alpha)
         return torch.where(pick[..., None], x0, x1), torch.where(pick, log_q0, log_q1)
 
 
@@ -268,6 +319,11 @@ class FlowProposal(nn.Module):
             alone). Each particle comes from the prior with probability alpha; its weight
             carries the mixture density, so w <= p(y | x) / alpha and the filter is never far
             worse than a bootstrap filter with alpha M particles.
+        flow_dim: the dimension the flows act on (None: d, the state; the Rao-Blackwellized
+            proposal, `latentbench.methods.cnfpf.rao_blackwell`, gives k, the position). The
+            step flow's context is [e(y_t), x_{t-1} (d), u_{t-1}, its centre (flow_dim)].
+        extra_context: frame features appended to e(y_t) by the caller (`filtering`'s feats are
+            then (N, T, E + extra_context)).
     """
 
     def __init__(
@@ -281,6 +337,8 @@ class FlowProposal(nn.Module):
         hidden: int = 64,
         scale_bound: float = 5.0,
         defensive: float = 0.0,
+        flow_dim: int | None = None,
+        extra_context: int = 0,
     ) -> None:
         super().__init__()
         if not 0.0 <= defensive < 1.0:
@@ -292,9 +350,10 @@ class FlowProposal(nn.Module):
             (2 * c, h, w), embed_dim, conv=(16, 32, 32), kernel=3, activation="silu",
             out_activation=True,
         )  # fmt: skip
-        ctx = embed_dim + 2 * latent_dim + control_dim
-        self.step_flow = ConditionalVectorFlow(latent_dim, ctx, **kw)
-        self.init_flow = ConditionalVectorFlow(latent_dim, embed_dim, **kw)
+        k = latent_dim if flow_dim is None else flow_dim
+        feats = embed_dim + extra_context
+        self.step_flow = ConditionalVectorFlow(k, feats + latent_dim + control_dim + k, **kw)
+        self.init_flow = ConditionalVectorFlow(k, feats, **kw)
 
     def reset_to_prior(self) -> None:
         """Make both flows the identity: the proposal becomes the transition prior."""
@@ -323,6 +382,7 @@ class FlowProposal(nn.Module):
         centre: Centre | None = None,
         initial_centre: Tensor | None = None,
         generator: torch.Generator | None = None,
+        detach: bool = False,
     ) -> tuple[_StepProposal, _InitialProposal]:
         """The filtering proposal objects for one batch.
 
@@ -331,10 +391,12 @@ class FlowProposal(nn.Module):
             centre: the prior mean function (None: centre 0 and a zero context slot).
             initial_centre: (d,) the mean of x_0, or None.
             generator: source of the defensive-mixture choices.
+            detach: draws without gradient, log q recomputed at them with gradient (the
+                inclusive-KL objective's score; the samples are then not reparameterized).
         """
         return (
-            _StepProposal(self, feats, transition, centre, generator),
-            _InitialProposal(self, feats, initial, initial_centre, generator),
+            _StepProposal(self, feats, transition, centre, generator, detach),
+            _InitialProposal(self, feats, initial, initial_centre, generator, detach),
         )
 
 

@@ -17,20 +17,55 @@ class CNFPFConfig:
     """Settings of the CNFPF model and its training (`latentbench train cnfpf`)."""
 
     epochs: int = option(6, "passes over the train windows with the learned proposal")
-    nfpf_epochs: int = option(10, "epochs of NFPF pre-training (without init_checkpoint)")
-    nfpf_flow_warmup: int = option(5, "NFPF pre-training: epochs with the Glow at identity")
     init_checkpoint: str = option("", "trained NFPF checkpoint to start from ('' pre-trains one)")
+    nfpf_recipe: str = option(
+        "staged",
+        "NFPF pre-training without init_checkpoint: staged (NFPF's default recipe) or "
+        "from-scratch (NFPF's FROM_SCRATCH, on the PF bound, nfpf_epochs)",
+        ("staged", "from-scratch"),
+    )
+    nfpf_ae_finetune_epochs: int = option(
+        0, "staged NFPF pre-training: its ae_finetune_epochs (the standard preset sets 2)"
+    )
+    nfpf_flow_steps: int = option(
+        2000, "staged NFPF pre-training: its flow_steps (the quick preset sets 1000)"
+    )
+    nfpf_epochs: int = option(10, "from-scratch NFPF pre-training: its epochs")
+    nfpf_flow_warmup: int = option(
+        5, "from-scratch NFPF pre-training: epochs with Glow at identity"
+    )
     window: int = option(16, "frames per training window (K)")
     batch: int = option(16, "windows per training step")
-    train_particles: int = option(16, "particles of the training (and validation) filter")
+    train_particles: int = option(64, "particles of the training (and validation) filter")
     latent_dim: int = option(4, "latent dimension d (taken from init_checkpoint if given)")
     lr: float = option(2e-3, "Adam learning rate of the proposal and flow dynamics")
     model_lr: float = option(0.5, "learning-rate factor of the NFPF parameters (end to end)")
-    freeze_model: bool = option(False, "learn only the proposal (and flow dynamics), NFPF fixed")
+    freeze_model: bool = option(True, "learn only the proposal (and flow dynamics), NFPF fixed")
+    objective: str = option(
+        "inclusive",
+        "proposal objective: bound (maximize the PF bound, reparameterized draws) or inclusive "
+        "(NASMC's inclusive KL: maximize the weighted particles' log q at detached draws; "
+        "needs freeze_model and dynamics=linear)",
+        ("bound", "inclusive"),
+    )
     dynamics: str = option(
         "linear",
         "linear (NFPF's A, B, Q) or flow (conditional-flow transition)",
         ("linear", "flow"),
+    )
+    rao_blackwell: str = option(
+        "auto",
+        "filter (training and test) with NFPF's Rao-Blackwellized filter, the learned proposal "
+        "over the position p: on, off, or auto (where the NFPF model allows it)",
+        ("auto", "on", "off"),
+    )
+    proposal_context: str = option(
+        "auto",
+        "what the proposal sees of y_t: frames (its own conv embedding of the frame and its "
+        "difference), frames+codes (also NFPF's codes: the Laplace mode of the position and "
+        "the log of its variances; needs an NFPF model with proposal=codes), or auto "
+        "(frames+codes where the NFPF model has codes)",
+        ("auto", "frames", "frames+codes"),
     )
     embed_dim: int = option(32, "E, size of the frame embedding of the proposal")
     flow_layers: int = option(4, "coupling layers of each vector flow")
@@ -55,12 +90,25 @@ class CNFPFConfig:
             raise UsageError("cnfpf: need lr > 0, model_lr >= 0, scale_bound > 0")
         if not 0.0 <= self.defensive < 1.0:
             raise UsageError(f"cnfpf: defensive must be in [0, 1), got {self.defensive}")
+        if self.objective == "inclusive" and not (self.freeze_model and self.dynamics == "linear"):
+            raise UsageError(
+                "cnfpf: objective=inclusive trains the proposal only: it needs freeze_model "
+                "and dynamics=linear"
+            )
         if self.init_checkpoint and not Path(self.init_checkpoint).is_file():
             raise UsageError(f"init_checkpoint {self.init_checkpoint}: no such checkpoint file")
 
     def nfpf_config(self) -> NFPFConfig:
-        """The NFPF pre-training config: NFPF's from-scratch recipe (`FROM_SCRATCH`, trained on
-        the PF bound, which CNFPF continues), these budgets, NFPF's defaults otherwise."""
+        """The NFPF pre-training config: NFPF's defaults (the staged recipe) with these budgets,
+        or its from-scratch recipe (`FROM_SCRATCH`, trained on the PF bound) for
+        ``nfpf_recipe="from-scratch"``."""
+        if self.nfpf_recipe == "staged":
+            return NFPFConfig(
+                ae_finetune_epochs=self.nfpf_ae_finetune_epochs,
+                flow_steps=self.nfpf_flow_steps,
+                latent_dim=self.latent_dim,
+                seed=self.seed,
+            )
         recipe = {k: v for k, v in FROM_SCRATCH.items() if k not in ("epochs", "flow_warmup")}
         return NFPFConfig(
             **recipe,  # type: ignore[arg-type]

@@ -31,7 +31,10 @@ class CNFPFEstimator(NFPFEstimator):
     params: ClassVar[dict[str, ParamSpec]] = {
         "particles": ParamSpec(1000, "particles of the filter at test time"),
         "filter_proposal": ParamSpec(
-            "flow", "test-time proposal (prior: bootstrap PF, same model)", ("flow", "prior")
+            "flow",
+            "test-time proposal: flow (the learned one), prior (bootstrap PF, same model) or "
+            "codes (NFPF's codes proposal, same model)",
+            ("flow", "prior", "codes"),
         ),
         **config_params(CNFPFConfig),
     }
@@ -54,16 +57,20 @@ class CNFPFEstimator(NFPFEstimator):
         dequant: torch.Generator | None = None,
     ) -> PFResult:
         """The PF with the learned proposal (or the prior) on one chunk, particles kept."""
-        use = self.hparams["filter_proposal"] == "flow"
         return self._require().evidence(
-            sub, particles=particles, generator=gen, proposal=use, keep=True,
+            sub, particles=particles, generator=gen, proposal=self._proposal(), keep=True,
             dequant_generator=dequant,
         )  # fmt: skip
 
-    def online_parts(
-        self,
-    ) -> tuple[Callable[[torch.Generator], Any], Callable[[torch.Generator], Any]]:
-        """CNFPF's transition and, unless ``filter_proposal=prior``, its learned proposal."""
-        model = self._require()
-        use = self.hparams["filter_proposal"] == "flow"
-        return model.transition, (model.proposal_parts if use else lambda _g: None)
+    def _proposal(self) -> bool | str:
+        """`CNFPFModel.filter_parts`'s proposal argument for `filter_proposal`."""
+        choice = self.hparams["filter_proposal"]
+        return "codes" if choice == "codes" else choice == "flow"
+
+    def use_rao_blackwell(self) -> bool:
+        """Whether the model filters Rao-Blackwellized (CNFPF's `rao_blackwell` setting)."""
+        return bool(self._require().rao_blackwell)
+
+    def filter_parts(self, generator: torch.Generator) -> tuple[Any, Any, Any]:
+        """CNFPF's transition, initial and, unless ``filter_proposal=prior``, its proposal."""
+        return self._require().filter_parts(generator, proposal=self._proposal())

@@ -15,13 +15,32 @@ import torch
 from torch import Tensor, nn
 
 from latentbench.datatypes import Observations
+from latentbench.errors import UsageError
 from latentbench.filtering import PFResult
 from latentbench.methods.cnfpf.config import CNFPFConfig
+from latentbench.methods.cnfpf.rao_blackwell import RBFlowInitialProposal, RBFlowProposal
+from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.methods.nfpf.model import FlowProposals, NFPFModel
+from latentbench.methods.nfpf.rao_blackwell import PositionKalman, RBInitial, RBTransition
 from latentbench.models.proposal import FlowDynamics, FlowProposal
 from latentbench.torch_settings import seeded
 
-__all__ = ["CNFPFModel"]
+__all__ = ["CNFPFModel", "uses_rao_blackwell"]
+
+
+def uses_rao_blackwell(cfg: CNFPFConfig, nfpf: NFPFConfig) -> bool:
+    """Whether CNFPF filters with NFPF's Rao-Blackwellized filter (`cfg.rao_blackwell`; auto:
+    where the NFPF model allows it, a position base and global linear dynamics, and the CNFPF
+    transition is NFPF's linear one)."""
+    allowed = nfpf.base_input == "position" and nfpf.dynamics == "global"
+    if cfg.rao_blackwell == "on" and not (allowed and cfg.dynamics == "linear"):
+        raise UsageError(
+            "cnfpf: rao_blackwell=on needs an NFPF model with base_input=position and "
+            "dynamics=global, and dynamics=linear"
+        )
+    return cfg.rao_blackwell == "on" or (
+        cfg.rao_blackwell == "auto" and allowed and cfg.dynamics == "linear"
+    )
 
 
 class CNFPFModel(nn.Module):
@@ -31,6 +50,17 @@ class CNFPFModel(nn.Module):
         super().__init__()
         self.cfg, self.nfpf = cfg, nfpf
         d = nfpf.cfg.latent_dim
+        self.rao_blackwell = uses_rao_blackwell(cfg, nfpf.cfg)
+        k = nfpf.position_kalman().W.shape[0] if self.rao_blackwell else None
+        self.code_dim = 0  # the position dimensions of NFPF's codes in the proposal's context
+        has_codes = nfpf.cfg.proposal == "codes" and nfpf.cfg.laplace_steps > 0
+        if cfg.proposal_context == "frames+codes" or (cfg.proposal_context == "auto" and has_codes):
+            if not has_codes:
+                raise UsageError(
+                    "cnfpf: proposal_context=frames+codes needs an NFPF model with "
+                    "proposal=codes and laplace_steps > 0"
+                )
+            self.code_dim = int(nfpf.position_kalman().W.shape[0])
         kw: dict[str, Any] = {
             "layers": cfg.flow_layers,
             "hidden": cfg.flow_hidden,
@@ -38,8 +68,9 @@ class CNFPFModel(nn.Module):
         }
         with seeded(cfg.seed + 1):
             self.proposal = FlowProposal(
-                nfpf.image_shape, d, 1, embed_dim=cfg.embed_dim, defensive=cfg.defensive, **kw
-            )
+                nfpf.image_shape, d, 1, embed_dim=cfg.embed_dim, defensive=cfg.defensive,
+                flow_dim=k, extra_context=2 * self.code_dim, **kw,
+            )  # fmt: skip
             self.flow_dynamics = FlowDynamics(d, 1, **kw) if cfg.dynamics == "flow" else None
 
     def transition(self, generator: torch.Generator | None) -> Any:
@@ -66,39 +97,85 @@ class CNFPFModel(nn.Module):
         *,
         particles: int,
         generator: torch.Generator,
-        proposal: bool = True,
+        proposal: bool | str = True,
         differentiable: bool = False,
         keep: bool = False,
         dequant_generator: torch.Generator | None = None,
+        detach: bool = False,
     ) -> PFResult:
         """Particle filter over obs (images (N, T, C, H, W) uint8, controls (N, T, 1)).
 
         The image flow and the encoder run once per frame. ``proposal=False`` is the bootstrap
-        filter on the same model. Returns the `PFResult` (log_evidence (N,) in nats on [0, 1]^D).
+        filter on the same model, ``"codes"`` NFPF's codes proposal (`filter_parts`). Returns
+        the `PFResult` (log_evidence (N,) in nats on [0, 1]^D).
         ``dequant_generator``: the dequantization noise's own stream (None: ``generator``).
+        ``detach``: the proposal's draws carry no gradient, log q does (`FlowProposal.filtering`).
         """
+        transition, initial, parts = self.filter_parts(generator, proposal=proposal, detach=detach)
         return self.nfpf.flow_filter(
             obs,
             particles=particles,
             generator=generator,
-            transition=self.transition(generator),
-            proposals=self.proposal_parts(generator) if proposal else None,
+            transition=transition,
+            initial=initial,
+            proposals=parts,
             differentiable=differentiable,
             keep=keep,
             dequant_generator=dequant_generator,
         )
 
-    def proposal_parts(self, generator: torch.Generator | None) -> FlowProposals:
-        """The learned proposal: frame embeddings (`FlowProposal.embed`), then its objects."""
+    def filter_parts(
+        self, generator: torch.Generator, *, proposal: bool | str = True, detach: bool = False
+    ) -> tuple[Any, Any, FlowProposals | None]:
+        """(transition, initial or None, the proposal's parts or None for the bootstrap) of one
+        filter run, on one generator: with `rao_blackwell` NFPF's Rao-Blackwellized transition
+        and the learned proposal over the position (`methods/cnfpf/rao_blackwell.py`), sharing
+        one `PositionKalman`. ``proposal="codes"``: NFPF's own codes proposal on the same
+        model (a reference; needs an NFPF model with proposal=codes)."""
+        if proposal == "codes":
+            if self.nfpf.cfg.proposal != "codes" or self.flow_dynamics is not None:
+                raise UsageError(
+                    "cnfpf: filter_proposal=codes needs an NFPF model trained with "
+                    "proposal=codes and dynamics=linear"
+                )
+            return self.nfpf.filter_parts(
+                generator, proposal=True, rao_blackwell=self.rao_blackwell
+            )
+        if not self.rao_blackwell:
+            parts = self.proposal_parts(generator, detach) if proposal else None
+            return self.transition(generator), None, parts
+        kf = self.nfpf.position_kalman()
+        parts = self.proposal_parts(generator, detach, kf) if proposal else None
+        return RBTransition(kf, generator), RBInitial(kf, generator), parts
+
+    def proposal_parts(
+        self,
+        generator: torch.Generator | None,
+        detach: bool = False,
+        kf: PositionKalman | None = None,
+    ) -> FlowProposals:
+        """The learned proposal: frame embeddings (`FlowProposal.embed`), then its objects
+        (over the position p of the Rao-Blackwellized filter when `kf` is given)."""
 
         def embed(y: Tensor) -> Tensor:
             v, _ = self.nfpf.flow.prescale.inverse(y.flatten(0, 1))
-            return self.proposal.embed(v.reshape(y.shape))
+            feats = self.proposal.embed(v.reshape(y.shape))
+            if not self.code_dim:
+                return feats
+            k = self.code_dim  # NFPF's codes: the mode a_t (k) and its covariance R_t (k, k)
+            codes = self.nfpf.code_features(y)
+            var = codes[..., k:].unflatten(-1, (k, k)).diagonal(dim1=-2, dim2=-1)
+            return torch.cat([feats, codes[..., :k], var.clamp_min(1e-12).log()], -1)
 
         def make(feats: Tensor, transition: Any, initial: Any) -> tuple[Any, Any]:
+            if kf is not None:
+                return (
+                    RBFlowProposal(self.proposal, feats, kf, generator, detach),
+                    RBFlowInitialProposal(self.proposal, feats, kf, generator, detach),
+                )
             return self.proposal.filtering(
                 feats, transition, initial, centre=self.step_mean,
-                initial_centre=self.nfpf.dynamics.mu0, generator=generator,
+                initial_centre=self.nfpf.dynamics.mu0, generator=generator, detach=detach,
             )  # fmt: skip
 
         return FlowProposals(embed, make)

@@ -149,13 +149,25 @@ class CNFPFTrainer(Trainer):
     def loss(
         self, batch: Observations, *, epoch: int, frac: float, gens: Generators
     ) -> tuple[Tensor, dict[str, float]]:
-        """-PF bound with the learned proposal / (K D); logs train bits/dim."""
+        """-PF bound with the learned proposal / (K D), or the inclusive-KL surrogate; logs
+        train bits/dim.
+
+        ``objective=inclusive`` (NASMC, Gu, Ghahramani & Turner 2015): with the draws detached
+        and the model frozen, d log Z^ / d theta = -sum_t sum_i W_t^i d log q(x_t^i) / d theta
+        (W the normalized weights), so *minimizing* the same estimate log Z^ at detached draws
+        is a step of maximum weighted likelihood of q at the filter's particles: q learns to
+        cover the posterior instead of being pulled by the reparameterized path.
+        """
+        inclusive = self.config.objective == "inclusive"
         res = self.model.evidence(
-            batch, particles=self.config.train_particles, generator=gens.noise, differentiable=True
-        )
+            batch, particles=self.config.train_particles, generator=gens.noise,
+            differentiable=True, detach=inclusive,
+        )  # fmt: skip
         k, dims = batch.n_steps, self.model.nfpf.flow.n_dims
-        loss = -res.log_evidence.mean() / (k * dims)
-        return loss, {"train_bpd": evidence_bpd(res.log_evidence, k, dims)}
+        bound = res.log_evidence.mean() / (k * dims)
+        return (bound if inclusive else -bound), {
+            "train_bpd": evidence_bpd(res.log_evidence, k, dims)
+        }
 
     def clip_parameters(self) -> Iterable[Tensor]:
         return [p for g in self.optimizer.param_groups for p in g["params"]]

@@ -134,32 +134,31 @@ class NFPFEstimator(Estimator):
             rao_blackwell=self.use_rao_blackwell(),
         )
 
-    def online_parts(
-        self,
-    ) -> tuple[Callable[[torch.Generator], Any], Callable[[torch.Generator], Any]]:
-        """(generator -> transition, generator -> FlowProposals or None) of the test filter."""
-        model = self.flow_model()
-        use = self.use_proposal()
-        return model.dynamics.transition, (model.proposal_parts if use else lambda _g: None)
+    def filter_parts(self, generator: torch.Generator) -> tuple[Any, Any, Any]:
+        """The test filter's (transition, initial or None, proposal parts or None), built on
+        one generator: what `online` steps with."""
+        return self.flow_model().filter_parts(
+            generator, proposal=self.use_proposal(), rao_blackwell=self.use_rao_blackwell()
+        )
 
     def online(self, seed: int) -> OnlineFilter:
         """The test-time particle filter one frame at a time: `filter`'s means on CPU."""
         self._require().eval()
-        transition, proposals = self.online_parts()
-        initial = None
-        if self.use_rao_blackwell():
-            # FlowOnline asks for the three with one generator per reset: build them once
-            parts = functools.lru_cache(maxsize=1)(self.flow_model().rb_parts)
-            transition = lambda g: parts(g)[0]  # noqa: E731
-            initial = lambda g: parts(g)[1]  # noqa: E731
-            proposals = (lambda g: parts(g)[2]) if self.use_proposal() else (lambda _g: None)
+        # FlowOnline asks for the three with one generator per reset: build them once
+        parts = functools.lru_cache(maxsize=1)(self.filter_parts)
+        model = self.flow_model()
+
+        def initial(gen: torch.Generator) -> Any:
+            got = parts(gen)[1]
+            return model.dynamics.initial(gen) if got is None else got
+
         return FlowOnline(
-            self.flow_model(),
+            model,
             particles=int(self.hparams["particles"]),
             seed=seed,
             device=self.device,
-            transition=transition,
-            proposals=proposals,
+            transition=lambda g: parts(g)[0],
+            proposals=lambda g: parts(g)[2],
             initial=initial,
         )
 

@@ -302,23 +302,33 @@ class NFPFModel(nn.Module):
         Returns:
             the `PFResult` (log_evidence (N,), means (N, T, d), ...).
         """
-        if rao_blackwell:
-            transition, initial, parts = self.rb_parts(generator)
-        else:
-            transition, initial = self.dynamics.transition(generator), None
-            parts = self.proposal_parts(generator)
+        transition, initial, parts = self.filter_parts(
+            generator, proposal=proposal, rao_blackwell=rao_blackwell
+        )
         return self.flow_filter(
             obs,
             particles=particles,
             generator=generator,
             transition=transition,
             initial=initial,
-            proposals=parts if proposal else None,
+            proposals=parts,
             beta=beta,
             differentiable=differentiable,
             keep=keep,
             dequant_generator=dequant_generator,
         )
+
+    def filter_parts(
+        self, generator: torch.Generator, *, proposal: bool, rao_blackwell: bool
+    ) -> tuple[Any, Any, FlowProposals | None]:
+        """(transition, initial, proposal parts or None for the bootstrap) of one filter run,
+        all on one generator: the Rao-Blackwellized ones (`rb_parts`) or the full-state ones."""
+        if rao_blackwell:
+            transition, initial, parts = self.rb_parts(generator)
+        else:
+            transition, initial = self.dynamics.transition(generator), None
+            parts = self.proposal_parts(generator)
+        return transition, initial, parts if proposal else None
 
     def position_kalman(self) -> PositionKalman:
         """The Kalman half of the Rao-Blackwellized filter, on mu_phi's input map p = W x + b."""

@@ -46,6 +46,7 @@ from latentbench.models.dynamics import LinearDynamics
 
 __all__ = [
     "PositionKalman",
+    "chol_log_prob",
     "RBTransition",
     "RBInitial",
     "RBCodeProposal",
@@ -56,7 +57,7 @@ __all__ = [
 _LOG2PI = math.log(2.0 * math.pi)
 
 
-def _chol_log_prob(e: Tensor, chol: Tensor) -> Tensor:
+def chol_log_prob(e: Tensor, chol: Tensor) -> Tensor:
     """log N(e; 0, L L^T): e (..., k), chol L (k, k) or broadcastable (N, 1, k, k) -> (...)."""
     z = torch.linalg.solve_triangular(chol, e[..., None], upper=False)[..., 0]
     log_det = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
@@ -143,7 +144,7 @@ class RBTransition:
         """log N(p_t; W m^- + b, S_t) with p_t = W m_t + b: x, x_prev (N, M, d) -> (N, M)."""
         prior = self.kf.predicted_mean(x_prev, u_prev, *x_prev.shape[:2])
         _, L = self.kf.gain(t, x)
-        return _chol_log_prob(self.kf.position(x) - self.kf.position(prior), L)
+        return chol_log_prob(self.kf.position(x) - self.kf.position(prior), L)
 
 
 class RBInitial:
@@ -162,7 +163,7 @@ class RBInitial:
         """log N(p_0; W mu_0 + b, S_0): x (N, M, d) -> (N, M)."""
         prior = self.kf.predicted_mean(None, None, *x.shape[:2])
         _, L = self.kf.gain(0, x)
-        return _chol_log_prob(self.kf.position(x) - self.kf.position(prior), L)
+        return chol_log_prob(self.kf.position(x) - self.kf.position(prior), L)
 
 
 def _draw_predictive(
@@ -205,7 +206,7 @@ class RBCodeProposal:
             pred.shape, generator=self.generator, dtype=pred.dtype, device=pred.device
         )
         p = mean + (chol @ eps[..., None])[..., 0]
-        log_q = _chol_log_prob(p - mean, chol)
+        log_q = chol_log_prob(p - mean, chol)
         return self.kf.condition(prior, p, t), log_q
 
     def sample(self, x_prev: Tensor, u_prev: Tensor, t: int) -> tuple[Tensor, Tensor]:
