@@ -7,7 +7,7 @@ PIP := $(PY) -m pip
 TORCH_SPEC ?= torch==2.13.0
 EXTRAS ?= dev,dask
 
-.PHONY: install demo test lint format type bench results publish-quick clean
+.PHONY: install demo test lint format type bench results publish-quick particles clean
 
 $(VENV)/bin/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -56,6 +56,16 @@ publish-quick: install
 	$(VENV)/bin/latentbench collect --preset quick --out data/quick.h5
 	$(VENV)/bin/latentbench compare --data data/quick.h5 --preset quick --methods all --seeds 0 \
 		--jobs 2 --out results/published/quick --force
+
+# The particle sweep (issue 16): CNFPF trained on the standard preset, seed 0 (its staged NFPF
+# first; --resume keeps finished checkpoints), then its learned proposal against the bootstrap
+# and NFPF's codes proposal on the same model at 10-1000 particles, 5 filter seeds each.
+particles: install
+	$(VENV)/bin/latentbench collect --preset standard --out data/standard.h5
+	$(VENV)/bin/latentbench train cnfpf --data data/standard.h5 --nfpf-ae-finetune-epochs 2 \
+		--epochs 10 --out models/cnfpf-standard.pt --resume
+	$(VENV)/bin/latentbench particles --checkpoint models/cnfpf-standard.pt --data data/standard.h5 \
+		--preset standard --segments 40 --jobs 2 --out results/particles --force
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache
