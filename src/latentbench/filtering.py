@@ -656,6 +656,7 @@ def chunked_filter(
     seed: int,
     rollout: Callable[[Tensor, Tensor], Tensor],
     dequant_offset: int = 1_000_003,
+    dequant_seed: int | None = None,
 ) -> FilterOutput:
     """Filter (N, T) trajectories in chunks that bound memory; shared by NFPF and CNFPF.
 
@@ -666,12 +667,16 @@ def chunked_filter(
             (an online filter, which cannot draw it for all frames first, draws the same).
         particles, n_dims: M and D = C*H*W, to size chunks (at most CHUNK_FLOATS outputs).
         rollout: noise-free dynamics for the `predict(k)` hook.
+        dequant_seed: the dequantization generator's seed instead of `seed + dequant_offset`
+            (fixed across filter seeds, the filters then differ only in their own noise).
 
     Returns:
         FilterOutput with means, particles, log_weights, log_evidence (nats), ess, predict.
     """
     gen = torch.Generator(device=device).manual_seed(seed)
-    dequant = torch.Generator(device=device).manual_seed(seed + dequant_offset)
+    dequant = torch.Generator(device=device).manual_seed(
+        seed + dequant_offset if dequant_seed is None else dequant_seed
+    )
     chunk = max(1, CHUNK_FLOATS // (particles * n_dims))
     parts = []
     for a in range(0, obs.n_traj, chunk):

@@ -12,7 +12,8 @@ output.
 The summary gives, per (proposal, M), the means over filter seeds and the variance across filter
 seeds of the log-evidence estimate (per test segment, then averaged over segments): the standard
 measure of a proposal's quality, since the estimate of Z is unbiased for every valid proposal and
-a better proposal only makes it less variable.
+a better proposal only makes it less variable. Every filter sees the same dequantized images
+(`DEQUANT_SEED`), so the seeds differ only in the filter's own draws.
 
 Files in the output folder: ``runs.csv`` (one row per proposal, M, seed), ``log_evidence.csv``
 (one row per segment of each run), ``summary.csv``, ``summary.md`` (with the issue's targets),
@@ -49,6 +50,11 @@ _PROPOSAL_NAMES = {
 #: the filter seed of the train segments that fit each probe (the test seeds are 0, 1, ...)
 PROBE_SEED = 1_000_000
 R2_COLUMNS = tuple(f"r2_{name}" for name in STATE_NAMES)
+#: the seed of the dequantization noise, one for every filter: otherwise the log-evidence would
+#: vary across seeds with the dequantized images themselves, not only with the filter's draws
+#: (quick, NFPF's codes proposal at 100 particles: 4.2e4 nats^2 per 50-frame segment with the
+#: dequantization drawn per seed, 1.4e4 with it fixed)
+DEQUANT_SEED = 7_000_001
 
 
 @dataclass(frozen=True)
@@ -85,9 +91,10 @@ class SweepSettings:
 
 
 def _filter_timed(est: Any, obs: Any, seed: int) -> tuple[Any, float]:
-    """(filter output, seconds) of one filter run."""
+    """(filter output, seconds) of one filter run; the dequantization noise is the same for
+    every seed (`DEQUANT_SEED`)."""
     t0 = time.perf_counter()
-    out = est.filter(obs, seed=seed)
+    out = est.filter(obs, seed=seed, dequant_seed=DEQUANT_SEED)
     if est.device.type == "cuda":
         import torch
 

@@ -163,8 +163,14 @@ class NFPFEstimator(Estimator):
         )
 
     @torch.no_grad()
-    def filter(self, obs: Observations, *, seed: int) -> FilterOutput:
-        """Particle filter over (N, T) trajectories with the learned flow likelihood."""
+    def filter(
+        self, obs: Observations, *, seed: int, dequant_seed: int | None = None
+    ) -> FilterOutput:
+        """Particle filter over (N, T) trajectories with the learned flow likelihood.
+
+        ``dequant_seed`` fixes the dequantization noise (None: drawn from `seed`'s own stream),
+        so that filters with different seeds see the same dequantized images (the particle
+        sweep's log-evidence variance is then the filter's alone)."""
         model = self._require().eval()
         m = int(self.hparams["particles"])
         with flush_denormal():
@@ -177,6 +183,7 @@ class NFPFEstimator(Estimator):
                 seed=seed,
                 rollout=model.rollout,
                 dequant_offset=DEQUANT_SEED_OFFSET,
+                dequant_seed=dequant_seed,
             )
         if not self.use_rao_blackwell():
             return out
