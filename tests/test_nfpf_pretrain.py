@@ -348,3 +348,18 @@ def test_cnfpf_on_the_staged_model_filters_rao_blackwellized(rb_cnfpf, dots) -> 
     one = Observations(obs.images[:1], obs.controls[:1])
     want = est.filter(one, seed=4).means[0]
     torch.testing.assert_close(step_through(online, one).to(want.dtype), want, atol=1e-3, rtol=0)
+
+
+@pytest.mark.parametrize("preset", ["quick", "standard"])
+def test_cnfpf_pretrains_the_nfpf_of_its_preset(preset: str) -> None:
+    """On every preset CNFPF's own NFPF pre-training is the model `compare --methods nfpf`
+    trains with the same seed, and only the proposal learns (the inclusive objective)."""
+    from latentbench.methods.cnfpf.estimator import CNFPFEstimator
+    from latentbench.methods.nfpf.estimator import NFPFEstimator
+    from latentbench.presets import PRESETS
+
+    params = PRESETS[preset].compare.method_params
+    cnfpf = CNFPFEstimator(**params.get("cnfpf", {})).config(3)
+    cnfpf.validate()
+    assert cnfpf.nfpf_config() == NFPFEstimator(**params.get("nfpf", {})).config(3)
+    assert cnfpf.freeze_model and cnfpf.objective == "inclusive"

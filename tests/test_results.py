@@ -71,3 +71,31 @@ def test_report_reproduces_committed_table(folder: Path, tmp_path: Path) -> None
     assert (tmp_path / "summary.md").read_text() == (folder / "summary.md").read_text()
     df = pd.read_csv(folder / "runs.csv")
     assert markdown_table(aggregate(df)) == (folder / "summary.md").read_text()
+
+
+PARTICLES = ROOT / "results" / "particles"
+
+
+def test_the_particle_sweep_is_published_whole() -> None:
+    """results/particles/ (`make particles`): every proposal at 10-1000 particles with 5 filter
+    seeds; its summary is what `summarize` gives from the two CSVs; the README shows its table."""
+    from latentbench.particle_sweep import summarize, write_summary_md
+
+    runs = pd.read_csv(PARTICLES / "runs.csv")
+    evidence = pd.read_csv(PARTICLES / "log_evidence.csv")
+    assert set(runs["proposal"]) == {"flow", "prior", "codes"}
+    for _, g in runs.groupby("proposal"):
+        assert sorted(set(g["particles"])) == [10, 30, 100, 300, 1000]
+        assert all(sorted(s) == [0, 1, 2, 3, 4] for s in g.groupby("particles")["seed"].apply(list))
+    summary = summarize(runs, evidence)
+    stored = pd.read_csv(PARTICLES / "summary.csv")
+    pd.testing.assert_frame_equal(summary, stored, check_dtype=False)
+    import json
+
+    info = json.loads((PARTICLES / "sweep.json").read_text())
+    table = write_summary_md(summary, info)
+    assert table == (PARTICLES / "summary.md").read_text()
+    readme = (ROOT / "README.md").read_text()
+    body = table.split("\n\n", 2)[2].strip()  # the tables, without the title and the provenance
+    assert body in readme, "README's particle-sweep tables differ from results/particles/"
+    assert (PARTICLES / "particles.png").stat().st_size > 10_000

@@ -88,7 +88,10 @@ PRESETS: dict[str, Preset] = {
             eval_length=50,
             probe_segments=40,
             # half of NFPF's flow fit (docs/nfpf.md)
-            method_params={"nfpf": {"flow_steps": 1000}, "cnfpf": {"nfpf_flow_steps": 1000}},
+            method_params={
+                "nfpf": {"flow_steps": 1000},
+                "cnfpf": {"nfpf_flow_steps": 1000, "epochs": 10},
+            },
         ),
     ),
     "standard": Preset(

@@ -25,8 +25,8 @@ class CNFPFEstimator(NFPFEstimator):
 
     name: ClassVar[str] = "cnfpf"
     description: ClassVar[str] = (
-        "NFPF's flow likelihood and dynamics, filtered with a learned conditional-flow proposal "
-        "q(x_t | x_t-1, u, y_t), trained end to end by the differentiable PF bound"
+        "NFPF's staged model, frozen, filtered with a learned conditional-flow proposal over the "
+        "position in its Rao-Blackwellized PF, trained by the inclusive KL (NASMC)"
     )
     params: ClassVar[dict[str, ParamSpec]] = {
         "particles": ParamSpec(1000, "particles of the filter at test time"),
