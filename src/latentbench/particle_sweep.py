@@ -245,14 +245,19 @@ def run_sweep(
                     cell = futures.pop(fut)
                     finished(cell, fut.result())
                     bar.advance(info=f"{cell[0]} M={cell[1]} done")
-    order = [(p, m) for p in proposals for m in settings.counts]
-    runs = pd.DataFrame([r for c in order for r in done[c][0]])
-    evidence = pd.DataFrame(
-        [e for c in order for e in done[c][1]],
-        columns=["proposal", "particles", "seed", "segment", "log_evidence"],
-    )
+    return report_sweep(out)
+
+
+def report_sweep(out: Path) -> pd.DataFrame:
+    """Rebuild summary.csv, summary.md and particles.png from a sweep folder's runs.csv,
+    log_evidence.csv and sweep.json; returns the summary."""
+    runs = pd.read_csv(out / "runs.csv", keep_default_na=False, na_values=[""])
+    evidence = pd.read_csv(out / "log_evidence.csv")
+    info = json.loads((out / "sweep.json").read_text())
     summary = summarize(runs, evidence)
-    _write_summary(out, summary, info)
+    atomic_write_text(out / "summary.csv", summary.to_csv(index=False))
+    atomic_write_text(out / "summary.md", write_summary_md(summary, info))
+    plot_sweep(summary, out / "particles.png")
     return summary
 
 
@@ -313,10 +318,16 @@ def targets(summary: pd.DataFrame) -> list[tuple[str, str, bool | None]]:
     met = None if any(math.isnan(g) for g in gaps) else all(g >= -0.02 for g in gaps)
     text = ", ".join(f"{n} {g:+.3f}" for n, g in zip(STATE_NAMES, gaps, strict=True))
     out.append(("R^2 of CNFPF at 30 minus bootstrap at 300, each >= -0.02", text, met))
-    var = "log_evidence_var"
+    var, med = "log_evidence_var", "log_evidence_var_median"
     ratios = [_value(summary, "prior", m, var) / _value(summary, "flow", m, var) for m in (30, 100)]
+    medians = [
+        _value(summary, "prior", m, med) / _value(summary, "flow", m, med) for m in (30, 100)
+    ]
     met = None if any(math.isnan(r) for r in ratios) else all(r >= 4.0 for r in ratios)
-    text = ", ".join(f"M={m} {r:.2f}x" for m, r in zip((30, 100), ratios, strict=True))
+    text = ", ".join(
+        f"M={m} {r:.3g}x (medians {q:.3g}x)"
+        for m, r, q in zip((30, 100), ratios, medians, strict=True)
+    )
     out.append(("log-evidence variance, bootstrap / CNFPF, >= 4x at 30 and 100", text, met))
     cost = _value(summary, "flow", 100, "ms_per_step_mean") / _value(
         summary, "prior", 100, "ms_per_step_mean"
@@ -330,7 +341,7 @@ def write_summary_md(summary: pd.DataFrame, info: dict[str, Any]) -> str:
     """The summary as a markdown table with the targets below it."""
     head = (
         "| proposal | M | seeds | R2 x | R2 x_dot | R2 theta | R2 theta_dot | ESS/M | "
-        "var log Z | coverage90 | bits/dim | ms/step |"
+        "var log Z: mean | median | coverage90 | bits/dim | ms/step |"
     )
     lines = [
         f"# Particle sweep: {info['checkpoint']} on {info['dataset']}",
@@ -340,10 +351,11 @@ def write_summary_md(summary: pd.DataFrame, info: dict[str, Any]) -> str:
         f"{info['probe_segments']} train segments; commit {info['git_commit']}"
         f"{' (dirty)' if info['git_dirty'] else ''}. Means over the seeds; var log Z is the "
         "variance across seeds of each segment's log-evidence estimate, averaged over segments "
-        "(nats^2).",
+        "(nats^2), every filter seeing the same dequantized images; its median over segments is "
+        "the typical segment's, the mean is dominated by the segments a filter loses.",
         "",
         head,
-        "|" + "---|" * 12,
+        "|" + "---|" * 13,
     ]
     for _, r in summary.iterrows():
         cells = [
@@ -353,6 +365,7 @@ def write_summary_md(summary: pd.DataFrame, info: dict[str, Any]) -> str:
             *(f"{r[f'{c}_mean']:.3f}" for c in R2_COLUMNS),
             f"{r['ess_over_m_mean']:.3f}",
             f"{r['log_evidence_var']:.4g}",
+            f"{r['log_evidence_var_median']:.4g}",
             f"{r['coverage90_mean']:.3f}",
             f"{r['bpd_mean']:.4f}",
             f"{r['ms_per_step_mean']:.2f}",
@@ -363,12 +376,6 @@ def write_summary_md(summary: pd.DataFrame, info: dict[str, Any]) -> str:
         verdict = "n/a" if met is None else ("yes" if met else "no")
         lines.append(f"| {name} | {measured} | {verdict} |")
     return "\n".join(lines) + "\n"
-
-
-def _write_summary(out: Path, summary: pd.DataFrame, info: dict[str, Any]) -> None:
-    atomic_write_text(out / "summary.csv", summary.to_csv(index=False))
-    atomic_write_text(out / "summary.md", write_summary_md(summary, info))
-    plot_sweep(summary, out / "particles.png")
 
 
 def plot_sweep(summary: pd.DataFrame, path: Path) -> None:
