@@ -90,7 +90,7 @@ PRESETS: dict[str, Preset] = {
             # half of NFPF's flow fit (docs/nfpf.md)
             method_params={
                 "nfpf": {"flow_steps": 1000},
-                "cnfpf": {"nfpf_flow_steps": 1000, "epochs": 10},
+                "cnfpf": {"nfpf_flow_steps": 1000, "epochs": 4},
             },
         ),
     ),
