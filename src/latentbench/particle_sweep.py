@@ -106,7 +106,7 @@ def _segments(data: Path, settings: SweepSettings) -> tuple[Any, Any]:
     """(test segments, probe segments) as `compare` cuts them, with their states."""
     from latentbench.data import load_dataset
     from latentbench.datatypes import Observations
-    from latentbench.runner import _probe_subset
+    from latentbench.runner import probe_subset
 
     ds = load_dataset(data)
     test = ds.split("test").segments(settings.eval_length)
@@ -114,7 +114,7 @@ def _segments(data: Path, settings: SweepSettings) -> tuple[Any, Any]:
         k = settings.test_segments
         assert test.states is not None
         test = Observations(test.images[:k], test.controls[:k], test.states[:k])
-    probe = _probe_subset(
+    probe = probe_subset(
         ds.split("train").segments(settings.eval_length), settings.probe_segments, 0
     )
     return test, probe

@@ -45,6 +45,7 @@ __all__ = [
     "load_run",
     "git_info",
     "base_row",
+    "probe_subset",
 ]
 
 
@@ -197,7 +198,7 @@ def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _probe_subset(obs: Observations, k: int, seed: int) -> Observations:
+def probe_subset(obs: Observations, k: int, seed: int) -> Observations:
     """At most k trajectories of `obs`, chosen with a seeded generator."""
     n = obs.n_traj
     if n <= k:
@@ -322,7 +323,7 @@ def _run_estimator(
     train, val, test = ds.split("train"), ds.split("val"), ds.split("test")
     row["n_train_episodes"], row["n_test_episodes"] = train.n_episodes, test.n_episodes
     test_obs = test.segments(ctx.eval_length)
-    probe_obs = _probe_subset(train.segments(ctx.eval_length), ctx.probe_segments, spec.seed)
+    probe_obs = probe_subset(train.segments(ctx.eval_length), ctx.probe_segments, spec.seed)
     assert test_obs.states is not None and probe_obs.states is not None  # from the file
     test_states = test_obs.states.numpy()
     probe_states = probe_obs.states.numpy()
