@@ -38,6 +38,8 @@ __all__ = [
     "ConditionalAffineCoupling",
     "ConditionalVectorFlow",
     "mix_log_prob",
+    "push_through",
+    "pushed_log_prob",
     "FlowProposal",
     "FlowDynamics",
     "FlowTransition",
@@ -193,6 +195,53 @@ def mix_log_prob(log_flow: Tensor, log_prior: Tensor, alpha: float) -> Tensor:
     return torch.logaddexp(log_flow + math.log1p(-alpha), log_prior + math.log(alpha))
 
 
+LogPrior = Callable[[Tensor], Tensor]
+"""``x (N, M, k) -> log p(x) (N, M)``: the density the flow pushes forward."""
+
+
+def push_through(
+    owner: FlowProposal,
+    flow: ConditionalVectorFlow,
+    x0: Tensor,
+    log_p0: Tensor,
+    log_prior: LogPrior,
+    ctx: Tensor,
+    centre: Tensor | None,
+    generator: torch.Generator | None,
+) -> tuple[Tensor, Tensor]:
+    """Prior draws x0 (N, M, k) with log p(x0) (N, M) pushed through `flow`: (x, log q).
+
+    With the owner's defensive mixture each particle keeps its prior draw with probability
+    alpha, and log q is the mixture density (q_flow at a prior draw through the inverse).
+    The one draw of the step, initial and Rao-Blackwellized proposals.
+    """
+    x1, log_det = flow(x0, ctx, centre)
+    alpha = owner.defensive
+    if alpha <= 0.0:
+        return x1, log_p0 - log_det
+    pick = owner.pick_prior(x0, generator)
+    z, log_det_inv = flow.inverse(x0, ctx, centre)  # q_flow at the prior draws
+    log_q0 = mix_log_prob(log_prior(z) + log_det_inv, log_p0, alpha)
+    log_q1 = mix_log_prob(log_p0 - log_det, log_prior(x1), alpha)
+    return torch.where(pick[..., None], x0, x1), torch.where(pick, log_q0, log_q1)
+
+
+def pushed_log_prob(
+    owner: FlowProposal,
+    flow: ConditionalVectorFlow,
+    x: Tensor,
+    log_prior: LogPrior,
+    ctx: Tensor,
+    centre: Tensor | None,
+) -> Tensor:
+    """log q at given points x (N, M, k) -> (N, M): `push_through`'s density, by the inverse."""
+    z, log_det_inv = flow.inverse(x, ctx, centre)
+    log_flow = log_prior(z) + log_det_inv
+    if owner.defensive <= 0.0:
+        return log_flow
+    return mix_log_prob(log_flow, log_prior(x), owner.defensive)
+
+
 class _StepProposal:
     """q(x_t | x_{t-1}, u_{t-1}, y_t) of a `FlowProposal` (filtering `Proposal` protocol).
 
@@ -220,15 +269,15 @@ class _StepProposal:
         slot = torch.zeros_like(x_prev) if c is None else c
         return torch.cat([self.feats[:, t, None].expand(n, m, -1), x_prev, u, slot], -1), c
 
+    def _log_prior(self, x_prev: Tensor, u_prev: Tensor, t: int) -> LogPrior:
+        return lambda x: self.transition.log_prob(x, x_prev, u_prev, t)
+
     def log_prob(self, x: Tensor, x_prev: Tensor, u_prev: Tensor, t: int) -> Tensor:
         """log q at given particles: x, x_prev (N, M, d), u_prev (N, c) -> (N, M)."""
         ctx, c = self._context(x_prev, u_prev, t)
-        z, log_det_inv = self.owner.step_flow.inverse(x, ctx, c)
-        log_flow = self.transition.log_prob(z, x_prev, u_prev, t) + log_det_inv
-        alpha = self.owner.defensive
-        if alpha <= 0.0:
-            return log_flow
-        return mix_log_prob(log_flow, self.transition.log_prob(x, x_prev, u_prev, t), alpha)
+        return pushed_log_prob(
+            self.owner, self.owner.step_flow, x, self._log_prior(x_prev, u_prev, t), ctx, c
+        )
 
     def sample(self, x_prev: Tensor, u_prev: Tensor, t: int) -> tuple[Tensor, Tensor]:
         """x_prev (N, M, d), u_prev (N, c) -> x_t (N, M, d), log q (N, M)."""
@@ -242,17 +291,10 @@ class _StepProposal:
         """Reparameterized draws and their log q: (N, M, d), (N, M)."""
         x0, log_p0 = prior_sample(self.transition, x_prev, u_prev, t)
         ctx, c = self._context(x_prev, u_prev, t)
-        flow, alpha = self.owner.step_flow, self.owner.defensive
-        x1, log_det = flow(x0, ctx, c)
-        if alpha <= 0.0:
-            return x1, log_p0 - log_det
-        pick = self.owner.pick_prior(x0, self.generator)
-        z, log_det_inv = flow.inverse(x0, ctx, c)  # q_flow at the prior draws
-        log_flow0 = self.transition.log_prob(z, x_prev, u_prev, t) + log_det_inv
-        log_q0 = mix_log_prob(log_flow0, log_p0, alpha)
-        log_prior1 = self.transition.log_prob(x1, x_prev, u_prev, t)
-        log_q1 = mix_log_prob(log_p0 - log_det, log_prior1, alpha)
-        return torch.where(pick[..., None], x0, x1), torch.where(pick, log_q0, log_q1)
+        log_prior = self._log_prior(x_prev, u_prev, t)
+        return push_through(
+            self.owner, self.owner.step_flow, x0, log_p0, log_prior, ctx, c, self.generator
+        )
 
 
 class _InitialProposal:
@@ -275,12 +317,7 @@ class _InitialProposal:
         """log q at given particles: x (n, m, d) -> (n, m)."""
         c = None if self.centre is None else self.centre.expand_as(x)
         ctx = self.feats[:, 0, None].expand(*x.shape[:2], -1)
-        z, log_det_inv = self.owner.init_flow.inverse(x, ctx, c)
-        log_flow = self.initial.log_prob(z) + log_det_inv
-        alpha = self.owner.defensive
-        if alpha <= 0.0:
-            return log_flow
-        return mix_log_prob(log_flow, self.initial.log_prob(x), alpha)
+        return pushed_log_prob(self.owner, self.owner.init_flow, x, self.initial.log_prob, ctx, c)
 
     def sample(self, n: int, m: int) -> tuple[Tensor, Tensor]:
         """-> x_0 (n, m, d), log q (n, m)."""
@@ -296,15 +333,10 @@ class _InitialProposal:
         log_p0 = self.initial.log_prob(x0)
         c = None if self.centre is None else self.centre.expand_as(x0)
         ctx = self.feats[:, 0, None].expand(n, m, -1)
-        flow, alpha = self.owner.init_flow, self.owner.defensive
-        x1, log_det = flow(x0, ctx, c)
-        if alpha <= 0.0:
-            return x1, log_p0 - log_det
-        pick = self.owner.pick_prior(x0, self.generator)
-        z, log_det_inv = flow.inverse(x0, ctx, c)
-        log_q0 = mix_log_prob(self.initial.log_prob(z) + log_det_inv, log_p0, alpha)
-        log_q1 = mix_log_prob(log_p0 - log_det, self.initial.log_prob(x1), alpha)
-        return torch.where(pick[..., None], x0, x1), torch.where(pick, log_q0, log_q1)
+        return push_through(
+            self.owner, self.owner.init_flow, x0, log_p0, self.initial.log_prob, ctx, c,
+            self.generator,
+        )  # fmt: skip
 
 
 class FlowProposal(nn.Module):

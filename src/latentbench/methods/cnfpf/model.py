@@ -32,7 +32,7 @@ def uses_rao_blackwell(cfg: CNFPFConfig, nfpf: NFPFConfig) -> bool:
     """Whether CNFPF filters with NFPF's Rao-Blackwellized filter (`cfg.rao_blackwell`; auto:
     where the NFPF model allows it, a position base and global linear dynamics, and the CNFPF
     transition is NFPF's linear one)."""
-    allowed = nfpf.base_input == "position" and nfpf.dynamics == "global"
+    allowed = nfpf.allows_rao_blackwell()
     if cfg.rao_blackwell == "on" and not (allowed and cfg.dynamics == "linear"):
         raise UsageError(
             "cnfpf: rao_blackwell=on needs an NFPF model with base_input=position and "

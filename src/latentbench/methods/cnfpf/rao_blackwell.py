@@ -22,7 +22,12 @@ import torch
 from torch import Tensor
 
 from latentbench.methods.nfpf.rao_blackwell import PositionKalman, chol_log_prob
-from latentbench.models.proposal import ConditionalVectorFlow, FlowProposal, mix_log_prob
+from latentbench.models.proposal import (
+    ConditionalVectorFlow,
+    FlowProposal,
+    push_through,
+    pushed_log_prob,
+)
 
 __all__ = ["RBFlowProposal", "RBFlowInitialProposal"]
 
@@ -45,12 +50,8 @@ class _RBFlow:
         self, flow: ConditionalVectorFlow, p: Tensor, centre: Tensor, chol: Tensor, ctx: Tensor
     ) -> Tensor:
         """log q(p): p, centre (N, M, k), chol S_t (k, k), ctx (N, M, K) -> (N, M)."""
-        z, log_det_inv = flow.inverse(p, ctx, centre)
-        log_flow = chol_log_prob(z - centre, chol) + log_det_inv
-        alpha = self.owner.defensive
-        if alpha <= 0.0:
-            return log_flow
-        return mix_log_prob(log_flow, chol_log_prob(p - centre, chol), alpha)
+        log_pred = lambda x: chol_log_prob(x - centre, chol)  # noqa: E731
+        return pushed_log_prob(self.owner, flow, p, log_pred, ctx, centre)
 
     def _draw(
         self,
@@ -72,21 +73,15 @@ class _RBFlow:
     def _draw_p(
         self, flow: ConditionalVectorFlow, centre: Tensor, chol: Tensor, ctx: Tensor
     ) -> tuple[Tensor, Tensor]:
-        """Reparameterized p (N, M, k) and log q (N, M)."""
+        """Reparameterized p (N, M, k) and log q (N, M): the predictive's draw pushed through."""
         eps = torch.randn(
             centre.shape, generator=self.generator, dtype=centre.dtype, device=centre.device
         )
         p0 = centre + eps @ chol.T
-        log_p0 = chol_log_prob(p0 - centre, chol)
-        p1, log_det = flow(p0, ctx, centre)
-        alpha = self.owner.defensive
-        if alpha <= 0.0:
-            return p1, log_p0 - log_det
-        pick = self.owner.pick_prior(p0, self.generator)
-        z, log_det_inv = flow.inverse(p0, ctx, centre)  # q_flow at the prior draws
-        log_q0 = mix_log_prob(chol_log_prob(z - centre, chol) + log_det_inv, log_p0, alpha)
-        log_q1 = mix_log_prob(log_p0 - log_det, chol_log_prob(p1 - centre, chol), alpha)
-        return torch.where(pick[..., None], p0, p1), torch.where(pick, log_q0, log_q1)
+        log_pred = lambda x: chol_log_prob(x - centre, chol)  # noqa: E731
+        return push_through(
+            self.owner, flow, p0, log_pred(p0), log_pred, ctx, centre, self.generator
+        )
 
 
 class RBFlowProposal(_RBFlow):

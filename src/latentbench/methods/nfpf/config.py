@@ -139,6 +139,11 @@ class NFPFConfig:
     val_segments: int = option(16, "validation segments used each epoch (at most)")
     val_particles: int = option(128, "bootstrap particles of the validation filter")
 
+    def allows_rao_blackwell(self) -> bool:
+        """Whether this model can be filtered Rao-Blackwellized: mu_phi reads the position only
+        (``base_input="position"``) and the dynamics are linear (``dynamics="global"``)."""
+        return self.base_input == "position" and self.dynamics == "global"
+
     def validate(self) -> None:
         """Raise UsageError naming the first impossible setting."""
         check_choices(self, "nfpf")

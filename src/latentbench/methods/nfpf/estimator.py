@@ -104,7 +104,7 @@ class NFPFEstimator(Estimator):
         choice = self.hparams.get("rao_blackwell", "off")
         if choice == "auto":
             cfg = self.flow_model().cfg
-            return bool(cfg.base_input == "position" and cfg.dynamics == "global")
+            return bool(cfg.allows_rao_blackwell())
         return bool(choice == "on")
 
     def _require(self) -> Any:
