@@ -341,3 +341,20 @@ def test_compare_warns_when_the_preset_differs_from_the_datasets(
     monkeypatch.setattr("latentbench.compare.preset_of_dataset", lambda cfg: "standard")
     with pytest.warns(UserWarning, match="pass --preset standard"), pytest.raises(UsageError):
         _compare(synthetic_dataset, tmp_path / "r", "pca", seeds=(0,))
+
+
+def test_the_bracket_figure_needs_a_reference_row(tmp_path: Path) -> None:
+    """plots/r2_brackets.png: drawn when a bracketing row (pca, lgssm, readout, ekf) ran, also
+    with an R^2 far below the axis; skipped without one."""
+    from latentbench.plots import plot_brackets
+
+    def row(label: str, r2: float) -> dict[str, object]:
+        cols = ("r2_x", "r2_x_dot", "r2_theta", "r2_theta_dot")
+        return {"method_label": label, **{f"{c}_mean": r2 for c in cols},
+                **{f"{c}_std": 0.1 for c in cols}}  # fmt: skip
+
+    with_refs = pd.DataFrame([row("pca", 0.1), row("lgssm", -3.0), row("nfpf", -40.0)])
+    assert plot_brackets(with_refs, tmp_path / "b.png")
+    assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
+    assert not plot_brackets(pd.DataFrame([row("nfpf", 0.5)]), tmp_path / "none.png")
+    assert not (tmp_path / "none.png").exists()

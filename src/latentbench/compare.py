@@ -30,6 +30,7 @@ from latentbench.runner import CompareContext, RunSpec, build_grid, load_run, st
 __all__ = ["CompareOutcome", "run_compare", "report"]
 
 MANIFEST = "experiment.json"
+CACHE = "cache"  # models shared between the runs (`latentbench.model_cache`)
 
 
 @dataclass
@@ -79,7 +80,7 @@ def _prepare_out(out: Path, manifest: dict[str, Any], *, resume: bool, force: bo
             raise UsageError(f"{path}: unreadable experiment manifest; use another --out") from None
         same = {k: old.get(k) for k in manifest} == manifest
         if force:
-            for name in ("runs", "plots"):
+            for name in ("runs", "plots", CACHE):
                 shutil.rmtree(out / name, ignore_errors=True)
             for name in ("runs.csv", "summary.csv", "summary.md"):
                 (out / name).unlink(missing_ok=True)
@@ -184,6 +185,8 @@ def run_compare(
         torch_threads=threads or (1 if remote else threads_per_job(jobs)),
         checkpoints=dict(checkpoints or {}),
         control_episodes=control,
+        # local runs share the models one method trains as another's first stage
+        model_cache="" if remote else str(Path(out) / CACHE),
     )
     del ds
     with _GridProgress(len(runs), len(stored), enabled=progress) as bar:

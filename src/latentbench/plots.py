@@ -10,7 +10,7 @@ import pandas as pd
 
 from latentbench.io import atomic_path
 
-__all__ = ["plot_trajectory", "plot_bars", "write_plots"]
+__all__ = ["plot_trajectory", "plot_bars", "plot_brackets", "write_plots", "BRACKETS"]
 
 _DIM_LABELS = ("x [m]", "x_dot [m/s]", "theta [rad]", "theta_dot [rad/s]")
 _DT = 0.02
@@ -95,10 +95,70 @@ def plot_bars(summary: pd.DataFrame, path: Path) -> None:
     plt.close(fig)
 
 
+#: the reference rows that bracket every learned method: (label, role, colour)
+BRACKETS = (
+    ("pca", "floor (pca)", "tab:gray"),
+    ("lgssm", "classical (lgssm)", "tab:orange"),
+    ("readout", "ceiling (readout, supervised)", "tab:green"),
+    ("ekf", "oracle (ekf, on the true state)", "black"),
+)
+_R2_PANELS = (("r2_x", "x"), ("r2_x_dot", "x_dot"), ("r2_theta", "theta"), ("r2_theta_dot",
+    "theta_dot"))  # fmt: skip
+_R2_LEFT = -0.5  # R^2 below this is drawn at the edge, with its value
+
+
+def plot_brackets(summary: pd.DataFrame, path: Path) -> bool:
+    """One panel per state dimension: each method's test R^2 (mean, std across seeds as a bar)
+    against the floor, classical, ceiling and oracle rows (`BRACKETS`, vertical lines).
+
+    Returns False (and writes nothing) when no bracketing row is in the summary.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = summary["method_label"].astype(str).tolist()
+    refs = [b for b in BRACKETS if b[0] in labels]
+    if not refs:
+        return False
+    rows = summary[~summary["method_label"].isin([b[0] for b in BRACKETS])]
+    y = np.arange(len(rows))[::-1]
+    fig, axes = plt.subplots(1, 4, figsize=(13, 0.45 * len(rows) + 2.2), sharey=True)
+    for ax, (col, title) in zip(axes, _R2_PANELS, strict=True):
+        for label, role, colour in refs:
+            ref = summary.loc[summary["method_label"] == label, f"{col}_mean"].astype(float)
+            v = float(ref.iloc[0])
+            ax.axvline(max(v, _R2_LEFT), color=colour, lw=1 if label == "ekf" else 2,
+                       ls=":" if label == "ekf" else "--", label=role)  # fmt: skip
+            if v < _R2_LEFT:
+                ax.text(_R2_LEFT + 0.02, len(rows) - 0.45, f"{v:.2f}", color=colour, fontsize=7)
+        mean = rows[f"{col}_mean"].astype(float).to_numpy()
+        std = np.nan_to_num(rows[f"{col}_std"].astype(float).to_numpy())
+        shown = np.maximum(mean, _R2_LEFT)
+        ax.errorbar(shown, y, xerr=std, fmt="o", color="tab:blue", capsize=3)
+        for yi, m, s in zip(y, mean, shown, strict=True):
+            text = f"{m:.2f}" if m >= _R2_LEFT else f"< {_R2_LEFT} ({m:.2f})"
+            ax.annotate(text, (s, yi), xytext=(4, 5), textcoords="offset points", fontsize=7)
+        ax.set_xlim(_R2_LEFT - 0.05, 1.08)
+        ax.set_title(f"R2 {title}")
+        ax.grid(axis="x", alpha=0.3)
+        ax.set_xlabel("test R2 (1 = exact)")
+    axes[0].set_yticks(y, rows["method_label"].astype(str).tolist())
+    axes[0].set_ylim(-0.7, len(rows) - 0.3)
+    handles, names = axes[0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=len(refs), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    _savefig(fig, path)
+    plt.close(fig)
+    return True
+
+
 def write_plots(
     df: pd.DataFrame, summary: pd.DataFrame, out_dir: Path, *, runs_dir: Path
 ) -> list[Path]:
-    """Write out_dir/plots/trajectory_<label>.png and plots/metrics.png.
+    """Write out_dir/plots/trajectory_<label>.png, plots/metrics.png and, where a bracketing
+    row ran, plots/r2_brackets.png.
 
     Trajectories come from `runs_dir`/<run_id>.traj.npz of the first ok run of each label
     (labels without one get no trajectory plot).
@@ -120,4 +180,6 @@ def write_plots(
     if len(summary):
         plot_bars(summary, plots / "metrics.png")
         written.append(plots / "metrics.png")
+        if plot_brackets(summary, plots / "r2_brackets.png"):
+            written.append(plots / "r2_brackets.png")
     return written

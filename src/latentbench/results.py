@@ -98,6 +98,7 @@ HEADLINE = [
     ("coverage90", "cov90", "{:.2f}"),
     ("bpd", "bits/dim", "{:.3f}"),
     ("pred_rmse_k10", "pred k10", "{:.3f}"),
+    ("phys_err", "phys err", "{:.2f}"),
     ("ess_mean", "ESS", "{:.1f}"),
     ("ctrl_steps_mean", "ctrl steps", "{:.0f}"),
     ("fit_s", "fit s", "{:.1f}"),

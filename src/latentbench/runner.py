@@ -75,6 +75,7 @@ class CompareContext:
     torch_threads: int = 0  # torch threads in each run; 0 = leave torch's setting
     checkpoints: dict[str, str] = field(default_factory=dict)
     control_episodes: int = 0  # closed-loop control episodes per run after scoring; 0 = off
+    model_cache: str = ""  # folder of models shared between runs (`model_cache`); "" = none
 
 
 def run_seed(base_seed: int, label: str, checksum: str, replicate: int) -> int:
@@ -114,7 +115,7 @@ def build_grid(
                     spec.label,
                     params,
                     rep,
-                    run_seed(0, spec.label, checksum, rep),
+                    run_seed(0, cls.seed_as or spec.label, checksum, rep),
                     run_id,
                 )
             )
@@ -341,9 +342,10 @@ def _run_estimator(
         if ckpt:
             est.load_checkpoint(Path(ckpt), device=ctx.device)
         else:
+            est.cache_dir = Path(ctx.model_cache) if ctx.model_cache else None
             est.fit(train, val, seed=spec.seed, device=ctx.device)
         _sync(ctx.device)
-        fit_s = time.perf_counter() - t0
+        fit_s = time.perf_counter() - t0 + est.reused_fit_s
         probe_out = est.filter(probe_obs, seed=spec.seed + 1)
         _check_output(probe_out, probe_obs, "filter on train segments")
         _sync(ctx.device)

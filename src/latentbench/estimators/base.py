@@ -55,6 +55,9 @@ class Estimator(abc.ABC):
     #: a supervised oracle: the harness gives it the TRAIN split with states, but val, the
     #: probe segments and the test segments without (ignored when needs_states is True)
     needs_train_states: ClassVar[bool] = False
+    #: draw the run seed as the run of this method would (a method that trains another's model
+    #: as its first stage then trains the very model that method's row trains, and may reuse it)
+    seed_as: ClassVar[str | None] = None
 
     def __init__(self, **params: ParamValue) -> None:
         unknown = sorted(set(params) - set(self.params))
@@ -73,6 +76,12 @@ class Estimator(abc.ABC):
                     f"of {', '.join(map(str, spec.choices))}"
                 )
         self.device: torch.device = torch.device("cpu")
+        #: a folder for models shared by the runs of one compare (`latentbench.model_cache`),
+        #: set by the harness before `fit`; None outside a local compare
+        self.cache_dir: Path | None = None
+        #: seconds of training that `fit` reused from `cache_dir` instead of running; the
+        #: harness adds them to fit_s, so that the cost column is the method's full cost
+        self.reused_fit_s: float = 0.0
 
     @abc.abstractmethod
     def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:

@@ -4,13 +4,14 @@ with ``filter_proposal=prior``, the bootstrap PF on the same model)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, ClassVar
 
 import torch
 
 from latentbench.config import ParamSpec, config_params
-from latentbench.datatypes import Observations
+from latentbench.datatypes import Observations, SplitData
 from latentbench.filtering import PFResult
 from latentbench.methods.cnfpf.config import CNFPFConfig
 from latentbench.methods.cnfpf.train import load_cnfpf, train_cnfpf
@@ -39,11 +40,31 @@ class CNFPFEstimator(NFPFEstimator):
         **config_params(CNFPFConfig),
     }
     config_class: ClassVar[type] = CNFPFConfig
-    train_fn: ClassVar[Callable[..., Any]] = staticmethod(train_cnfpf)
+    #: the run seed of the replicate's nfpf row: CNFPF's pre-training is that row's model
+    seed_as: ClassVar[str | None] = "nfpf"
     load_fn: ClassVar[Callable[..., Any]] = staticmethod(load_cnfpf)
     extra_keys: ClassVar[tuple[tuple[str, str], ...]] = tuple(
         (f"cnfpf_{k}", k) for k in ("val_bpd", "val_ess", "val_bpd_bootstrap", "val_ess_bootstrap")
     )
+
+    def __init__(self, **params: Any) -> None:
+        super().__init__(**params)
+        self.nfpf_fit_s = math.nan  # seconds of the NFPF pre-training (here or reused)
+
+    def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
+        """Pre-train (or, in a compare, reuse) NFPF's model, then learn the proposal."""
+        self.device = torch.device(device)
+        trainer = train_cnfpf(
+            train.without_states(), val, self.config(seed), device=device,
+            nfpf_cache=self.cache_dir,
+        )  # fmt: skip
+        self.model, self.history = trainer.model, trainer.history
+        self.nfpf_fit_s = trainer.nfpf_fit_s
+        self.reused_fit_s = trainer.nfpf_fit_s if trainer.nfpf_reused else 0.0
+
+    def extra_columns(self) -> dict[str, Any]:
+        """The last epoch's validation numbers and the NFPF pre-training's seconds."""
+        return {**super().extra_columns(), "cnfpf_nfpf_fit_s": self.nfpf_fit_s}
 
     def flow_model(self) -> NFPFModel:
         """NFPF's model inside CNFPF (the flow likelihood and the linear dynamics)."""

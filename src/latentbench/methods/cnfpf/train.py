@@ -14,6 +14,7 @@ the rate.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict
 from pathlib import Path
@@ -27,7 +28,13 @@ from latentbench.datatypes import Observations, SplitData
 from latentbench.errors import UsageError, WorkError
 from latentbench.methods.cnfpf.config import CNFPFConfig
 from latentbench.methods.cnfpf.model import CNFPFModel
-from latentbench.methods.nfpf.train import build_nfpf, evidence_bpd, load_nfpf, train_nfpf
+from latentbench.methods.nfpf.train import (
+    build_nfpf,
+    evidence_bpd,
+    load_nfpf,
+    shared_nfpf,
+    train_nfpf,
+)
 from latentbench.training import Generators, Trainer, fit, load_trained
 
 __all__ = ["KIND", "CNFPFTrainer", "train_cnfpf", "load_cnfpf", "build_cnfpf"]
@@ -91,6 +98,7 @@ class CNFPFTrainer(Trainer):
         resume: bool = False,
         progress: bool = False,
         dataset_checksum: str = "",
+        nfpf_cache: Path | None = None,
     ) -> None:
         cfg.validate()
         self.train, self.val, self.config = train.without_states(), val, cfg
@@ -98,6 +106,9 @@ class CNFPFTrainer(Trainer):
         self.noise_seed = self.data_seed = cfg.seed + 1000
         self.out, self.resume, self.progress = out, resume, progress
         self.dataset_checksum = dataset_checksum
+        self.nfpf_cache = nfpf_cache
+        #: seconds of the NFPF pre-training, and whether it was reused from nfpf_cache
+        self.nfpf_fit_s, self.nfpf_reused = math.nan, False
         self.model: CNFPFModel
 
     def _nfpf(self) -> Any:
@@ -111,13 +122,21 @@ class CNFPFTrainer(Trainer):
                     f"{cfg.init_checkpoint}: NFPF checkpoint was trained on another dataset"
                 )
             return nfpf
+        if self.nfpf_cache is not None:  # a compare: the replicate's nfpf row trains the same
+            model, _, self.nfpf_fit_s, self.nfpf_reused = shared_nfpf(
+                self.train, self.val, cfg.nfpf_config(), self.nfpf_cache, device=str(self.device)
+            )
+            return model
         out = None if self.out is None else Path(self.out)
         path = None if out is None else out.with_name(out.stem + ".nfpf" + out.suffix)
-        return train_nfpf(
+        t0 = time.perf_counter()
+        model = train_nfpf(
             self.train, self.val, cfg.nfpf_config(), out=path, resume=self.resume,
             device=str(self.device), progress=self.progress,
             dataset_checksum=self.dataset_checksum,
         ).model  # fmt: skip
+        self.nfpf_fit_s = time.perf_counter() - t0
+        return model
 
     def build(self, checkpoint: Checkpoint | None) -> None:
         """The model (a resumed run rebuilds it from its checkpoint) and Adam: the new modules at
@@ -200,11 +219,15 @@ def train_cnfpf(
     device: str = "cpu",
     progress: bool = False,
     dataset_checksum: str = "",
+    nfpf_cache: Path | None = None,
 ) -> CNFPFTrainer:
-    """Train a CNFPF model with the shared loop; returns the trainer (`.model`, `.history`)."""
+    """Train a CNFPF model with the shared loop; returns the trainer (`.model`, `.history`).
+
+    `nfpf_cache` (a compare's shared folder) takes the NFPF pre-training from there, or trains
+    it there for the other runs (`latentbench.methods.nfpf.train.shared_nfpf`)."""
     trainer = CNFPFTrainer(
         train, val, cfg, device, out=out, resume=resume, progress=progress,
-        dataset_checksum=dataset_checksum,
+        dataset_checksum=dataset_checksum, nfpf_cache=nfpf_cache,
     )  # fmt: skip
     fit(trainer, out=out, resume=resume, progress=progress, dataset_checksum=dataset_checksum)
     return trainer

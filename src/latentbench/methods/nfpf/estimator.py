@@ -27,7 +27,7 @@ from latentbench.filtering import PFResult, chunked_filter
 from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.methods.nfpf.model import DEQUANT_SEED_OFFSET, FlowOnline, NFPFModel
 from latentbench.methods.nfpf.rao_blackwell import mixture_covariance
-from latentbench.methods.nfpf.train import load_nfpf, train_nfpf
+from latentbench.methods.nfpf.train import load_nfpf, shared_nfpf, train_nfpf
 from latentbench.online import OnlineFilter
 from latentbench.torch_settings import flush_denormal
 
@@ -66,9 +66,8 @@ class NFPFEstimator(Estimator):
         self.model: Any = None  # NFPFModel here, CNFPFModel in the subclass
         self.history: list[dict[str, float]] = []
 
-    #: the config dataclass, its train and load functions (CNFPF sets its own)
+    #: the config dataclass and its load function (CNFPF sets its own)
     config_class: ClassVar[type] = NFPFConfig
-    train_fn: ClassVar[Callable[..., Any]] = staticmethod(train_nfpf)
     load_fn: ClassVar[Callable[..., Any]] = staticmethod(load_nfpf)
     #: (CSV column, history key) of the last epoch's numbers reported in extra_columns
     extra_keys: ClassVar[tuple[tuple[str, str], ...]] = (
@@ -81,10 +80,20 @@ class NFPFEstimator(Estimator):
         return config_from_params(self.config_class, self.hparams, seed=seed)
 
     def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
-        """Train from train windows (images and controls only); val for diagnostics."""
+        """Train from train windows (images and controls only); val for diagnostics. In a
+        compare (`cache_dir` set) the model is shared with the runs that train the same one
+        (CNFPF's pre-training of this replicate)."""
         self.device = torch.device(device)
-        trainer = self.train_fn(train.without_states(), val, self.config(seed), device=device)
-        self.model, self.history = trainer.model, trainer.history
+        train, cfg = train.without_states(), self.config(seed)
+        if self.cache_dir is None:
+            trainer = train_nfpf(train, val, cfg, device=device)
+            self.model, self.history = trainer.model, trainer.history
+            return
+        self.model, ckpt, fit_s, reused = shared_nfpf(
+            train, val, cfg, self.cache_dir, device=device
+        )
+        self.history = list(ckpt.state.get("history", []))
+        self.reused_fit_s = fit_s if reused else 0.0
 
     def load_checkpoint(self, path: Path, *, device: str) -> None:
         """Load a model written by `latentbench train` onto `device` instead of fitting."""

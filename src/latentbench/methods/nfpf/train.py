@@ -41,10 +41,19 @@ from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.methods.nfpf.model import NFPFModel
 from latentbench.methods.nfpf.pretrain import ae_config_of, pretrain_from_ae_kf
 from latentbench.metrics import STATE_NAMES, bits_per_dim, fit_probe, r2_per_dim
+from latentbench.model_cache import shared_checkpoint, split_digest
 from latentbench.models.flow import dequantize
 from latentbench.training import Generators, Trainer, fit, load_trained, seeded
 
-__all__ = ["KIND", "NFPFTrainer", "train_nfpf", "load_nfpf", "build_nfpf", "evidence_bpd"]
+__all__ = [
+    "KIND",
+    "NFPFTrainer",
+    "train_nfpf",
+    "shared_nfpf",
+    "load_nfpf",
+    "build_nfpf",
+    "evidence_bpd",
+]
 
 KIND = "nfpf"
 LOG = logging.getLogger("latentbench.nfpf")
@@ -233,6 +242,30 @@ def train_nfpf(
     trainer.progress = progress
     fit(trainer, out=out, resume=resume, progress=progress, dataset_checksum=dataset_checksum)
     return trainer
+
+
+def shared_nfpf(
+    train: SplitData, val: SplitData, cfg: NFPFConfig, cache_dir: Path, *, device: str = "cpu"
+) -> tuple[NFPFModel, Checkpoint, float, bool]:
+    """`train_nfpf` once per compare: the model of `cfg` on these splits from the compare's
+    shared folder (`latentbench.model_cache`), trained here if no run has trained it yet.
+
+    Returns:
+        (model in eval mode, its checkpoint, the seconds its training took, True if reused).
+    """
+    key = {
+        "config": asdict(cfg),
+        "train": split_digest(train),
+        "val": split_digest(val),
+        "device": str(device),
+    }
+
+    def run(path: Path) -> None:
+        train_nfpf(train, val, cfg, out=path, resume=True, device=device)
+
+    path, fit_s, reused = shared_checkpoint(Path(cache_dir), KIND, key, run)
+    model, ckpt = load_nfpf(path, device)
+    return model, ckpt, fit_s, reused
 
 
 def load_nfpf(path: Path, device: str = "cpu") -> tuple[NFPFModel, Checkpoint]:

@@ -1,0 +1,82 @@
+"""Models shared between the runs of one compare: trained once, loaded by every run needing it.
+
+`compare` gives each local run the folder ``<out>/cache``. A method whose training contains
+another method's (CNFPF pre-trains exactly the NFPF model the ``nfpf`` row of the same
+replicate trains) asks `shared_checkpoint` for it: the first run trains it under a file lock,
+the others wait for that lock and load the finished checkpoint. The key hashes the training
+config with the train split's bytes, the device and torch's thread count, so a reused model is
+the one the run would have trained itself, bit for bit: sharing changes what a run costs,
+never its numbers. The training seconds are kept beside the checkpoint, so that a run which
+reuses a model still reports its full cost (`Estimator.reused_fit_s`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from latentbench.datatypes import SplitData
+from latentbench.io import atomic_write_text
+
+__all__ = ["shared_checkpoint", "split_digest"]
+
+
+def split_digest(split: SplitData) -> str:
+    """sha256 of a split's images, controls and episode lengths (what a training run reads)."""
+    h = hashlib.sha256()
+    for t in (split.images, split.controls, split.lengths):
+        h.update(t.contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """Hold an exclusive lock on `path` (created if missing) for the block; waits for it."""
+    try:
+        import fcntl
+    except ImportError:  # no flock (Windows): runs then may train the same model twice
+        yield
+        return
+    with open(path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def shared_checkpoint(
+    cache_dir: Path, name: str, key: dict[str, Any], train: Callable[[Path], None]
+) -> tuple[Path, float, bool]:
+    """The finished checkpoint for `key`, trained here unless another run already did.
+
+    Arguments:
+        cache_dir: the compare's shared folder. name: file prefix (the method trained).
+        key: JSON-able description of the training (config, data digest, device); torch's
+            thread count is added, since it changes the floats.
+        train: writes the finished checkpoint to the path it is given (resuming a checkpoint
+            left there by a run that died).
+
+    Returns:
+        (checkpoint path, seconds its training took, True if this call reused it).
+    """
+    full = {**key, "torch_threads": torch.get_num_threads()}
+    digest = hashlib.sha256(json.dumps(full, sort_keys=True, default=str).encode()).hexdigest()
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    path = cache_dir / f"{name}-{digest[:16]}.pt"
+    meta = path.with_suffix(".json")  # written last: its presence means the model is finished
+    with _locked(path.with_suffix(".lock")):
+        if meta.exists():
+            return path, float(json.loads(meta.read_text())["fit_s"]), True
+        t0 = time.perf_counter()
+        train(path)
+        fit_s = time.perf_counter() - t0
+        atomic_write_text(meta, json.dumps({"fit_s": fit_s, "key": full}, indent=1, default=str))
+        return path, fit_s, False

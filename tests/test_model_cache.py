@@ -1,0 +1,99 @@
+"""Models shared between the runs of one compare (`latentbench.model_cache`)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from latentbench.model_cache import shared_checkpoint
+
+
+def _trainer(calls: list[Path], seconds: float = 0.0):
+    def train(path: Path) -> None:
+        calls.append(path)
+        time.sleep(seconds)
+        path.write_bytes(b"model")
+
+    return train
+
+
+def test_trains_once_per_key_and_keeps_the_training_time(tmp_path: Path) -> None:
+    calls: list[Path] = []
+    path, fit_s, reused = shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls, 0.05))
+    assert not reused and path.read_bytes() == b"model" and fit_s >= 0.05
+    again, fit_again, reused = shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls))
+    assert reused and again == path and fit_again == fit_s and len(calls) == 1
+    other, _, reused = shared_checkpoint(tmp_path, "m", {"a": 2}, _trainer(calls))
+    assert not reused and other != path and len(calls) == 2
+
+
+def test_a_checkpoint_without_its_record_is_trained_again(tmp_path: Path) -> None:
+    """A run that died mid-training leaves the checkpoint but not its record: the next run
+    trains (resumes) it rather than loading an unfinished model."""
+    calls: list[Path] = []
+    path, _, _ = shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls))
+    path.with_suffix(".json").unlink()
+    _, _, reused = shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls))
+    assert not reused and len(calls) == 2
+
+
+def test_a_second_run_waits_for_the_first_instead_of_training(tmp_path: Path) -> None:
+    calls: list[Path] = []
+    got: list[bool] = []
+
+    def run() -> None:
+        got.append(shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls, 0.3))[2])
+
+    threads = [threading.Thread(target=run) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and sorted(got) == [False, True]
+
+
+@pytest.mark.slow
+def test_cnfpf_reuses_the_nfpf_row_without_changing_a_number(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """In a compare, CNFPF's pre-training is the nfpf row of its replicate (same run seed, same
+    config): it is trained once, and CNFPF's row is the one it gets alone, its fit_s the full
+    cost (the NFPF pre-training's seconds included)."""
+    from latentbench.compare import run_compare
+    from latentbench.presets import PRESETS
+    from latentbench.registry import parse_methods
+
+    quick = PRESETS["quick"]
+    params = {
+        "nfpf": {"particles": 16, "flow_steps": 10},
+        "cnfpf": {
+            "particles": 64, "nfpf_flow_steps": 10, "epochs": 1, "train_particles": 8,
+            "window": 8, "batch": 8, "val_segments": 2, "val_length": 20,
+            "filter_proposal": "codes",
+        },
+    }  # fmt: skip
+    preset = replace(quick, compare=replace(quick.compare, method_params=params))
+
+    def compare(methods: str, out: Path) -> pd.DataFrame:
+        run_compare(
+            data=tiny_dataset, specs=parse_methods(methods), seeds=[0], out=out, preset=preset,
+            progress=False, control_episodes=0,
+        )  # fmt: skip
+        return pd.read_csv(out / "runs.csv").set_index("method")
+
+    both, alone = compare("nfpf,cnfpf", tmp_path / "both"), compare("cnfpf", tmp_path / "alone")
+    assert (both["status"] == "ok").all() and (alone["status"] == "ok").all(), both["reason"]
+    assert both.loc["nfpf", "run_seed"] == both.loc["cnfpf", "run_seed"]
+    records = sorted((tmp_path / "both" / "cache").glob("nfpf-*.json"))
+    assert len(records) == 1  # trained once, by the nfpf row
+    nfpf_s = json.loads(records[0].read_text())["fit_s"]
+    assert both.loc["cnfpf", "cnfpf_nfpf_fit_s"] == pytest.approx(nfpf_s)
+    assert both.loc["cnfpf", "fit_s"] > nfpf_s
+    metrics = ["r2_x", "r2_x_dot", "r2_theta", "r2_theta_dot", "bpd", "state_nll", "cnfpf_val_bpd"]
+    pd.testing.assert_series_equal(both.loc["cnfpf", metrics], alone.loc["cnfpf", metrics])
