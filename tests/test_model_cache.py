@@ -93,7 +93,7 @@ def test_cnfpf_reuses_the_nfpf_row_without_changing_a_number(
     records = sorted((tmp_path / "both" / "cache").glob("nfpf-*.json"))
     assert len(records) == 1  # trained once, by the nfpf row
     nfpf_s = json.loads(records[0].read_text())["fit_s"]
-    assert both.loc["cnfpf", "cnfpf_nfpf_fit_s"] == pytest.approx(nfpf_s)
+    assert both.loc["cnfpf", "cnfpf_nfpf_fit_s"] == pytest.approx(nfpf_s, abs=1e-3)  # CSV: 3 digits
     assert both.loc["cnfpf", "fit_s"] > nfpf_s
     metrics = ["r2_x", "r2_x_dot", "r2_theta", "r2_theta_dot", "bpd", "state_nll", "cnfpf_val_bpd"]
     pd.testing.assert_series_equal(both.loc["cnfpf", metrics], alone.loc["cnfpf", metrics])
