@@ -31,11 +31,15 @@ def test_there_are_committed_results() -> None:
     assert (PUBLISHED / "quick" / "runs.csv").exists()
     std = pd.read_csv(PUBLISHED / "standard" / "runs.csv")
     per_method = std[std["status"] == "ok"].groupby("method")["seed"].apply(set)
-    assert set(per_method.index) >= {"ekf", "pca", "nfpf", "sindy-ae", "cnfpf"}
+    every = {"ekf", "pca", "lgssm", "readout", "ae-kf", "nfpf", "sindy-ae", "cnfpf"}
+    assert set(per_method.index) >= every
     assert all(seeds == {0, 1, 2} for seeds in per_method), per_method
+    assert {"ctrl_steps_mean", "phys_err"} <= set(std.columns)  # control and physics columns
+    for name in ("standard", "quick"):  # the figure the README shows first
+        assert (PUBLISHED / name / "plots" / "r2_brackets.png").is_file()
 
 
-@pytest.mark.parametrize("name", ["standard", "standard-references", "quick"])
+@pytest.mark.parametrize("name", ["standard", "quick"])
 def test_readme_shows_the_committed_tables(name: str) -> None:
     """The README's results tables are the committed summary.md tables, verbatim."""
     readme = (ROOT / "README.md").read_text()
