@@ -21,7 +21,8 @@ import torch
 
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.model import AEKF
-from latentbench.methods.ae_kf.train import load_ae_kf
+from latentbench.methods.ae_kf.train import AEKFTrainer
+from latentbench.training import load_with
 
 
 def _step_time(model: AEKF, x: torch.Tensor, channels_last: bool, steps: int = 5) -> float:
@@ -58,7 +59,7 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     if args.checkpoint:
-        model, _ = load_ae_kf(args.checkpoint)
+        model, _ = load_with(AEKFTrainer, args.checkpoint)
     else:
         model = AEKF(AEKFConfig(), (1, 32, 32))
     model.train()

@@ -18,11 +18,12 @@ import torch
 from torch import Tensor
 
 from latentbench.datatypes import Observations
+from latentbench.dequant import dequantize
 from latentbench.filtering import particle_filter
 from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.methods.nfpf.model import NFPFModel
-from latentbench.methods.nfpf.train import load_nfpf
-from latentbench.models.flow import dequantize
+from latentbench.methods.nfpf.train import NFPFTrainer
+from latentbench.training import load_with
 
 __all__ = ["main"]
 
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     if args.checkpoint is not None:
-        model, _ = load_nfpf(args.checkpoint)
+        model, _ = load_with(NFPFTrainer, args.checkpoint)
     else:
         torch.manual_seed(0)
         model = NFPFModel(NFPFConfig(flow_warmup=0), (1, args.size, args.size))

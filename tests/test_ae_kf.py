@@ -15,16 +15,11 @@ from latentbench.datatypes import SplitData
 from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.estimator import AEKFEstimator
-from latentbench.methods.ae_kf.train import (
-    KFTerms,
-    code_nll,
-    encode_split,
-    fit_code_ssm,
-    init_code_ssm,
-    load_ae_kf,
-    train_ae_kf,
-)
+from latentbench.methods.ae_kf.model import encode_split
+from latentbench.methods.ae_kf.ssm import KFTerms, code_nll, fit_code_ssm, init_code_ssm
+from latentbench.methods.ae_kf.train import AEKFTrainer
 from latentbench.models.broadcast import SpatialBroadcastDecoder
+from latentbench.training import load_with, train_with
 
 DOT_CFG = AEKFConfig(
     enc_width=8, dec_channels=16, dec_layers=2, batch=32, epochs=15, lr=3e-3, em_iters=40
@@ -40,7 +35,8 @@ def dots() -> tuple[SplitData, SplitData, SplitData]:
 def trained(dots, tmp_path_factory):
     torch.set_num_threads(1)
     path = tmp_path_factory.mktemp("aekf") / "ae-kf.pt"
-    trainer = train_ae_kf(
+    trainer = train_with(
+        AEKFTrainer,
         dots[0].without_states(),
         dots[1].without_states(),
         DOT_CFG,
@@ -158,7 +154,7 @@ def test_code_nll_is_the_exact_kalman_likelihood(trained, dots) -> None:
 
 def test_joint_finetuning_raises_the_code_likelihood(dots) -> None:
     cfg = replace(DOT_CFG, epochs=18, finetune_epochs=3, window=8)
-    trainer = train_ae_kf(dots[0].without_states(), dots[1].without_states(), cfg)
+    trainer = train_with(AEKFTrainer, dots[0].without_states(), dots[1].without_states(), cfg)
     joint = [h for h in trainer.history if "kf_nll" in h]
     assert [h["epoch"] for h in joint] == [16, 17, 18]
     assert joint[-1]["kf_nll"] < joint[0]["kf_nll"]
@@ -200,7 +196,7 @@ def test_checkpoint_round_trip(trained, dots) -> None:
     theirs = est.filter(obs, seed=0)
     torch.testing.assert_close(theirs.means, mine.means, rtol=0, atol=0)
     torch.testing.assert_close(theirs.covariances, mine.covariances, rtol=0, atol=0)
-    model, ckpt = load_ae_kf(path)
+    model, ckpt = load_with(AEKFTrainer, path)
     assert model.cfg == DOT_CFG and ckpt.dataset_checksum == "abc"
     assert ckpt.state["em_log_lik"] == trainer.em_history
     assert "A =" in trainer.summary() and "EM: 40 iterations" in trainer.summary()
@@ -217,7 +213,7 @@ def test_bad_input_is_a_usage_error(dots) -> None:
     with pytest.raises(UsageError, match="finetune-epochs"):
         AEKFConfig(epochs=2, finetune_epochs=2).validate()
     with pytest.raises(UsageError, match="fewer than --batch"):
-        train_ae_kf(dots[1], dots[1], replace(DOT_CFG, batch=1000))
+        train_with(AEKFTrainer, dots[1], dots[1], replace(DOT_CFG, batch=1000))
     assert AEKFEstimator().skip({"image_size": 4}) is not None
     assert AEKFEstimator().skip({"image_size": 32}) is None
 

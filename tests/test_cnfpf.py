@@ -14,12 +14,13 @@ from latentbench.estimators.base import Observations
 from latentbench.methods.cnfpf.config import CNFPFConfig
 from latentbench.methods.cnfpf.estimator import CNFPFEstimator
 from latentbench.methods.cnfpf.model import CNFPFModel
-from latentbench.methods.cnfpf.train import load_cnfpf, train_cnfpf
+from latentbench.methods.cnfpf.train import CNFPFTrainer
 from latentbench.methods.nfpf.config import FROM_SCRATCH, NFPFConfig
 from latentbench.methods.nfpf.model import NFPFModel
-from latentbench.methods.nfpf.train import load_nfpf, train_nfpf
+from latentbench.methods.nfpf.train import NFPFTrainer
 from latentbench.models.encoders import FrameEncoder
 from latentbench.models.flow import ImageFlow
+from latentbench.training import load_with, train_with
 
 torch.set_num_threads(1)
 
@@ -121,7 +122,7 @@ def test_image_flow_and_encoder_run_once_per_frame(monkeypatch: pytest.MonkeyPat
 def test_train_writes_a_checkpoint_the_estimator_filters_with(tmp_path: Path) -> None:
     out = tmp_path / "cnfpf.pt"
     cfg = dataclasses.replace(TINY, defensive=0.1)  # the defensive mixture in training
-    trainer = train_cnfpf(
+    trainer = train_with(CNFPFTrainer,
         _split(6, 0), _split(2, 1), cfg, dataset_checksum="abc", out=out, resume=False,
         device="cpu", progress=False,
     )  # fmt: skip
@@ -149,25 +150,25 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path: Path) -> None:
     train, val = _split(6, 0), _split(2, 1)
     kw = dict(dataset_checksum="abc", resume=True, device="cpu", progress=False)
     two = dataclasses.replace(TINY, epochs=2)
-    full = train_cnfpf(train, val, two, out=tmp_path / "a.pt", **kw).model  # type: ignore[arg-type]
-    train_cnfpf(train, val, TINY, out=tmp_path / "b.pt", **kw)  # type: ignore[arg-type]
-    resumed = train_cnfpf(train, val, two, out=tmp_path / "b.pt", **kw).model  # type: ignore[arg-type]
+    full = train_with(CNFPFTrainer, train, val, two, out=tmp_path / "a.pt", **kw).model  # type: ignore[arg-type]
+    train_with(CNFPFTrainer, train, val, TINY, out=tmp_path / "b.pt", **kw)  # type: ignore[arg-type]
+    resumed = train_with(CNFPFTrainer, train, val, two, out=tmp_path / "b.pt", **kw).model  # type: ignore[arg-type]
     for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, msg=k)
-    assert load_cnfpf(tmp_path / "b.pt")[1].state["epoch"] == 2
+    assert load_with(CNFPFTrainer, tmp_path / "b.pt")[1].state["epoch"] == 2
 
 
 def test_freeze_model_learns_only_the_proposal(tmp_path: Path) -> None:
     train, val = _split(6, 0), _split(2, 1)
     kw = dict(dataset_checksum="abc", resume=False, device="cpu", progress=False)
-    train_cnfpf(train, val, TINY, out=tmp_path / "c.pt", **kw)  # type: ignore[arg-type]
+    train_with(CNFPFTrainer, train, val, TINY, out=tmp_path / "c.pt", **kw)  # type: ignore[arg-type]
     cfg = dataclasses.replace(TINY, freeze_model=True, epochs=2)
     cfg = dataclasses.replace(cfg, init_checkpoint=str(tmp_path / "c.nfpf.pt"))
-    tuned = train_cnfpf(train, val, cfg, out=None, **kw).model  # type: ignore[arg-type]
-    nfpf_before = load_nfpf(tmp_path / "c.nfpf.pt")[0].state_dict()
+    tuned = train_with(CNFPFTrainer, train, val, cfg, out=None, **kw).model  # type: ignore[arg-type]
+    nfpf_before = load_with(NFPFTrainer, tmp_path / "c.nfpf.pt")[0].state_dict()
     for k, v in tuned.nfpf.state_dict().items():
         assert torch.equal(v, nfpf_before[k]), k
-    fresh = CNFPFModel(cfg, load_nfpf(tmp_path / "c.nfpf.pt")[0])
+    fresh = CNFPFModel(cfg, load_with(NFPFTrainer, tmp_path / "c.nfpf.pt")[0])
     pairs = zip(tuned.proposal.parameters(), fresh.proposal.parameters(), strict=True)
     assert any(not torch.equal(a, b) for a, b in pairs)
 
@@ -193,19 +194,19 @@ def test_nan_step_is_skipped_and_repeated_nans_stop_the_run(
     train, val = _split(6, 0), _split(2, 1)
     kw = dict(dataset_checksum="", out=None, resume=False, device="cpu", progress=False)
     init = tmp_path / "n.pt"
-    train_nfpf(train, val, TINY.nfpf_config(), out=init)
+    train_with(NFPFTrainer, train, val, TINY.nfpf_config(), out=init)
     _nan_after(monkeypatch, 1)
     cfg = dataclasses.replace(TINY, epochs=2)
     cfg = dataclasses.replace(cfg, init_checkpoint=str(init))
     with pytest.warns(RuntimeWarning, match="non-finite loss or gradient, step skipped"):
-        trainer = train_cnfpf(train, val, cfg, **kw)  # type: ignore[arg-type]
+        trainer = train_with(CNFPFTrainer, train, val, cfg, **kw)  # type: ignore[arg-type]
     skipped = sum(int(r["skipped"]) for r in trainer.history)
     assert skipped >= 2 and trainer.history[0]["loss"] == trainer.history[0]["loss"]  # not NaN
     assert all(torch.isfinite(p).all() for p in trainer.model.parameters())
     _nan_after(monkeypatch, 0)
     cfg = dataclasses.replace(TINY, max_bad_steps=3, epochs=5, init_checkpoint=str(init))
     with pytest.warns(RuntimeWarning), pytest.raises(WorkError, match="3 consecutive"):
-        train_cnfpf(train, val, cfg, **kw)  # type: ignore[arg-type]
+        train_with(CNFPFTrainer, train, val, cfg, **kw)  # type: ignore[arg-type]
 
 
 def test_estimator_params_map_to_the_config() -> None:
@@ -238,7 +239,7 @@ def test_every_tensor_of_a_training_step_is_on_the_configured_device(
 
     train, val = _split(6, 0), _split(2, 1)
     init = tmp_path / "n.pt"
-    train_nfpf(train, val, TINY.nfpf_config(), out=init)
+    train_with(NFPFTrainer, train, val, TINY.nfpf_config(), out=init)
     seen: set[str] = set()
     generators: set[str] = set()
 
@@ -262,6 +263,6 @@ def test_every_tensor_of_a_training_step_is_on_the_configured_device(
         TINY, init_checkpoint=str(init), freeze_model=objective == "inclusive",
         objective=objective, defensive=0.1,
     )  # fmt: skip
-    trainer = train_cnfpf(train, val, cfg, device=device)
+    trainer = train_with(CNFPFTrainer, train, val, cfg, device=device)
     assert trainer.history[-1]["skipped"] < trainer.steps_per_epoch()  # steps were taken
     assert seen == {device} and generators == {device}, (seen, generators)

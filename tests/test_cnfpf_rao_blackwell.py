@@ -13,9 +13,9 @@ import torch
 from torch import nn
 
 from latentbench.filtering import particle_filter
+from latentbench.methods.cnfpf.proposal import FlowProposal
 from latentbench.methods.cnfpf.rao_blackwell import RBFlowInitialProposal, RBFlowProposal
 from latentbench.methods.nfpf.rao_blackwell import PositionKalman, RBInitial, RBTransition
-from latentbench.models.proposal import FlowProposal
 from test_nfpf_rao_blackwell import N_STEPS, N_TRAJ, _errors, _log_lik, make_system
 
 SCALE = 0.05  # size of the random flow parameters
@@ -98,7 +98,7 @@ def test_dropping_the_log_det_biases_the_evidence(
     system: dict, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The check above can fail: with log q missing the flow's log-det the evidence is off."""
-    from latentbench.models.proposal import ConditionalVectorFlow
+    from latentbench.methods.cnfpf.proposal import ConditionalVectorFlow
 
     forward = ConditionalVectorFlow.forward
 

@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from latentbench.models.flow import ImageFlow, dequantize
+from latentbench.dequant import dequantize
+from latentbench.models.flow import ImageFlow
 
 
 def _flow(prescale: str, shape: tuple[int, int, int] = (1, 4, 4), levels: int = 2) -> ImageFlow:

@@ -11,10 +11,10 @@ import torch
 
 from latentbench import kalman as K
 from latentbench.data import SplitData, load_dataset
+from latentbench.dequant import dequantize
 from latentbench.errors import UsageError, WorkError
 from latentbench.estimators.base import Observations
 from latentbench.estimators.lgssm import LGSSMEstimator
-from latentbench.models.flow import dequantize
 
 SIDE = 8  # 8 x 8 = 64 pixels
 DT = 0.1

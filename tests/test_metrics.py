@@ -376,48 +376,6 @@ def test_bits_per_dim_rejects_bad_input() -> None:
 # -------------------------------------------------------------------------------------- dynamics
 
 
-def test_spectral_radius_of_scaled_rotation() -> None:
-    angle = 0.3
-    rot = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
-    assert M.spectral_radius(0.5 * rot) == pytest.approx(0.5, rel=1e-14)
-    assert M.spectral_radius(np.diag([0.2, -1.5, 1.1])) == pytest.approx(1.5, rel=1e-15)
-    with pytest.raises(UsageError, match="square"):
-        M.spectral_radius(np.zeros((2, 3)))
-
-
-def test_controllability_rank_uncontrollable_and_chain() -> None:
-    a = np.diag([0.5, 0.9, 1.2])
-    b = np.array([[1.0], [1.0], [0.0]])  # third mode never excited
-    assert M.controllability_rank(a, b) == 2
-    assert M.controllability_rank(np.diag([0.5, 0.5, 0.9]), np.ones(3)) == 2  # repeated mode
-    chain = np.diag(np.ones(3), k=1)  # x1 <- x2 <- x3 <- x4 <- u
-    assert M.controllability_rank(chain, np.array([0.0, 0.0, 0.0, 1.0])) == 4
-    assert M.controllability_rank(a, np.zeros((3, 2))) == 0
-
-
-def test_controllability_rank_of_strongly_scaled_system() -> None:
-    # Large eigenvalues make A^k B grow by 1e12; column normalization keeps the rank exact.
-    a = np.diag([1e3, 2e3, 3e3, 4e3, 5e3])
-    assert M.controllability_rank(a, np.ones((5, 1))) == 5
-    # The CartPole-like pair: double integrator plus an unstable mode, one input.
-    dt = 0.02
-    a2 = np.array([[1, dt, 0, 0], [0, 1, -0.01, 0], [0, 0, 1, dt], [0, 0, 0.3, 1]], dtype=float)
-    b2 = np.array([0.0, 0.2, 0.0, -0.3])
-    assert M.controllability_rank(a2, b2) == 4
-
-
-def test_controllability_rank_tolerance_and_float32() -> None:
-    a = np.diag([0.5, 0.9])
-    b = np.array([[1.0], [1e-9]])  # second mode barely excited
-    assert M.controllability_rank(a, b) == 2  # float64 eps: counted
-    assert M.controllability_rank(a, b, tol=1e-6) == 1
-    assert M.controllability_rank(a.astype(np.float32), b.astype(np.float32)) == 1
-    with pytest.raises(UsageError, match="tol"):
-        M.controllability_rank(a, b, tol=2.0)
-    with pytest.raises(UsageError, match="b has shape"):
-        M.controllability_rank(a, np.ones((3, 1)))
-
-
 # ----------------------------------------------------------------------------------------- masks
 
 
@@ -435,43 +393,3 @@ def test_burn_in_mask_counts() -> None:
 
 
 # ------------------------------------------------------------------------- physics recovery
-
-
-def _true_dynamics() -> tuple[np.ndarray, np.ndarray]:
-    from latentbench.envs.cartpole import PARAMS, linearize_upright
-
-    a, b_force = linearize_upright()
-    return a, b_force * PARAMS.force_mag
-
-
-@pytest.mark.parametrize("d", [4, 6])
-def test_physics_error_is_zero_for_the_true_dynamics_in_other_coordinates(d: int) -> None:
-    """z = M s (+ offset), s = W z + b with W = M^+: the true (A, B) written in z coordinates
-    reads back exactly through the probe, whatever the (injective) change of coordinates."""
-    from latentbench.envs.cartpole import PARAMS
-
-    rng = np.random.default_rng(d)
-    a, b = _true_dynamics()
-    m = rng.normal(size=(d, 4))  # injective: rank 4
-    w = np.linalg.pinv(m)  # (4, d), W M = I
-    a_z, b_z = m @ a @ w, m @ b
-    probe = M.Probe(np.vstack([w.T, rng.normal(size=(1, 4))]))  # linear part (d, 4) = W^T
-    learned = M.physics_coefficients(a_z, b_z, probe.linear, PARAMS.tau)
-    true = M.true_physics()
-    assert M.physics_error(learned, true) < 1e-9
-    assert true["phys_xacc_theta"] == pytest.approx(-0.717, abs=1e-3)
-    assert true["phys_thacc_theta"] == pytest.approx(15.78, abs=1e-2)
-    assert true["phys_xacc_u"] == pytest.approx(9.756, abs=1e-3)
-    assert true["phys_thacc_u"] == pytest.approx(-14.63, abs=1e-2)
-
-
-def test_physics_error_is_large_for_random_dynamics() -> None:
-    from latentbench.envs.cartpole import PARAMS
-
-    rng = np.random.default_rng(0)
-    probe_linear = rng.normal(size=(4, 4))
-    a, b = np.eye(4) + 0.05 * rng.normal(size=(4, 4)), 0.1 * rng.normal(size=(4, 1))
-    learned = M.physics_coefficients(a, b, probe_linear, PARAMS.tau)
-    assert M.physics_error(learned, M.true_physics()) > 0.5
-    with pytest.raises(UsageError):
-        M.physics_coefficients(np.eye(3), np.ones((3, 1)), probe_linear, PARAMS.tau)

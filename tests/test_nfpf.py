@@ -10,13 +10,14 @@ import torch
 
 from latentbench.checkpoint import load_checkpoint, save_checkpoint
 from latentbench.data import SplitData
+from latentbench.dequant import dequantize
 from latentbench.errors import UsageError, WorkError
 from latentbench.estimators.base import Observations
 from latentbench.methods.nfpf.config import FROM_SCRATCH, NFPFConfig
 from latentbench.methods.nfpf.estimator import NFPFEstimator
-from latentbench.methods.nfpf.model import DEQUANT_SEED_OFFSET, NFPFModel
-from latentbench.methods.nfpf.train import NFPFTrainer, evidence_bpd, load_nfpf, train_nfpf
-from latentbench.models.flow import dequantize
+from latentbench.methods.nfpf.model import DEQUANT_SEED_OFFSET, NFPFModel, evidence_bpd
+from latentbench.methods.nfpf.train import NFPFTrainer
+from latentbench.training import load_with, train_with
 
 # the from-scratch recipe, trained on the PF bound (the staged default: test_nfpf_pretrain.py)
 TINY = dataclasses.replace(
@@ -68,7 +69,7 @@ def _split(episodes: int, seed: int, length: int = 40) -> SplitData:
 @pytest.fixture(scope="module")
 def trainer() -> NFPFTrainer:
     torch.set_num_threads(1)
-    return train_nfpf(_split(8, 0), _split(2, 1), TINY, dataset_checksum="x")
+    return train_with(NFPFTrainer, _split(8, 0), _split(2, 1), TINY, dataset_checksum="x")
 
 
 @pytest.fixture(scope="module")
@@ -163,7 +164,7 @@ def test_nan_loss_step_is_skipped_with_a_warning(monkeypatch: pytest.MonkeyPatch
     _nan_after(monkeypatch, 2)
     cfg = dataclasses.replace(TINY, epochs=1)
     with pytest.warns(RuntimeWarning, match="non-finite loss or gradient, step skipped"):
-        trainer = train_nfpf(_split(8, 0), _split(2, 1), cfg)
+        trainer = train_with(NFPFTrainer, _split(8, 0), _split(2, 1), cfg)
     assert trainer.history[0]["skipped"] == 2
     assert all(torch.isfinite(p).all() for p in trainer.model.parameters())
 
@@ -172,19 +173,20 @@ def test_repeated_nan_loss_stops_the_run(monkeypatch: pytest.MonkeyPatch) -> Non
     _nan_after(monkeypatch, 10**6)
     cfg = dataclasses.replace(TINY, epochs=1, max_bad_steps=3)
     with pytest.warns(RuntimeWarning), pytest.raises(WorkError, match="3 consecutive"):
-        train_nfpf(_split(8, 0), _split(2, 1), cfg)
+        train_with(NFPFTrainer, _split(8, 0), _split(2, 1), cfg)
 
 
 def test_checkpoint_resume_and_load(tmp_path: Path) -> None:
     path = tmp_path / "nfpf.pt"
     train, val = _split(8, 0), _split(2, 1)
     one = dataclasses.replace(TINY, epochs=1)
-    train_nfpf(train, val, one, out=path, dataset_checksum="abc")
+    train_with(NFPFTrainer, train, val, one, out=path, dataset_checksum="abc")
     two = dataclasses.replace(TINY, epochs=2)
     with pytest.raises(UsageError, match="cannot resume"):
-        train_nfpf(train, val, two, out=path, resume=True, dataset_checksum="other")
+        train_with(NFPFTrainer, train, val, two, out=path, resume=True, dataset_checksum="other")
     with pytest.raises(UsageError, match="cannot resume"):
-        train_nfpf(
+        train_with(
+            NFPFTrainer,
             train,
             val,
             dataclasses.replace(two, lr=0.5),
@@ -192,8 +194,10 @@ def test_checkpoint_resume_and_load(tmp_path: Path) -> None:
             resume=True,
             dataset_checksum="abc",
         )
-    resumed = train_nfpf(train, val, two, out=path, resume=True, dataset_checksum="abc")
-    full = train_nfpf(train, val, two, dataset_checksum="abc")
+    resumed = train_with(
+        NFPFTrainer, train, val, two, out=path, resume=True, dataset_checksum="abc"
+    )
+    full = train_with(NFPFTrainer, train, val, two, dataset_checksum="abc")
     hist_r, hist_f = resumed.history, full.history
     assert len(hist_r) == 2
     assert hist_r[1]["loss"] == pytest.approx(hist_f[1]["loss"], rel=1e-4)
@@ -208,15 +212,17 @@ def test_checkpoint_resume_and_load(tmp_path: Path) -> None:
 def test_checkpoint_of_another_config_version_is_refused(tmp_path: Path) -> None:
     """A stored config without a field (an older version) must not be filled with defaults."""
     path = tmp_path / "nfpf.pt"
-    train_nfpf(_split(8, 0), _split(2, 1), dataclasses.replace(TINY, epochs=1), out=path)
-    load_nfpf(path)  # the untouched checkpoint loads
+    train_with(
+        NFPFTrainer, _split(8, 0), _split(2, 1), dataclasses.replace(TINY, epochs=1), out=path
+    )
+    load_with(NFPFTrainer, path)  # the untouched checkpoint loads
     ckpt = load_checkpoint(path)
     old = dict(
         ckpt.config, method={k: v for k, v in ckpt.config["method"].items() if k != "levels"}
     )
     save_checkpoint(path, kind=ckpt.kind, tensors=ckpt.tensors, config=old, state=ckpt.state)
     with pytest.raises(UsageError, match="lacks levels; it was written by another latentbench"):
-        load_nfpf(path)
+        load_with(NFPFTrainer, path)
     new = dict(ckpt.config, method=dict(ckpt.config["method"], future_width=8))
     save_checkpoint(path, kind=ckpt.kind, tensors=ckpt.tensors, config=new, state=ckpt.state)
     with pytest.raises(UsageError, match="has unknown future_width"):

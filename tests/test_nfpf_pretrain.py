@@ -12,13 +12,15 @@ import torch
 from conftest import dot_split
 from latentbench import kalman
 from latentbench.datatypes import Observations
+from latentbench.dequant import dequantize
 from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
-from latentbench.methods.ae_kf.train import encode_split, load_ae_kf, train_ae_kf
+from latentbench.methods.ae_kf.model import encode_split
+from latentbench.methods.ae_kf.train import AEKFTrainer
 from latentbench.methods.nfpf.config import FROM_SCRATCH, NFPFConfig
 from latentbench.methods.nfpf.model import NFPFModel
-from latentbench.methods.nfpf.train import load_nfpf, train_nfpf
-from latentbench.models.flow import dequantize
+from latentbench.methods.nfpf.train import NFPFTrainer
+from latentbench.training import load_with, train_with
 
 AE_CFG = AEKFConfig(
     enc_width=8, dec_channels=16, dec_layers=2, batch=32, epochs=6, lr=3e-3, em_iters=20
@@ -54,7 +56,7 @@ def dots():
 def ae_path(dots, tmp_path_factory):
     torch.set_num_threads(1)
     path = tmp_path_factory.mktemp("pre") / "ae.pt"
-    train_ae_kf(dots[0].without_states(), dots[1].without_states(), AE_CFG, out=path)
+    train_with(AEKFTrainer, dots[0].without_states(), dots[1].without_states(), AE_CFG, out=path)
     return path
 
 
@@ -62,7 +64,7 @@ def ae_path(dots, tmp_path_factory):
 def pretrained(dots, ae_path, tmp_path_factory):
     out = tmp_path_factory.mktemp("pre") / "nfpf.pt"
     cfg = replace(CFG, ae_checkpoint=str(ae_path))
-    return train_nfpf(dots[0].without_states(), dots[1], cfg, out=out), out
+    return train_with(NFPFTrainer, dots[0].without_states(), dots[1], cfg, out=out), out
 
 
 def test_dynamics_are_the_code_model_in_rotated_coordinates(pretrained, dots, ae_path) -> None:
@@ -70,7 +72,7 @@ def test_dynamics_are_the_code_model_in_rotated_coordinates(pretrained, dots, ae
     prediction, its code map gives the same codes, and its Q is diagonal with Q's eigenvalues."""
     trainer, _ = pretrained
     model = trainer.model
-    ae, _ = load_ae_kf(ae_path)
+    ae, _ = load_with(AEKFTrainer, ae_path)
     params = ae.lgssm()
     codes = encode_split(ae, dots[0])[:3]
     lengths = np.array([len(a) for a in codes])
@@ -141,7 +143,7 @@ def test_laplace_refinement_finds_the_likelihood_mode() -> None:
     with torch.no_grad():
         p_true = torch.randn(5, 2)
         z = mu(p_true)  # a noise-free flow output at p_true
-        mode, cov = model._laplace(z, p_true + 0.05 * torch.randn(5, 2))
+        mode, cov = model.laplace(z, p_true + 0.05 * torch.randn(5, 2))
     torch.testing.assert_close(mode, p_true, atol=1e-3, rtol=0)
     jac = torch.func.vmap(torch.func.jacrev(lambda q: mu(q[None])[0]))(p_true)  # (5, D, 2)
     sigma = model.flow.base.sigma().detach()
@@ -166,7 +168,7 @@ def test_mu_phi_regression_explains_the_frames(pretrained, dots) -> None:
 def test_checkpoint_round_trip(pretrained, dots) -> None:
     """The checkpoint rebuilds the codes proposal's autoencoder: the same evidence."""
     trainer, path = pretrained
-    loaded, _ = load_nfpf(path)
+    loaded, _ = load_with(NFPFTrainer, path)
     obs = dots[1].segments(20)
     out = []
     for model in (trainer.model.eval(), loaded):
@@ -181,7 +183,7 @@ def test_position_noise_is_the_scatter_of_the_modes(dots, ae_path, tmp_path) -> 
     """position_noise=modes: S is positive definite and small against the positions' spread;
     the codes proposal's R_t is the Laplace covariance plus S; S survives the checkpoint."""
     cfg = replace(CFG, ae_checkpoint=str(ae_path), laplace_steps=3, position_noise="modes")
-    trainer = train_nfpf(dots[0].without_states(), dots[1], cfg, out=tmp_path / "m.pt")
+    trainer = train_with(NFPFTrainer, dots[0].without_states(), dots[1], cfg, out=tmp_path / "m.pt")
     base = trainer.model.flow.base
     s = base.position_cov().detach()
     assert torch.linalg.eigvalsh(s).min() > 0
@@ -190,12 +192,12 @@ def test_position_noise_is_the_scatter_of_the_modes(dots, ae_path, tmp_path) -> 
         model = trainer.model.eval()
         feats = model.code_features(y[None])[0]  # (F, p + p * p)
         z, _ = model.flow.encode(y)
-        mode, cov = model._laplace(z, model.ae.encode(y[None])[0])
+        mode, cov = model.laplace(z, model.ae.encode(y[None])[0])
         spread = mode.var(0)
     torch.testing.assert_close(feats[:, :2], mode)
     torch.testing.assert_close(feats[:, 2:].unflatten(-1, (2, 2)), cov + s)
     assert bool((s.diagonal() < 0.25 * spread).all()), (s, spread)
-    loaded, _ = load_nfpf(tmp_path / "m.pt")
+    loaded, _ = load_with(NFPFTrainer, tmp_path / "m.pt")
     torch.testing.assert_close(loaded.flow.base.position_cov(), s)
 
 
@@ -225,7 +227,7 @@ def rb_estimator(dots, ae_path, tmp_path_factory):
         q_min=1e-3,
     )
     out = tmp_path_factory.mktemp("rb") / "m.pt"
-    trainer = train_nfpf(dots[0].without_states(), dots[1], cfg, out=out)
+    trainer = train_with(NFPFTrainer, dots[0].without_states(), dots[1], cfg, out=out)
     est = NFPFEstimator(particles=64)  # auto: the codes proposal, Rao-Blackwellized
     est.load_checkpoint(out, device="cpu")
     est.checkpoint_path = out  # for the CNFPF tests below
@@ -302,7 +304,7 @@ def rb_cnfpf(rb_estimator, dots, tmp_path_factory):
     """CNFPF on the staged model: frozen, the inclusive-KL objective, the codes in the
     proposal's context, Rao-Blackwellized (auto); one short epoch."""
     from latentbench.methods.cnfpf.config import CNFPFConfig
-    from latentbench.methods.cnfpf.train import train_cnfpf
+    from latentbench.methods.cnfpf.train import CNFPFTrainer
 
     _, est = rb_estimator
     init = est.checkpoint_path
@@ -312,7 +314,7 @@ def rb_cnfpf(rb_estimator, dots, tmp_path_factory):
         flow_layers=2, flow_hidden=16, val_length=20, val_segments=2,
     )  # fmt: skip
     out = tmp_path_factory.mktemp("cn") / "cnfpf.pt"
-    return train_cnfpf(dots[0].without_states(), dots[1], cfg, out=out), out, init
+    return train_with(CNFPFTrainer, dots[0].without_states(), dots[1], cfg, out=out), out, init
 
 
 def test_cnfpf_on_the_staged_model_filters_rao_blackwellized(rb_cnfpf, dots) -> None:
@@ -327,7 +329,7 @@ def test_cnfpf_on_the_staged_model_filters_rao_blackwellized(rb_cnfpf, dots) -> 
     model = trainer.model
     k = model.nfpf.position_kalman().W.shape[0]
     assert model.rao_blackwell and model.proposal.step_flow.layers[0].mask.shape == (k,)
-    before = load_nfpf(init)[0].state_dict()
+    before = load_with(NFPFTrainer, init)[0].state_dict()
     for name, value in model.nfpf.state_dict().items():
         assert torch.equal(value, before[name]), name
     obs = dots[1].segments(20).without_states()

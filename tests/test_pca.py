@@ -12,7 +12,7 @@ from latentbench.data import SplitData
 from latentbench.errors import UsageError, WorkError
 from latentbench.estimators import pca
 from latentbench.estimators.base import Observations
-from latentbench.estimators.pca import PCAEstimator, fit_linear_dynamics, randomized_pca
+from latentbench.estimators.pca import PCAEstimator, fit_linear_dynamics
 
 A_TRUE = np.array([[0.95, 0.10, 0.00], [-0.10, 0.95, 0.00], [0.00, 0.05, 0.90]])
 B_TRUE = np.array([[0.05], [0.00], [0.08]])
@@ -94,22 +94,6 @@ def test_pca_recovers_a_linear_latent(synthetic, fitted) -> None:
     r2 = _r2_after_affine_probe(means.numpy(), z)
     assert (r2 > 0.999).all(), r2
     assert 0.999 < fitted.extra_columns()["pca_explained_var"] <= 1.0
-
-
-def test_randomized_pca_matches_exact_svd() -> None:
-    gen = torch.Generator().manual_seed(0)
-    u, _ = torch.linalg.qr(torch.randn(3000, 40, generator=gen))
-    v, _ = torch.linalg.qr(torch.randn(200, 40, generator=gen))
-    x = (u * torch.logspace(1, -2, 40)) @ v.T + 0.3
-    mean = pca.column_mean(lambda s: x[s], 3000)
-    np.testing.assert_allclose(mean.numpy(), x.mean(0).numpy(), atol=1e-6)
-    xc = x - mean
-    basis, var, total = randomized_pca(lambda s: xc[s], 3000, 8, generator=gen)
-    _, sing, vh = torch.linalg.svd(xc.double(), full_matrices=False)
-    overlap = (basis.double().T @ vh[:8].T).abs()
-    np.testing.assert_allclose(overlap.numpy(), np.eye(8), atol=1e-4)
-    np.testing.assert_allclose(var.numpy(), (sing[:8] ** 2 / 3000).numpy(), rtol=1e-4)
-    assert total == pytest.approx(float((sing**2).sum()) / 3000, rel=1e-6)
 
 
 def test_dynamics_fit_recovers_known_a_and_b() -> None:

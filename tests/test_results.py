@@ -83,7 +83,7 @@ PARTICLES = ROOT / "results" / "particles"
 def test_the_particle_sweep_is_published_whole() -> None:
     """results/particles/ (`make particles`): every proposal at 10-1000 particles with 5 filter
     seeds; its summary is what `summarize` gives from the two CSVs; the README shows its table."""
-    from latentbench.particle_sweep import summarize, write_summary_md
+    from latentbench.studies.particles import summarize, write_summary_md
 
     runs = pd.read_csv(PARTICLES / "runs.csv")
     evidence = pd.read_csv(PARTICLES / "log_evidence.csv")

@@ -14,7 +14,8 @@ from latentbench.datatypes import SplitData
 from latentbench.errors import UsageError
 from latentbench.methods.sindy_ae.config import SindyAEConfig
 from latentbench.methods.sindy_ae.estimator import SindyAEEstimator
-from latentbench.methods.sindy_ae.train import load_sindy_ae, train_sindy_ae
+from latentbench.methods.sindy_ae.train import SindyAETrainer
+from latentbench.training import load_with, train_with
 
 SPRING, DAMPING, GAIN = -0.06, -0.1, 0.03  # per step^2 (dt = 1 step)
 
@@ -71,8 +72,8 @@ def dots() -> tuple[SplitData, SplitData, SplitData]:
 def trained(dots, tmp_path_factory):
     torch.set_num_threads(1)
     path = tmp_path_factory.mktemp("sindy") / "sindy-ae.pt"
-    trainer = train_sindy_ae(
-        dots[0].without_states(), dots[1], DOT_CFG, out=path, dataset_checksum="abc"
+    trainer = train_with(
+        SindyAETrainer, dots[0].without_states(), dots[1], DOT_CFG, out=path, dataset_checksum="abc"
     )
     return trainer, path
 
@@ -126,7 +127,7 @@ def test_kalman_latent_recovers_position_and_velocity(trained, dots) -> None:
 
 def test_checkpoint_round_trip_and_joint_finetuning(trained, dots, tmp_path) -> None:
     trainer, path = trained
-    model, ckpt = load_sindy_ae(path)
+    model, ckpt = load_with(SindyAETrainer, path)
     assert ckpt.kind == "sindy-ae" and ckpt.dataset_checksum == "abc"
     assert model.equations() == trainer.model.equations()
     torch.testing.assert_close(model.mask, trainer.model.mask, rtol=0, atol=0)
@@ -137,7 +138,7 @@ def test_checkpoint_round_trip_and_joint_finetuning(trained, dots, tmp_path) -> 
     torch.testing.assert_close(est_b.filter(obs, seed=0).means, est_a.filter(obs, seed=0).means)
     # the joint epochs score windows with the sparse model's Kalman likelihood
     cfg = replace(DOT_CFG, epochs=3, finetune_epochs=1, window=8, em_iters=5)
-    joint = train_sindy_ae(dots[0].without_states(), dots[1].without_states(), cfg)
+    joint = train_with(SindyAETrainer, dots[0].without_states(), dots[1].without_states(), cfg)
     assert "kf_nll" in joint.history[-1] and joint.model.ssm_fitted
 
 

@@ -133,7 +133,7 @@ def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path
         [sys.executable, "-m", "latentbench", "particles", *args], capture_output=True, text=True
     )
     assert again.returncode == 2 and "--force" in again.stderr and "Traceback" not in again.stderr
-    from latentbench.particle_sweep import SweepSettings, run_sweep
+    from latentbench.studies.particles import SweepSettings, run_sweep
 
     settings = SweepSettings(counts=(4, 8), filter_seeds=2, eval_length=50, probe_segments=40)
     one = tmp_path / "sweep1"

@@ -172,7 +172,7 @@ def list_cmd() -> None:
     from latentbench.registry import available, get_class
 
     table = Table("method", "parameters (default)", "description", show_lines=True)
-    for name, path in available().items():
+    for name, rec in available().items():
         try:
             cls = get_class(name)
         except UsageError as exc:
@@ -180,7 +180,7 @@ def list_cmd() -> None:
             continue
         params = "\n".join(f"{k}={s.default!r}  {s.help}" for k, s in cls.params.items())
         note = " (sees true states: oracle)" if cls.needs_states or cls.needs_train_states else ""
-        table.add_row(name, params or "-", (cls.description or path) + note)
+        table.add_row(name, params or "-", (cls.description or rec.estimator) + note)
     console.print(table)
     ptable = Table("preset", "description", "episodes", "max steps", "image", "eval length")
     for p in PRESETS.values():
@@ -400,8 +400,8 @@ def particles(
     summary.csv, summary.md and particles.png."""
     from latentbench.backends import threads_per_job
     from latentbench.defaults import ensure_dataset
-    from latentbench.particle_sweep import SweepSettings, run_sweep
     from latentbench.presets import get_preset
+    from latentbench.studies.particles import SweepSettings, run_sweep
 
     p = get_preset(preset)
     check_device(device)

@@ -1,4 +1,4 @@
-"""Scoring functions used by the harness (DESIGN.md section 5); estimators never call them.
+"""Scoring functions used by the harness (docs/design.md section 5); estimators never call them.
 
 Every function is pure: numpy arrays in, numpy arrays or floats out, float64 inside. Bad input
 (wrong shapes, NaN or inf where a finite number is needed, impossible options) raises
@@ -21,6 +21,7 @@ from statistics import NormalDist
 
 import numpy as np
 
+from latentbench.arrays import check_array
 from latentbench.envs.cartpole import STATE_NAMES
 from latentbench.errors import UsageError
 
@@ -38,8 +39,6 @@ __all__ = [
     "coverage_particles",
     "bits_per_dim",
     "kstep_rmse",
-    "spectral_radius",
-    "controllability_rank",
     "burn_in_mask",
 ]
 
@@ -52,25 +51,10 @@ _CHUNK_ELEMENTS = 1 << 22
 # ----------------------------------------------------------------------------- validation helpers
 
 
-def _array(name: str, x: object, ndim: int, *, finite: bool = True) -> np.ndarray:
-    """Return `x` as a float64 array with `ndim` axes, or raise UsageError naming `name`."""
-    if x is None:
-        raise UsageError(f"{name} is None; expected an array with {ndim} axes")
-    try:
-        arr = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise UsageError(f"{name} is not a numeric array ({exc})") from None
-    if arr.ndim != ndim:
-        raise UsageError(f"{name} has shape {arr.shape}; expected {ndim} axes")
-    if finite and not np.all(np.isfinite(arr)):
-        raise UsageError(f"{name} contains NaN or inf")
-    return arr
-
-
 def _same_shape(pred: object, true: object) -> tuple[np.ndarray, np.ndarray]:
     """Validate a (n, S) prediction against (n, S) true values; n >= 1."""
-    p = _array("pred", pred, 2)
-    t = _array("true", true, 2)
+    p = check_array("pred", pred, 2)
+    t = check_array("true", true, 2)
     if p.shape != t.shape:
         raise UsageError(f"pred has shape {p.shape} but true has shape {t.shape}")
     if t.shape[0] < 1:
@@ -99,7 +83,7 @@ def _gaussian_inputs(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Validate mean (n, S), cov (n, S, S) and true (n, S); return them symmetrized, float64."""
     m, t = _same_shape(mean, true)
-    c = _array("cov", cov, 3)
+    c = check_array("cov", cov, 3)
     n, s = t.shape
     if c.shape != (n, s, s):
         raise UsageError(f"cov has shape {c.shape}; expected {(n, s, s)}")
@@ -115,8 +99,8 @@ def _normalized_weights(particles: object, log_weights: object) -> tuple[np.ndar
     Log weights need not be normalized; -inf (zero weight) is allowed, but each sample needs at
     least one finite log weight, and NaN or +inf is rejected.
     """
-    p = _array("particles", particles, 3)
-    lw = _array("log_weights", log_weights, 2, finite=False)
+    p = check_array("particles", particles, 3)
+    lw = check_array("log_weights", log_weights, 2, finite=False)
     if lw.shape != p.shape[:2]:
         raise UsageError(f"log_weights has shape {lw.shape}; expected {p.shape[:2]}")
     if p.shape[0] < 1 or p.shape[1] < 1:
@@ -223,8 +207,8 @@ def fit_probe(z: np.ndarray, states: np.ndarray, *, ridge: float = 1e-6) -> Prob
     Returns:
         The fitted `Probe`, weight (d + 1, S).
     """
-    x = _array("z", z, 2)
-    y = _array("states", states, 2)
+    x = check_array("z", z, 2)
+    y = check_array("states", states, 2)
     n, d = x.shape
     if y.shape[0] != n:
         raise UsageError(f"z has {n} rows but states has {y.shape[0]}")
@@ -316,7 +300,7 @@ def kstep_rmse(pred: np.ndarray, true: np.ndarray, *, var: np.ndarray | None = N
     p, t = _same_shape(pred, true)
     v = None
     if var is not None:
-        v = _array("var", var, 1)
+        v = check_array("var", var, 1)
         if v.shape != (t.shape[1],) or np.any(v <= 0):
             raise UsageError(f"var must be {t.shape[1]} positive numbers, got shape {v.shape}")
     return _normalized_mse(p, t, v)
@@ -468,7 +452,7 @@ def coverage_particles(
         The covered fraction in [0, 1].
     """
     p, w = _normalized_weights(particles, log_weights)
-    t = _array("true", true, 2)
+    t = check_array("true", true, 2)
     n, m_count, s = p.shape
     if t.shape != (n, s):
         raise UsageError(f"true has shape {t.shape}; expected {(n, s)}")
@@ -509,7 +493,7 @@ def bits_per_dim(log_evidence: np.ndarray | None, *, n_steps: int, n_dims: int) 
     dims = _int("n_dims", n_dims, 1)
     if log_evidence is None:
         return float("nan")
-    le = _array("log_evidence", log_evidence, 1)
+    le = check_array("log_evidence", log_evidence, 1)
     if le.shape[0] < 1:
         raise UsageError("log_evidence is empty")
     total = t_steps * dims
@@ -517,140 +501,6 @@ def bits_per_dim(log_evidence: np.ndarray | None, *, n_steps: int, n_dims: int) 
 
 
 # -------------------------------------------------------------------------------------- dynamics
-
-
-def spectral_radius(a: np.ndarray) -> float:
-    """Largest eigenvalue modulus of a square matrix.
-
-    Arguments:
-        a: (d, d) transition matrix.
-
-    Returns:
-        `max |eig(a)|` as a float.
-    """
-    m = _array("a", a, 2)
-    if m.shape[0] != m.shape[1] or m.shape[0] < 1:
-        raise UsageError(f"a has shape {m.shape}; expected a non-empty square matrix")
-    return float(np.max(np.abs(np.linalg.eigvals(m))))
-
-
-#: (column, state row, source) of the four physics-recovery coefficients: the continuous-time
-#: rate of x_dot (row 1) or theta_dot (row 3) per rad of theta (A column 2) or per unit of u (B)
-PHYSICS_COLUMNS = (
-    ("phys_xacc_theta", 1, "theta"),
-    ("phys_thacc_theta", 3, "theta"),
-    ("phys_xacc_u", 1, "u"),
-    ("phys_thacc_u", 3, "u"),
-)
-
-
-def physics_coefficients(a: np.ndarray, b: np.ndarray, linear: np.ndarray, dt: float) -> dict:
-    """A method's latent dynamics (A, B) read in physical units through the probe.
-
-    With the probe's linear part W = `linear`^T (S x d), the one-step physical dynamics are
-    A_phys = W A W^+ and B_phys = W B (u = +-1, force +-force_mag newtons), and the four numbers
-    that define CartPole near upright are the continuous-time rates A_phys[1, 2] / dt,
-    A_phys[3, 2] / dt, B_phys[1] / dt and B_phys[3] / dt (DESIGN.md section 10).
-
-    Arguments:
-        a: (d, d) and b: (d, 1) the learned one-step dynamics z' = A z + B u.
-        linear: (d, S) the probe's linear part (`Probe.linear`), S = 4.
-        dt: seconds per step.
-
-    Returns:
-        {column: value} for the four `PHYSICS_COLUMNS`.
-    """
-    m_a, m_b = _array("a", a, 2), _array("b", np.asarray(b).reshape(len(a), -1), 2)
-    w = _array("linear", linear, 2).T
-    if m_a.shape != (w.shape[1], w.shape[1]) or m_b.shape[0] != w.shape[1]:
-        raise UsageError(f"a {m_a.shape}, b {m_b.shape} do not match the probe {w.shape}")
-    a_phys = w @ m_a @ np.linalg.pinv(w)
-    b_phys = w @ m_b[:, :1]
-    out = {}
-    for col, row, src in PHYSICS_COLUMNS:
-        out[col] = float((a_phys[row, 2] if src == "theta" else b_phys[row, 0]) / dt)
-    return out
-
-
-def true_physics() -> dict:
-    """The four coefficients of CartPole-v1 linearized at upright (`physics_coefficients` of
-    the true dynamics in state coordinates: d x_dot/dt = -0.717 theta + 9.756 u, d theta_dot/dt
-    = 15.78 theta - 14.63 u)."""
-    from latentbench.envs.cartpole import PARAMS, linearize_upright
-
-    a, b_force = linearize_upright()
-    return physics_coefficients(a, b_force * PARAMS.force_mag, np.eye(4), PARAMS.tau)
-
-
-def physics_error(learned: dict, true: dict) -> float:
-    """`phys_err`: the largest relative error |learned - true| / |true| of the four."""
-    return max(abs(learned[c] - true[c]) / abs(true[c]) for c, _, _ in PHYSICS_COLUMNS)
-
-
-def physics_columns(a: np.ndarray, b: np.ndarray, linear: np.ndarray) -> dict:
-    """The harness's physics-recovery columns: the four `physics_coefficients` of (A, B) read
-    through the probe's linear part (CartPole-v1's time step) and `phys_err` against
-    `true_physics()`."""
-    from latentbench.envs.cartpole import PARAMS
-
-    learned = physics_coefficients(a, b, linear, PARAMS.tau)
-    return {**learned, "phys_err": physics_error(learned, true_physics())}
-
-
-def controllability_rank(a: np.ndarray, b: np.ndarray, *, tol: float | None = None) -> int:
-    """Numerical rank of the controllability matrix `[B, AB, ..., A^(d-1) B]`.
-
-    Each column of the (d, d*m) controllability matrix is scaled to unit norm (zero columns stay
-    zero; rank is unchanged by column scaling, conditioning improves when A is far from norm 1),
-    and the rank is the number of singular values above `tol * s_max`. The default relative
-    tolerance is `max(d, d*m) * eps`, with eps the machine epsilon of the less precise input
-    dtype (float32 inputs, e.g. from a torch model, get float32's eps), as numpy's matrix_rank.
-
-    Arguments:
-        a: (d, d) transition matrix.
-        b: (d, m) input matrix, or (d,) for one input.
-        tol: optional relative tolerance in (0, 1).
-
-    Returns:
-        The rank, an int in [0, d]; d means controllable.
-    """
-    m_a = _array("a", a, 2)
-    b_raw = np.asarray(b) if b is not None else None
-    if b_raw is None or b_raw.dtype == object:
-        raise UsageError("b is not a numeric array")
-    m_b = _array("b", b_raw[:, None] if b_raw.ndim == 1 else b_raw, 2)
-    d = m_a.shape[0]
-    if m_a.shape != (d, d) or d < 1:
-        raise UsageError(f"a has shape {m_a.shape}; expected a non-empty square matrix")
-    if m_b.shape[0] != d or m_b.shape[1] < 1:
-        raise UsageError(f"b has shape {m_b.shape}; expected ({d}, m) with m >= 1")
-    blocks = [m_b]
-    for _ in range(d - 1):
-        blocks.append(m_a @ blocks[-1])
-    ctrb = np.hstack(blocks)
-    if not np.all(np.isfinite(ctrb)):
-        raise UsageError("the controllability matrix overflowed (A^k B is not finite)")
-    norms = np.linalg.norm(ctrb, axis=0)
-    ctrb = ctrb / np.where(norms > 0, norms, 1.0)
-    sv = np.linalg.svd(ctrb, compute_uv=False)
-    if sv[0] == 0:
-        return 0
-    if tol is None:
-        eps = max(_eps(np.asarray(a)), _eps(b_raw))
-        tol = max(ctrb.shape) * eps
-    elif not 0.0 < tol < 1.0:
-        raise UsageError(f"tol must be in (0, 1), got {tol}")
-    return int(np.sum(sv > tol * sv[0]))
-
-
-def _eps(x: np.ndarray) -> float:
-    """Machine epsilon of an array's floating dtype (float64's for integer arrays)."""
-    if np.issubdtype(x.dtype, np.floating):
-        return float(np.finfo(x.dtype).eps)
-    return float(np.finfo(np.float64).eps)
-
-
-# ---------------------------------------------------------------------------------------- masks
 
 
 def burn_in_mask(n_traj: int, n_steps: int, burn_in: int) -> np.ndarray:

@@ -17,15 +17,20 @@ import hashlib
 import json
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from latentbench.datatypes import SplitData
 from latentbench.io import atomic_write_text
+from latentbench.training import Trainer, load_with, train_with
 
-__all__ = ["shared_checkpoint", "split_digest"]
+if TYPE_CHECKING:
+    from latentbench.checkpoint import Checkpoint
+
+__all__ = ["shared_checkpoint", "split_digest", "train_shared"]
 
 
 def split_digest(split: SplitData) -> str:
@@ -80,3 +85,33 @@ def shared_checkpoint(
         fit_s = time.perf_counter() - t0
         atomic_write_text(meta, json.dumps({"fit_s": fit_s, "key": full}, indent=1, default=str))
         return path, fit_s, False
+
+
+def train_shared(
+    trainer_class: type[Trainer],
+    train: SplitData,
+    val: SplitData,
+    cfg: Any,
+    cache_dir: Path,
+    *,
+    device: str = "cpu",
+) -> tuple[Any, Checkpoint, float, bool]:
+    """`train_with(trainer_class, ...)` once per compare: the model of `cfg` on these splits from
+    the compare's shared folder, trained here (resumably) if no run has trained it yet.
+
+    Returns:
+        (model in eval mode, its checkpoint, the seconds its training took, True if reused).
+    """
+    key = {
+        "config": asdict(cfg),
+        "train": split_digest(train),
+        "val": split_digest(val),
+        "device": str(device),
+    }
+
+    def run(path: Path) -> None:
+        train_with(trainer_class, train, val, cfg, out=path, resume=True, device=device)
+
+    path, fit_s, reused = shared_checkpoint(Path(cache_dir), trainer_class.kind, key, run)
+    model, ckpt = load_with(trainer_class, path, device)
+    return model, ckpt, fit_s, reused

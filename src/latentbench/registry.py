@@ -1,8 +1,13 @@
-"""Estimator registry and the run-label grammar.
+"""Method registry and the run-label grammar.
 
-Built-in estimators are listed by import path, so nothing heavy is imported until used;
-third-party estimators register through the entry-point group `latentbench.estimators`
-(name = "module:Class"). Method specs use benchopt's run-label form:
+One record per method (`MethodRecord`): where its estimator class lives and, for a learned
+method, its settings dataclass. Both `compare` and `latentbench train` read it. Records hold
+import paths, so nothing heavy is imported until used (the config modules import no torch, so
+the `train` command line is built without torch). The estimator class carries the rest of the
+record (`Estimator.config_class`, `Estimator.trainer_class`). Third-party estimators register
+through the entry-point group `latentbench.estimators` (name = "module:Class"); one that sets
+`config_class` and `trainer_class` is trained by `latentbench train NAME` like a built-in.
+Method specs use benchopt's run-label form:
 
     ekf[measure=full],nfpf[particles=100|1000]
 
@@ -28,24 +33,49 @@ from latentbench.estimators.base import Estimator
 __all__ = [
     "ENTRY_POINT_GROUP",
     "BUILTIN",
+    "MethodRecord",
     "MethodSpec",
     "available",
     "get_class",
+    "record",
     "parse_methods",
     "load_grid_toml",
     "parse_value",
 ]
 
 ENTRY_POINT_GROUP = "latentbench.estimators"
-BUILTIN: dict[str, str] = {
-    "ekf": "latentbench.estimators.ekf:EKFEstimator",
-    "pca": "latentbench.estimators.pca:PCAEstimator",
-    "nfpf": "latentbench.methods.nfpf.estimator:NFPFEstimator",
-    "sindy-ae": "latentbench.methods.sindy_ae.estimator:SindyAEEstimator",
-    "cnfpf": "latentbench.methods.cnfpf.estimator:CNFPFEstimator",
-    "lgssm": "latentbench.estimators.lgssm:LGSSMEstimator",
-    "readout": "latentbench.estimators.readout:ReadoutEstimator",
-    "ae-kf": "latentbench.methods.ae_kf.estimator:AEKFEstimator",
+
+
+@dataclass(frozen=True)
+class MethodRecord:
+    """Where a method lives: its estimator class and, for a learned method, its settings
+    dataclass ("module:attribute" paths; `config` is "" for a method with nothing to train,
+    and equals the estimator's `config_class`, a test checks it)."""
+
+    estimator: str
+    config: str = ""
+
+    def estimator_class(self) -> Any:
+        """The estimator class (imports its module)."""
+        return _import_path(self.estimator)
+
+    def config_class(self) -> type | None:
+        """The settings dataclass without importing the estimator (None: not trainable here)."""
+        return _import_path(self.config) if self.config else None
+
+
+_M = "latentbench.methods"
+BUILTIN: dict[str, MethodRecord] = {
+    "ekf": MethodRecord("latentbench.estimators.ekf:EKFEstimator"),
+    "pca": MethodRecord("latentbench.estimators.pca:PCAEstimator"),
+    "nfpf": MethodRecord(f"{_M}.nfpf.estimator:NFPFEstimator", f"{_M}.nfpf.config:NFPFConfig"),
+    "sindy-ae": MethodRecord(
+        f"{_M}.sindy_ae.estimator:SindyAEEstimator", f"{_M}.sindy_ae.config:SindyAEConfig"
+    ),
+    "cnfpf": MethodRecord(f"{_M}.cnfpf.estimator:CNFPFEstimator", f"{_M}.cnfpf.config:CNFPFConfig"),
+    "lgssm": MethodRecord("latentbench.estimators.lgssm:LGSSMEstimator"),
+    "readout": MethodRecord("latentbench.estimators.readout:ReadoutEstimator"),
+    "ae-kf": MethodRecord(f"{_M}.ae_kf.estimator:AEKFEstimator", f"{_M}.ae_kf.config:AEKFConfig"),
 }
 
 
@@ -77,29 +107,36 @@ def _import_path(path: str) -> Any:
     return getattr(importlib.import_module(module), attr)
 
 
-def available() -> dict[str, str]:
-    """All estimator names -> import paths: built-ins that import, then entry points."""
-    found: dict[str, str] = {}
-    for name, path in BUILTIN.items():
-        module = path.partition(":")[0]
+def available() -> dict[str, MethodRecord]:
+    """Every method's record: built-ins that import, then entry points (whose settings class
+    is read from the estimator when it is loaded)."""
+    found: dict[str, MethodRecord] = {}
+    for name, rec in BUILTIN.items():
+        module = rec.estimator.partition(":")[0]
         if importlib.util.find_spec(module) is not None:
-            found[name] = path
+            found[name] = rec
     for ep in entry_points(group=ENTRY_POINT_GROUP):
-        found.setdefault(ep.name, ep.value)
+        found.setdefault(ep.name, MethodRecord(ep.value))
     return found
+
+
+def record(name: str) -> MethodRecord:
+    """The record of method `name` (UsageError listing known names)."""
+    known = available()
+    if name not in known:
+        raise UsageError(f"unknown method {name!r}; known methods: {', '.join(known)}")
+    return known[name]
 
 
 def get_class(name: str) -> type[Estimator]:
     """The estimator class registered as `name` (UsageError listing known names)."""
-    known = available()
-    if name not in known:
-        raise UsageError(f"unknown method {name!r}; known methods: {', '.join(known)}")
+    path = record(name).estimator
     try:
-        cls = _import_path(known[name])
+        cls = _import_path(path)
     except Exception as exc:  # a broken plug-in must not crash the CLI with a traceback
-        raise UsageError(f"method {name!r} ({known[name]}) failed to import: {exc}") from None
+        raise UsageError(f"method {name!r} ({path}) failed to import: {exc}") from None
     if not (isinstance(cls, type) and issubclass(cls, Estimator)):
-        raise UsageError(f"method {name!r} ({known[name]}) is not an Estimator subclass")
+        raise UsageError(f"method {name!r} ({path}) is not an Estimator subclass")
     return cls
 
 

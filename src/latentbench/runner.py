@@ -377,7 +377,7 @@ def _run_estimator(
     )
     ab = est.dynamics_matrices()
     if ab is not None:
-        from latentbench.metrics import controllability_rank, spectral_radius
+        from latentbench.physics import controllability_rank, spectral_radius
 
         a, b = (np.asarray(m, dtype=np.float64) for m in ab)
         out["spectral_radius"] = spectral_radius(a)
@@ -405,7 +405,7 @@ def _run_estimator(
 
 def _physics(a: np.ndarray, b: np.ndarray, probe: Any) -> dict[str, float]:
     """The physics-recovery columns: (A, B) read through the probe against the true ones."""
-    from latentbench.metrics import physics_columns
+    from latentbench.physics import physics_columns
 
     return physics_columns(a, b, probe.linear)
 

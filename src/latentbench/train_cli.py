@@ -1,20 +1,19 @@
 """`latentbench train METHOD`: train one learned method on a dataset and save a checkpoint.
 
-`build_train_app()` makes one command per entry of `TRAINERS`, with one `--flag` per field of
-the method's config dataclass (its default and help text come from the field's `option`). The
-config modules import no torch, so building the commands is cheap; torch and the trainer are
-imported when a command runs. Every method trains through the shared loop
-(`latentbench.training.fit`): a progress bar, a checkpoint after every epoch written
-atomically, `--resume`, `--device`, weights-only loading.
+`build_train_app()` makes one command per trainable method of the registry (`trainable`: a
+built-in record with a settings class, or a plug-in estimator with `config_class` and
+`trainer_class`), with one `--flag` per field of the settings dataclass (its default and help
+text come from the field's `option`). The built-ins' config modules import no torch, so
+building the commands is cheap; torch and the trainer are imported when a command runs. Every
+method trains through the shared loop (`latentbench.training.train_with`): a progress bar, a
+checkpoint after every epoch written atomically, `--resume`, `--device`, weights-only loading.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import inspect
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -23,50 +22,32 @@ from rich.console import Console
 
 from latentbench.errors import UsageError
 
-__all__ = ["TRAINERS", "TrainerEntry", "build_train_app", "run_training", "check_device"]
+__all__ = ["trainable", "build_train_app", "run_training", "check_device"]
 
 
-@dataclass(frozen=True)
-class TrainerEntry:
-    """Where a method's config and train function live ("module:attribute")."""
-
-    config: str
-    train: str
-    #: "module:function(trainer, split with states) -> str", printed after training when the
-    #: dataset's train split has true states (a diagnostic, never a training signal)
-    report: str | None = None
-
-    def load_config(self) -> type:
-        return _attr(self.config)
-
-    def load_train(self) -> Any:
-        return _attr(self.train)
-
-
-TRAINERS: dict[str, TrainerEntry] = {
-    "nfpf": TrainerEntry(
-        "latentbench.methods.nfpf.config:NFPFConfig", "latentbench.methods.nfpf.train:train_nfpf"
-    ),
-    "sindy-ae": TrainerEntry(
-        "latentbench.methods.sindy_ae.config:SindyAEConfig",
-        "latentbench.methods.sindy_ae.train:train_sindy_ae",
-        "latentbench.methods.sindy_ae.estimator:training_report",
-    ),
-    "cnfpf": TrainerEntry(
-        "latentbench.methods.cnfpf.config:CNFPFConfig",
-        "latentbench.methods.cnfpf.train:train_cnfpf",
-    ),
-    "ae-kf": TrainerEntry(
-        "latentbench.methods.ae_kf.config:AEKFConfig",
-        "latentbench.methods.ae_kf.train:train_ae_kf",
-    ),
-}
 _TYPES: dict[Any, type] = {"int": int, "float": float, "str": str, "bool": bool}
 
 
-def _attr(path: str) -> Any:
-    module, _, name = path.partition(":")
-    return getattr(importlib.import_module(module), name)
+def trainable() -> dict[str, type]:
+    """Method name -> settings dataclass, for every method `latentbench train` can train: the
+    built-ins with a settings class (read without importing torch), then the plug-ins whose
+    estimator sets both `config_class` and `trainer_class` (a plug-in that fails to import is
+    left out here; `compare` reports it)."""
+    from latentbench.registry import BUILTIN, available, get_class
+
+    out: dict[str, type] = {}
+    for name, rec in available().items():
+        if name in BUILTIN:
+            cfg = rec.config_class()
+        else:
+            try:
+                cls = get_class(name)
+            except UsageError:
+                continue
+            cfg = cls.config_class if cls.trainer_class is not None else None
+        if cfg is not None:
+            out[name] = cfg
+    return out
 
 
 def check_device(device: str) -> None:
@@ -103,10 +84,14 @@ def run_training(
     """
     from latentbench.data import load_dataset
     from latentbench.defaults import default_model_path, ensure_dataset
+    from latentbench.registry import get_class
+    from latentbench.training import train_with
 
-    entry = TRAINERS[method]
+    cls = get_class(method)
+    if cls.config_class is None or cls.trainer_class is None:
+        raise UsageError(f"method {method!r} has nothing to train")
     check_device(device)
-    cfg = entry.load_config()(**{k: v for k, v in overrides.items() if v is not None})
+    cfg = cls.config_class(**{k: v for k, v in overrides.items() if v is not None})
     cfg.validate()
     explicit = []
     if out is None:
@@ -121,7 +106,8 @@ def run_training(
     if explicit:
         say(f"defaults: latentbench train {method} {' '.join(explicit)}")
     ds = load_dataset(data)
-    trainer = entry.load_train()(
+    trainer = train_with(
+        cls.trainer_class,
         ds.split("train").without_states(),
         ds.split("val").without_states(),
         cfg,
@@ -135,8 +121,10 @@ def run_training(
     if text:
         say(text)
     train = ds.split("train")
-    if entry.report is not None and train.states is not None:
-        say(_attr(entry.report)(trainer, train))
+    if train.states is not None:
+        report = cls.training_report(trainer, train)
+        if report:
+            say(report)
     return trainer, out
 
 
@@ -146,9 +134,8 @@ def _option(name: str, annotation: Any, default: Any = None) -> inspect.Paramete
     )
 
 
-def _command(method: str, console: Console) -> Any:
-    """The typer command function of `latentbench train METHOD`."""
-    cfg_cls = TRAINERS[method].load_config()
+def _command(method: str, cfg_cls: type, console: Console) -> Any:
+    """The typer command function of `latentbench train METHOD` (settings `cfg_cls`)."""
     params = [
         _option(
             "data",
@@ -219,8 +206,8 @@ def _command(method: str, console: Console) -> Any:
 
 
 def build_train_app(console: Console) -> typer.Typer:
-    """The `train` command group: one command per method of `TRAINERS`."""
+    """The `train` command group: one command per `trainable` method."""
     app = typer.Typer(no_args_is_help=True, help="Train one estimator and save a checkpoint.")
-    for method in TRAINERS:
-        app.command(name=method)(_command(method, console))
+    for method, cfg_cls in trainable().items():
+        app.command(name=method)(_command(method, cfg_cls, console))
     return app

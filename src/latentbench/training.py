@@ -18,7 +18,9 @@ its per-epoch validation. `fit` owns everything else, the same way for every met
   settings but `epochs`, same dataset), and a final one marked done after `Trainer.finish`;
 - progress (`latentbench.progress.Bar`), a log line and a history record per epoch.
 
-`load_trained` rebuilds a trained model from its checkpoint for filtering.
+`train_with` builds a method's trainer and runs `fit`; `load_with` rebuilds the trained model
+from its checkpoint (`Trainer.model_from_checkpoint`, `Trainer.check_trained`): one pair of
+functions for every method, read through the method's record (`latentbench.registry`).
 """
 
 from __future__ import annotations
@@ -42,7 +44,17 @@ from latentbench.errors import UsageError, WorkError
 from latentbench.progress import Bar
 from latentbench.torch_settings import flush_denormal, seeded
 
-__all__ = ["Generators", "Trainer", "cosine_factor", "fit", "load_trained", "seeded"]
+__all__ = [
+    "Generators",
+    "RunFiles",
+    "Trainer",
+    "cosine_factor",
+    "fit",
+    "load_trained",
+    "load_with",
+    "seeded",
+    "train_with",
+]
 
 
 @dataclass
@@ -71,9 +83,30 @@ class Generators:
             gen.set_state(state)
 
 
+@dataclass(frozen=True)
+class RunFiles:
+    """Where a training run writes and what it may reuse; `fit` sets it on the trainer before
+    `build`, so that a trainer whose first stage is another training run (CNFPF's NFPF) can
+    checkpoint, resume and share that stage alike.
+
+    Attributes:
+        out: the checkpoint, or None. resume: continue from `out`. progress: draw bars.
+        dataset_checksum: the dataset's sha256. cache_dir: a compare's shared model folder
+            (`latentbench.model_cache`), or None.
+    """
+
+    out: Path | None = None
+    resume: bool = False
+    progress: bool = False
+    dataset_checksum: str = ""
+    cache_dir: Path | None = None
+
+
 class Trainer:
-    """One method's part of training; `fit` runs it. Subclasses set the attributes and override
-    `build`, `batches` and `loss`; the other hooks have no-op defaults.
+    """One method's part of training; `fit` runs it. A subclass is made from (train split,
+    val split, config, device) (what `train_with` passes), sets the attributes and overrides
+    `build`, `batches`, `loss` and, to be loadable, `model_from_checkpoint`; the other hooks
+    have no-op defaults.
 
     Attributes:
         kind: checkpoint kind and progress label (e.g. "nfpf").
@@ -95,6 +128,17 @@ class Trainer:
     data_seed: int = 0
     shared_generator: bool = False
     flush_denormal: bool = False
+    run: RunFiles = RunFiles()
+
+    @classmethod
+    def model_from_checkpoint(cls, ckpt: Checkpoint, source: Path) -> nn.Module:
+        """An untrained model of a checkpoint's stored config (`source` names it in errors)."""
+        raise NotImplementedError
+
+    @classmethod
+    def check_trained(cls, model: nn.Module, ckpt: Checkpoint, source: Path) -> None:
+        """After its weights are loaded: restore what the weights do not hold, or raise
+        UsageError when the checkpoint's model is incomplete (default: nothing to do)."""
 
     def build(self, checkpoint: Checkpoint | None) -> None:
         """Create `model` and `optimizer` (from `checkpoint`'s config when resuming it)."""
@@ -232,6 +276,7 @@ def fit(
     resume: bool = False,
     progress: bool = False,
     dataset_checksum: str = "",
+    cache_dir: Path | None = None,
 ) -> list[dict[str, float]]:
     """Train `trainer` for `trainer.config.epochs` epochs; checkpoint to `out` after each.
 
@@ -240,6 +285,7 @@ def fit(
         out: checkpoint file, or None. resume: continue from `out` when it exists.
         progress: draw a progress bar.
         dataset_checksum: sha256 of the dataset, recorded in (and checked against) `out`.
+        cache_dir: a compare's shared model folder, for a trainer with a shared first stage.
 
     Returns:
         the history: one dict per epoch (epoch, loss and the method's logged numbers averaged
@@ -249,6 +295,7 @@ def fit(
         WorkError: `max_bad_steps` consecutive skipped steps. UsageError: a checkpoint with
         other settings or another dataset.
     """
+    trainer.run = RunFiles(out, resume, progress, dataset_checksum, cache_dir)
     with flush_denormal(trainer.flush_denormal):
         return _fit(trainer, out, resume, progress, dataset_checksum)
 
@@ -362,3 +409,45 @@ def load_trained(
     if not ckpt.state.get("done", False):
         raise UsageError(f"{path}: training did not finish; resume it first")
     return model.to(device).eval(), ckpt
+
+
+def train_with(
+    trainer_class: type[Trainer],
+    train: Any,
+    val: Any,
+    cfg: Any,
+    *,
+    device: str = "cpu",
+    out: Path | None = None,
+    resume: bool = False,
+    progress: bool = False,
+    dataset_checksum: str = "",
+    cache_dir: Path | None = None,
+) -> Trainer:
+    """Make `trainer_class(train, val, cfg, device)` and train it with `fit`.
+
+    Returns:
+        the trained trainer (`.model`, `.history`, `.summary()`).
+    """
+    trainer = trainer_class(train, val, cfg, device)
+    fit(
+        trainer, out=out, resume=resume, progress=progress, dataset_checksum=dataset_checksum,
+        cache_dir=cache_dir,
+    )  # fmt: skip
+    return trainer
+
+
+def load_with(
+    trainer_class: type[Trainer], path: Path, device: str = "cpu"
+) -> tuple[nn.Module, Checkpoint]:
+    """The model a `trainer_class` run wrote to `path`: (model in eval mode on `device`, its
+    checkpoint). UsageError as `load_trained`, or from `Trainer.check_trained`."""
+    path = Path(path)
+    model, ckpt = load_trained(
+        path,
+        kind=trainer_class.kind,
+        build=lambda c: trainer_class.model_from_checkpoint(c, path),
+        device=device,
+    )
+    trainer_class.check_trained(model, ckpt, path)
+    return model, ckpt

@@ -1,4 +1,4 @@
-"""The estimator plug-in interface (DESIGN.md section 4).
+"""The estimator plug-in interface (docs/design.md section 4).
 
 An estimator owns only `fit` and `filter`. It sees images and controls; true states are given
 only to an estimator whose class sets `needs_states = True` (the oracle), and the train split's
@@ -21,12 +21,13 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 import torch
 
-from latentbench.config import ParamSpec, ParamValue
+from latentbench.config import ParamSpec, ParamValue, config_from_params
 from latentbench.datatypes import FilterOutput, Observations, SplitData
 from latentbench.errors import UsageError
 
 if TYPE_CHECKING:
     from latentbench.online import OnlineFilter
+    from latentbench.training import Trainer
 
 __all__ = [
     "Observations",
@@ -43,7 +44,12 @@ class Estimator(abc.ABC):
 
     Subclasses set `name`, `description` and `params` (name -> ParamSpec) and implement `fit` and
     `filter`. Parameters arrive in `__init__` already parsed and validated (see
-    `latentbench.registry`) as `self.params`.
+    `latentbench.registry`) as `self.hparams` (every parameter, defaults filled in).
+
+    A learned method also sets `config_class` (its settings dataclass, fields made with
+    `latentbench.config.option`) and `trainer_class` (its `latentbench.training.Trainer`): with
+    both, `latentbench train NAME` trains it and `config(seed)` gives its training settings;
+    that holds for entry-point plug-ins as for the built-ins.
     """
 
     name: ClassVar[str] = ""
@@ -58,6 +64,9 @@ class Estimator(abc.ABC):
     #: draw the run seed as the run of this method would (a method that trains another's model
     #: as its first stage then trains the very model that method's row trains, and may reuse it)
     seed_as: ClassVar[str | None] = None
+    #: a learned method's settings dataclass and trainer (None: nothing to train)
+    config_class: ClassVar[type | None] = None
+    trainer_class: ClassVar[type[Trainer] | None] = None
 
     def __init__(self, **params: ParamValue) -> None:
         unknown = sorted(set(params) - set(self.params))
@@ -82,6 +91,18 @@ class Estimator(abc.ABC):
         #: seconds of training that `fit` reused from `cache_dir` instead of running; the
         #: harness adds them to fit_s, so that the cost column is the method's full cost
         self.reused_fit_s: float = 0.0
+
+    def config(self, seed: int) -> Any:
+        """The training settings (`config_class`) these parameters describe, with `seed`."""
+        if self.config_class is None:
+            raise UsageError(f"method {self.name!r} has no training settings")
+        return config_from_params(self.config_class, self.hparams, seed=int(seed))
+
+    @classmethod
+    def training_report(cls, trainer: Any, split: SplitData) -> str:
+        """Lines `latentbench train` prints after training, for a train split with true states
+        (a diagnostic, never a training signal); "" (the default) for none."""
+        return ""
 
     @abc.abstractmethod
     def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:

@@ -46,6 +46,7 @@ import torch
 from torch import Tensor
 
 from latentbench import kalman
+from latentbench.dequant import dequantize
 from latentbench.errors import UsageError, WorkError
 from latentbench.estimators.base import (
     Estimator,
@@ -54,8 +55,7 @@ from latentbench.estimators.base import (
     ParamSpec,
     ParamValue,
 )
-from latentbench.estimators.pca import column_mean, randomized_pca, roll_linear
-from latentbench.models.flow import dequantize
+from latentbench.linalg import column_mean, randomized_pca, roll_linear
 from latentbench.online import PrefixOnline
 
 if TYPE_CHECKING:

@@ -14,7 +14,6 @@ frames, so memory stays at a few chunks whatever the image size.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -29,7 +28,7 @@ from latentbench.estimators.base import (
     ParamSpec,
     ParamValue,
 )
-from latentbench.filtering import roll_each_start
+from latentbench.linalg import chunks, column_mean, randomized_pca, roll_linear
 
 if TYPE_CHECKING:
     from latentbench.data import SplitData
@@ -38,16 +37,10 @@ __all__ = [
     "PCAEstimator",
     "MAX_FIT_FRAMES",
     "stacked_features",
-    "column_mean",
-    "randomized_pca",
     "fit_linear_dynamics",
-    "roll_linear",
 ]
 
 MAX_FIT_FRAMES = 20000
-_CHUNK = 2048
-_OVERSAMPLE = 10
-_POWER_ITERS = 6
 _DENSE_BYTES = 1 << 30  # fit features up to this size are held as float32, else streamed
 
 
@@ -66,52 +59,6 @@ def stacked_features(images: Tensor, idx: Tensor, prev: Tensor | None) -> Tensor
     if prev is None:
         return x
     return torch.cat((x, images[prev].flatten(1).float().div_(255.0)), dim=1)
-
-
-def _chunks(n: int) -> Iterator[slice]:
-    for a in range(0, n, _CHUNK):
-        yield slice(a, min(a + _CHUNK, n))
-
-
-def column_mean(rows: Callable[[slice], Tensor], n: int) -> Tensor:
-    """(D,) float32 mean of n rows served in chunks by rows(s) -> (len(s), D)."""
-    total = sum(rows(s).sum(0, dtype=torch.float64) for s in _chunks(n))
-    return (torch.as_tensor(total) / n).float()
-
-
-def randomized_pca(
-    rows: Callable[[slice], Tensor], n: int, k: int, *, generator: torch.Generator
-) -> tuple[Tensor, Tensor, float]:
-    """Top-k principal directions of n centred feature rows served in chunks.
-
-    Arguments:
-        rows: rows(s) returns the (len(s), D) float32 centred features of rows s (any device).
-        n: number of rows.
-        k: components wanted, k <= min(n, D).
-        generator: CPU torch.Generator for the random test matrix.
-
-    Returns:
-        directions V (D, k) with orthonormal columns in decreasing variance order, the
-        variance along each direction (k,), and the total variance (a float), both over n.
-    """
-    first = rows(slice(0, 1))
-    dim, device = first.shape[1], first.device
-    q = min(k + _OVERSAMPLE, n, dim)
-
-    def times(m: Tensor) -> Tensor:  # X (n, D) @ m (D, q) -> (n, q)
-        return torch.cat([rows(s) @ m for s in _chunks(n)])
-
-    def times_t(m: Tensor) -> Tensor:  # X^T (D, n) @ m (n, q) -> (D, q)
-        return sum(rows(s).T @ m[s] for s in _chunks(n))  # type: ignore[return-value]
-
-    omega = torch.randn(dim, q, generator=generator).to(device)
-    basis = torch.linalg.qr(times(omega)).Q
-    for _ in range(_POWER_ITERS):
-        basis = torch.linalg.qr(times(torch.linalg.qr(times_t(basis)).Q)).Q
-    small = times_t(basis).T  # (q, D) = basis^T X
-    _, sing, vh = torch.linalg.svd(small.double(), full_matrices=False)
-    total = sum(float(rows(s).double().pow(2).sum()) for s in _chunks(n)) / n
-    return vh[:k].T.float(), (sing[:k] ** 2 / n).float(), total
 
 
 def fit_linear_dynamics(
@@ -161,19 +108,6 @@ def _pair_mask(lengths: Tensor, n_frames: int) -> Tensor:
     mask = torch.ones(n_frames, dtype=torch.bool)
     mask[last[lengths > 0]] = False
     return mask
-
-
-def roll_linear(z: Tensor, u: Tensor, a: Tensor, b: Tensor, c: Tensor, k: int) -> Tensor:
-    """Open-loop k-step prediction with z' = A z + B u + c from every start t.
-
-    Arguments:
-        z: (N, T, d) start latents; u: (N, T, 1) controls; a (d, d), b (d, 1), c (d,).
-        k: steps, 0 <= k <= T.
-
-    Returns:
-        (N, T - k, d): entry t is z_t rolled with u_t .. u_{t+k-1}.
-    """
-    return roll_each_start(z, u, k, lambda s, uj: s @ a.T + uj @ b.T + c)
 
 
 class PCAEstimator(Estimator):
@@ -238,7 +172,7 @@ class PCAEstimator(Estimator):
 
         dense = None  # small enough: convert once instead of on every pass
         if feats.numel() * 4 <= _DENSE_BYTES:
-            dense = torch.cat([centred(s) for s in _chunks(len(idx))])
+            dense = torch.cat([centred(s) for s in chunks(len(idx))])
 
         def rows(s: slice) -> Tensor:
             return centred(s) if dense is None else dense[s]
@@ -263,7 +197,7 @@ class PCAEstimator(Estimator):
             raise WorkError("method 'pca' used before fit")
         idx = torch.arange(images.shape[0])
         out = []
-        for s in _chunks(images.shape[0]):
+        for s in chunks(images.shape[0]):
             x = stacked_features(images, idx[s], None if prev is None else prev[s])
             out.append((x - self._mean) @ self._basis)
         return torch.cat(out) if out else torch.zeros(0, self._basis.shape[1])

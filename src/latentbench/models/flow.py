@@ -33,16 +33,10 @@ import normflows as nf  # type: ignore[import-untyped]
 import torch
 from torch import Tensor, nn
 
-__all__ = ["PreScale", "StateGaussianBase", "ImageFlow", "dequantize", "SIGMA_MODES"]
+__all__ = ["PreScale", "StateGaussianBase", "ImageFlow", "SIGMA_MODES"]
 
 SIGMA_MODES = ("diag", "scalar", "fixed")
 _LOG2PI = math.log(2.0 * math.pi)
-
-
-def dequantize(images: Tensor, generator: torch.Generator | None = None) -> Tensor:
-    """Uniform dequantization: uint8 (...) -> float32 (pixel + U[0, 1)) / 256 in [0, 1)."""
-    noise = torch.rand(images.shape, generator=generator, device=images.device)
-    return (images.float() + noise) / 256.0
 
 
 class PreScale(nf.flows.Flow):

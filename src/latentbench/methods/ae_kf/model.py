@@ -11,20 +11,24 @@ undone in `decode`), so the state-space model sees codes of mean 0 and variance 
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from latentbench.datatypes import SplitData
 from latentbench.errors import UsageError
 from latentbench.kalman import LGSSMParams
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.models.broadcast import SpatialBroadcastDecoder
 from latentbench.models.encoders import FrameEncoder, stack_frames
 
-__all__ = ["AEKF", "SSM_FIELDS"]
+__all__ = ["AEKF", "SSM_FIELDS", "encode_split"]
 
 #: the LGSSMParams fields stored as buffers `ssm_<name>`
 SSM_FIELDS = ("A", "B", "Q", "C", "c", "R_diag", "mu0", "P0", "drift")
+_CHUNK = 512  # frames encoded at a time outside training
 
 
 class AEKF(nn.Module):
@@ -125,3 +129,18 @@ class AEKF(nn.Module):
     def ssm_fitted(self) -> bool:
         """Whether the state-space model has been fitted (R_diag is positive once it has)."""
         return bool((self.ssm_R_diag > 0).all())
+
+
+@torch.no_grad()
+def encode_split(model: AEKF, split: SplitData, device: Any = "cpu") -> list[np.ndarray]:
+    """Codes of every episode of a split: a list of (T_e, code_dim) float64 arrays."""
+    out = []
+    for i in range(split.n_episodes):
+        x = split.episode(i).float_images(device)[0]  # (T, C, H, W)
+        parts, prev = [], None
+        for a in range(0, x.shape[0], _CHUNK):
+            chunk = x[a : a + _CHUNK]
+            parts.append(model.encode(chunk[None], prev)[0])
+            prev = chunk[-1][None]
+        out.append(torch.cat(parts).double().cpu().numpy())
+    return out

@@ -3,5 +3,5 @@ conditional-normalizing-flow proposal q(x_t | x_{t-1}, u_{t-1}, y_t) (Chen, Wen 
 
 `config.CNFPFConfig`, `model.CNFPFModel`, `train.CNFPFTrainer` / `train.train_cnfpf` /
 `train.load_cnfpf`, `estimator.CNFPFEstimator`; the flows themselves are in
-`latentbench.models.proposal`.
+`latentbench.methods.cnfpf.proposal`.
 """

@@ -1,27 +1,27 @@
-"""CNFPF as an estimator: NFPF's estimator with CNFPF's config, training and model; `filter`
-runs the harness's particle filter (`latentbench.filtering`) with the learned proposal (or,
-with ``filter_proposal=prior``, the bootstrap PF on the same model)."""
+"""CNFPF as an estimator: a particle filter on NFPF's flow likelihood
+(`latentbench.estimators.flow_pf`) with CNFPF's learned proposal (or, with
+``filter_proposal=prior``, the bootstrap PF on the same model, or ``codes``, NFPF's own)."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import Any, ClassVar
 
 import torch
 
 from latentbench.config import ParamSpec, config_params
 from latentbench.datatypes import Observations, SplitData
+from latentbench.estimators.flow_pf import FlowPFEstimator
 from latentbench.filtering import PFResult
 from latentbench.methods.cnfpf.config import CNFPFConfig
-from latentbench.methods.cnfpf.train import load_cnfpf, train_cnfpf
-from latentbench.methods.nfpf.estimator import NFPFEstimator
+from latentbench.methods.cnfpf.train import CNFPFTrainer
 from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.training import train_with
 
 __all__ = ["CNFPFEstimator"]
 
 
-class CNFPFEstimator(NFPFEstimator):
+class CNFPFEstimator(FlowPFEstimator):
     """Particle filter with a conditional normalizing-flow proposal (Chen, Wen & Li 2021)."""
 
     name: ClassVar[str] = "cnfpf"
@@ -40,9 +40,9 @@ class CNFPFEstimator(NFPFEstimator):
         **config_params(CNFPFConfig),
     }
     config_class: ClassVar[type] = CNFPFConfig
+    trainer_class = CNFPFTrainer
     #: the run seed of the replicate's nfpf row: CNFPF's pre-training is that row's model
     seed_as: ClassVar[str | None] = "nfpf"
-    load_fn: ClassVar[Callable[..., Any]] = staticmethod(load_cnfpf)
     extra_keys: ClassVar[tuple[tuple[str, str], ...]] = tuple(
         (f"cnfpf_{k}", k) for k in ("val_bpd", "val_ess", "val_bpd_bootstrap", "val_ess_bootstrap")
     )
@@ -54,9 +54,9 @@ class CNFPFEstimator(NFPFEstimator):
     def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
         """Pre-train (or, in a compare, reuse) NFPF's model, then learn the proposal."""
         self.device = torch.device(device)
-        trainer = train_cnfpf(
-            train.without_states(), val, self.config(seed), device=device,
-            nfpf_cache=self.cache_dir,
+        trainer = train_with(
+            CNFPFTrainer, train.without_states(), val, self.config(seed), device=device,
+            cache_dir=self.cache_dir,
         )  # fmt: skip
         self.model, self.history = trainer.model, trainer.history
         self.nfpf_fit_s = trainer.nfpf_fit_s
@@ -68,7 +68,7 @@ class CNFPFEstimator(NFPFEstimator):
 
     def flow_model(self) -> NFPFModel:
         """NFPF's model inside CNFPF (the flow likelihood and the linear dynamics)."""
-        return self._require().nfpf
+        return self.require_model().nfpf
 
     def evidence(
         self,
@@ -78,7 +78,7 @@ class CNFPFEstimator(NFPFEstimator):
         dequant: torch.Generator | None = None,
     ) -> PFResult:
         """The PF with the learned proposal (or the prior) on one chunk, particles kept."""
-        return self._require().evidence(
+        return self.require_model().evidence(
             sub, particles=particles, generator=gen, proposal=self._proposal(), keep=True,
             dequant_generator=dequant,
         )  # fmt: skip
@@ -90,8 +90,8 @@ class CNFPFEstimator(NFPFEstimator):
 
     def use_rao_blackwell(self) -> bool:
         """Whether the model filters Rao-Blackwellized (CNFPF's `rao_blackwell` setting)."""
-        return bool(self._require().rao_blackwell)
+        return bool(self.require_model().rao_blackwell)
 
     def filter_parts(self, generator: torch.Generator) -> tuple[Any, Any, Any]:
         """CNFPF's transition, initial and, unless ``filter_proposal=prior``, its proposal."""
-        return self._require().filter_parts(generator, proposal=self._proposal())
+        return self.require_model().filter_parts(generator, proposal=self._proposal())

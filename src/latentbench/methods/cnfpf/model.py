@@ -4,7 +4,8 @@ conditional-flow transition over NFPF's linear one), both starting at the identi
     x~_t ~ p(x_t | x_{t-1}, u_{t-1}),  x_t = G(x~_t; e(y_t), x_{t-1}, u_{t-1})
     w_t ∝ p(y_t | x_t) p(x_t | x_{t-1}, u_{t-1}) / q(x_t | x_{t-1}, u_{t-1}, y_t)
 
-G and e are in `latentbench.models.proposal`; the image flow and the encoder run once per frame.
+G and e are in `latentbench.methods.cnfpf.proposal`; the image flow and the encoder run once per
+frame.
 """
 
 from __future__ import annotations
@@ -18,11 +19,11 @@ from latentbench.datatypes import Observations
 from latentbench.errors import UsageError
 from latentbench.filtering import PFResult
 from latentbench.methods.cnfpf.config import CNFPFConfig
+from latentbench.methods.cnfpf.proposal import FlowDynamics, FlowProposal
 from latentbench.methods.cnfpf.rao_blackwell import RBFlowInitialProposal, RBFlowProposal
 from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.methods.nfpf.model import FlowProposals, NFPFModel
 from latentbench.methods.nfpf.rao_blackwell import PositionKalman, RBInitial, RBTransition
-from latentbench.models.proposal import FlowDynamics, FlowProposal
 from latentbench.torch_settings import seeded
 
 __all__ = ["CNFPFModel", "uses_rao_blackwell"]

@@ -11,7 +11,7 @@ which now acts on the k position coordinates and scales about the predicted posi
 
 log q is a density on the same k coordinates as `RBTransition.log_prob`, so the weights
 p(y|p) N(p; c, S) / q(p) are exact and the evidence estimate unbiased. The defensive mixture
-and the detached (inclusive-KL) draws work as in `latentbench.models.proposal`.
+and the detached (inclusive-KL) draws work as in `latentbench.methods.cnfpf.proposal`.
 
 Shapes: N trajectories, M particles, d latent, k position, E embedding.
 """
@@ -21,13 +21,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from latentbench.methods.nfpf.rao_blackwell import PositionKalman, chol_log_prob
-from latentbench.models.proposal import (
+from latentbench.methods.cnfpf.proposal import (
     ConditionalVectorFlow,
     FlowProposal,
     push_through,
     pushed_log_prob,
 )
+from latentbench.methods.nfpf.rao_blackwell import PositionKalman, chol_log_prob
 
 __all__ = ["RBFlowProposal", "RBFlowInitialProposal"]
 

@@ -28,16 +28,12 @@ from latentbench.datatypes import Observations, SplitData
 from latentbench.errors import UsageError, WorkError
 from latentbench.methods.cnfpf.config import CNFPFConfig
 from latentbench.methods.cnfpf.model import CNFPFModel
-from latentbench.methods.nfpf.train import (
-    build_nfpf,
-    evidence_bpd,
-    load_nfpf,
-    shared_nfpf,
-    train_nfpf,
-)
-from latentbench.training import Generators, Trainer, fit, load_trained
+from latentbench.methods.nfpf.model import build_nfpf, evidence_bpd
+from latentbench.model_cache import train_shared
+from latentbench.registry import get_class
+from latentbench.training import Generators, Trainer, load_with, train_with
 
-__all__ = ["KIND", "CNFPFTrainer", "train_cnfpf", "load_cnfpf", "build_cnfpf"]
+__all__ = ["KIND", "CNFPFTrainer", "build_cnfpf"]
 
 KIND = "cnfpf"
 
@@ -79,61 +75,61 @@ class CNFPFTrainer(Trainer):
     Arguments:
         train, val: splits (val only for validation bits/dim and ESS, a diagnostic).
         cfg: settings. device: torch device.
-        out: the CNFPF checkpoint (the NFPF pre-training checkpoints beside it), or None.
-        resume, progress, dataset_checksum: as for `fit`, passed to the NFPF pre-training.
+
+    The NFPF pre-training follows the run's files (`Trainer.run`): it checkpoints beside the
+    CNFPF checkpoint and resumes with it, or, in a compare (`cache_dir`), is shared with the
+    replicate's nfpf row.
     """
 
     kind = KIND
     flush_denormal = True
     shared_generator = True  # one CPU stream for windows and noise (a GPU gets its own noise)
 
-    def __init__(
-        self,
-        train: SplitData,
-        val: SplitData,
-        cfg: CNFPFConfig,
-        device: str,
-        *,
-        out: Path | None = None,
-        resume: bool = False,
-        progress: bool = False,
-        dataset_checksum: str = "",
-        nfpf_cache: Path | None = None,
-    ) -> None:
+    @classmethod
+    def model_from_checkpoint(cls, ckpt: Checkpoint, source: Path) -> CNFPFModel:
+        """An untrained CNFPF model of the checkpoint's config (NFPF's inside it)."""
+        return build_cnfpf(ckpt, source)
+
+    @classmethod
+    def check_trained(cls, model: Any, ckpt: Checkpoint, source: Path) -> None:
+        """Whether NFPF's Glow blocks were released (not held in the weights)."""
+        model.nfpf.flow.active = bool(ckpt.state.get("flow_active", True))
+
+    def __init__(self, train: SplitData, val: SplitData, cfg: CNFPFConfig, device: str) -> None:
         cfg.validate()
         self.train, self.val, self.config = train.without_states(), val, cfg
         self.device = torch.device(device)
         self.noise_seed = self.data_seed = cfg.seed + 1000
-        self.out, self.resume, self.progress = out, resume, progress
-        self.dataset_checksum = dataset_checksum
-        self.nfpf_cache = nfpf_cache
         #: seconds of the NFPF pre-training, and whether it was reused from nfpf_cache
         self.nfpf_fit_s, self.nfpf_reused = math.nan, False
         self.model: CNFPFModel
 
     def _nfpf(self) -> Any:
         """The NFPF model from ``init_checkpoint`` or from a short NFPF training run."""
-        cfg = self.config
+        cfg, run = self.config, self.run
+        nfpf = get_class("nfpf").trainer_class  # NFPF's own training, by its record
+        assert nfpf is not None
         if cfg.init_checkpoint:
-            nfpf, ckpt = load_nfpf(Path(cfg.init_checkpoint), str(self.device))
-            checksum = self.dataset_checksum
+            model, ckpt = load_with(nfpf, Path(cfg.init_checkpoint), str(self.device))
+            checksum = run.dataset_checksum
             if checksum and ckpt.dataset_checksum and ckpt.dataset_checksum != checksum:
                 raise UsageError(
                     f"{cfg.init_checkpoint}: NFPF checkpoint was trained on another dataset"
                 )
-            return nfpf
-        if self.nfpf_cache is not None:  # a compare: the replicate's nfpf row trains the same
-            model, _, self.nfpf_fit_s, self.nfpf_reused = shared_nfpf(
-                self.train, self.val, cfg.nfpf_config(), self.nfpf_cache, device=str(self.device)
-            )
             return model
-        out = None if self.out is None else Path(self.out)
+        if run.cache_dir is not None:  # a compare: the replicate's nfpf row trains the same
+            model, _, self.nfpf_fit_s, self.nfpf_reused = train_shared(
+                nfpf, self.train, self.val, cfg.nfpf_config(), run.cache_dir,
+                device=str(self.device),
+            )  # fmt: skip
+            return model
+        out = None if run.out is None else Path(run.out)
         path = None if out is None else out.with_name(out.stem + ".nfpf" + out.suffix)
         t0 = time.perf_counter()
-        model = train_nfpf(
-            self.train, self.val, cfg.nfpf_config(), out=path, resume=self.resume,
-            device=str(self.device), progress=self.progress,
-            dataset_checksum=self.dataset_checksum,
+        model = train_with(
+            nfpf, self.train, self.val, cfg.nfpf_config(), out=path, resume=run.resume,
+            device=str(self.device), progress=run.progress,
+            dataset_checksum=run.dataset_checksum,
         ).model  # fmt: skip
         self.nfpf_fit_s = time.perf_counter() - t0
         return model
@@ -142,7 +138,7 @@ class CNFPFTrainer(Trainer):
         """The model (a resumed run rebuilds it from its checkpoint) and Adam: the new modules at
         lr, the used NFPF parts (flow, dynamics) at lr * model_lr."""
         if checkpoint is not None:
-            model = build_cnfpf(checkpoint, Path(str(self.out)))
+            model = build_cnfpf(checkpoint, Path(str(self.run.out)))
             model.cfg = self.config
         else:
             model = CNFPFModel(self.config, self._nfpf())
@@ -207,35 +203,3 @@ class CNFPFTrainer(Trainer):
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         self.model.nfpf.flow.active = bool(state["flow_active"])
-
-
-def train_cnfpf(
-    train: SplitData,
-    val: SplitData,
-    cfg: CNFPFConfig,
-    *,
-    out: Path | None = None,
-    resume: bool = False,
-    device: str = "cpu",
-    progress: bool = False,
-    dataset_checksum: str = "",
-    nfpf_cache: Path | None = None,
-) -> CNFPFTrainer:
-    """Train a CNFPF model with the shared loop; returns the trainer (`.model`, `.history`).
-
-    `nfpf_cache` (a compare's shared folder) takes the NFPF pre-training from there, or trains
-    it there for the other runs (`latentbench.methods.nfpf.train.shared_nfpf`)."""
-    trainer = CNFPFTrainer(
-        train, val, cfg, device, out=out, resume=resume, progress=progress,
-        dataset_checksum=dataset_checksum, nfpf_cache=nfpf_cache,
-    )  # fmt: skip
-    fit(trainer, out=out, resume=resume, progress=progress, dataset_checksum=dataset_checksum)
-    return trainer
-
-
-def load_cnfpf(path: Path, device: str = "cpu") -> tuple[CNFPFModel, Checkpoint]:
-    """A trained CNFPF model from its checkpoint: (model in eval mode on `device`, checkpoint)."""
-    model, ckpt = load_trained(path, kind=KIND, build=lambda c: build_cnfpf(c, path), device=device)
-    assert isinstance(model, CNFPFModel)
-    model.nfpf.flow.active = bool(ckpt.state.get("flow_active", True))
-    return model, ckpt

@@ -14,12 +14,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
+from latentbench.checkpoint import config_from_dict
 from latentbench.datatypes import Observations
+from latentbench.dequant import dequantize
 from latentbench.errors import UsageError
 from latentbench.filtering import ParticleFilterStep, particle_filter
 from latentbench.methods.ae_kf.config import AEKFConfig
@@ -32,11 +36,19 @@ from latentbench.methods.nfpf.rao_blackwell import (
     RBInitial,
     RBTransition,
 )
+from latentbench.metrics import bits_per_dim
 from latentbench.models.dynamics import LinearDynamics
 from latentbench.models.encoders import FrameEncoder
-from latentbench.models.flow import ImageFlow, dequantize
+from latentbench.models.flow import ImageFlow
 
-__all__ = ["NFPFModel", "FlowProposals", "FlowOnline", "DEQUANT_SEED_OFFSET"]
+__all__ = [
+    "NFPFModel",
+    "FlowProposals",
+    "FlowOnline",
+    "DEQUANT_SEED_OFFSET",
+    "build_nfpf",
+    "evidence_bpd",
+]
 
 DEQUANT_SEED_OFFSET = 1_000_003  #: test-time dequantization stream: seed + this
 
@@ -242,13 +254,13 @@ class NFPFModel(nn.Module):
                 cov = torch.diag(self.code_r()).expand(n, t, p, p)
             else:
                 z, _ = self.flow.encode(y.flatten(0, 1))
-                mode, cov = self._laplace(z, a.reshape(n * t, p))
+                mode, cov = self.laplace(z, a.reshape(n * t, p))
                 if self.flow.base.position_noise:  # the likelihood's curvature with S added
                     cov = cov + self.flow.base.position_cov()
                 a, cov = mode.reshape(n, t, p), cov.reshape(n, t, p, p)
         return torch.cat([a, cov.flatten(-2)], -1)
 
-    def _laplace(self, z: Tensor, p0: Tensor) -> tuple[Tensor, Tensor]:
+    def laplace(self, z: Tensor, p0: Tensor) -> tuple[Tensor, Tensor]:
         """Gauss-Newton on log N(z; mu(p), sigma^2) over p from p0, mu = mu_phi after its input
         map: z (F, D), p0 (F, p) -> mode (F, p), inverse curvature (F, p, p)."""
         base = self.flow.base
@@ -533,3 +545,20 @@ class FlowOnline:
                 raise UsageError("the flow filter needs the previous control after frame 0")
             u = torch.tensor([[float(u_prev)]], dtype=torch.float32, device=self.device)
         return self._pf.step(u).mean[0].cpu()
+
+
+def evidence_bpd(log_evidence: Tensor, n_frames: int, n_dims: int) -> float:
+    """Bits per dimension of a PF log-evidence (N,) over `n_frames` frames of `n_dims` pixels."""
+    le = log_evidence.detach().double().cpu().numpy()
+    if not np.isfinite(le).all():  # a diverged step: the loop skips it
+        return math.nan
+    return bits_per_dim(le, n_steps=n_frames, n_dims=n_dims)
+
+
+def build_nfpf(config: Any, image_shape: Any, source: Path, ae_config: Any = None) -> NFPFModel:
+    """An untrained NFPF model from a stored config dict and image shape (C, H, W), and the
+    stored config of its "codes" proposal's autoencoder (or None); `source` names the checkpoint
+    in errors."""
+    cfg = config_from_dict(NFPFConfig, config, source=source)
+    ae = None if ae_config is None else config_from_dict(AEKFConfig, ae_config, source=source)
+    return NFPFModel(cfg, tuple(int(s) for s in image_shape), ae)  # type: ignore[arg-type]

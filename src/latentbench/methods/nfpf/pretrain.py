@@ -37,13 +37,14 @@ from torch import Tensor, nn
 from latentbench import kalman
 from latentbench.checkpoint import config_from_dict, load_checkpoint
 from latentbench.datatypes import SplitData
+from latentbench.dequant import dequantize
 from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
-from latentbench.methods.ae_kf.model import AEKF
-from latentbench.methods.ae_kf.train import encode_split, load_ae_kf, train_ae_kf
+from latentbench.methods.ae_kf.model import AEKF, encode_split
 from latentbench.methods.nfpf.config import NFPFConfig
-from latentbench.models.flow import dequantize
 from latentbench.progress import Bar
+from latentbench.registry import get_class
+from latentbench.training import load_with, train_with
 
 __all__ = ["ae_config_of", "pretrain_from_ae_kf", "smoothed_codes_state"]
 
@@ -73,21 +74,26 @@ def _autoencoder(
 ) -> AEKF:
     """Stage 1: the trained ae-kf (loaded from `ae_checkpoint`, or trained here)."""
     code_dim = cfg.latent_dim // 2
+    trainer_class = get_class("ae-kf").trainer_class  # ae-kf's own training, by its record
+    assert trainer_class is not None
     if cfg.ae_checkpoint:
-        model, _ = load_ae_kf(Path(cfg.ae_checkpoint), str(device))
+        model, _ = load_with(trainer_class, Path(cfg.ae_checkpoint), str(device))
+        assert isinstance(model, AEKF)
         if model.cfg.code_dim != code_dim:
             raise UsageError(
                 f"nfpf: {cfg.ae_checkpoint} has code_dim {model.cfg.code_dim}; latent_dim "
                 f"{cfg.latent_dim} needs {code_dim}"
             )
         return model
-    trainer = train_ae_kf(
+    trainer = train_with(
+        trainer_class,
         train.without_states(),
         val.without_states(),
         ae_config_of(cfg),
         device=str(device),
         progress=progress,
     )
+    assert isinstance(trainer.model, AEKF)
     return trainer.model
 
 
@@ -225,7 +231,7 @@ def _fit_position_noise(
         sub = idx[a : a + _BATCH]
         y = dequantize(train.images[sub].to(states.device), generator)
         z, _ = flow.encode(y)
-        mode, cov = model._laplace(z, model.ae.encode(y[None])[0])
+        mode, cov = model.laplace(z, model.ae.encode(y[None])[0])
         err = mode - base.decoder[0](states[sub])
         outer.append(err[:, :, None] * err[:, None, :])
         lap.append(cov)

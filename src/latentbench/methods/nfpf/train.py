@@ -30,51 +30,24 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from latentbench.checkpoint import Checkpoint, config_from_dict
 from latentbench.datatypes import Observations, SplitData
+from latentbench.dequant import dequantize
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.nfpf.config import NFPFConfig
-from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.methods.nfpf.model import NFPFModel, build_nfpf, evidence_bpd
 from latentbench.methods.nfpf.pretrain import ae_config_of, pretrain_from_ae_kf
-from latentbench.metrics import STATE_NAMES, bits_per_dim, fit_probe, r2_per_dim
-from latentbench.model_cache import shared_checkpoint, split_digest
-from latentbench.models.flow import dequantize
-from latentbench.training import Generators, Trainer, fit, load_trained, seeded
+from latentbench.metrics import STATE_NAMES, fit_probe, r2_per_dim
+from latentbench.training import Generators, Trainer, seeded
 
-__all__ = [
-    "KIND",
-    "NFPFTrainer",
-    "train_nfpf",
-    "shared_nfpf",
-    "load_nfpf",
-    "build_nfpf",
-    "evidence_bpd",
-]
+__all__ = ["KIND", "NFPFTrainer"]
 
 KIND = "nfpf"
 LOG = logging.getLogger("latentbench.nfpf")
 _PROBE_BURN_IN = 5  # validation probe: steps left out at the start, as the harness's burn-in
-
-
-def evidence_bpd(log_evidence: Tensor, n_frames: int, n_dims: int) -> float:
-    """Bits per dimension of a PF log-evidence (N,) over `n_frames` frames of `n_dims` pixels."""
-    le = log_evidence.detach().double().cpu().numpy()
-    if not np.isfinite(le).all():  # a diverged step: the loop skips it
-        return math.nan
-    return bits_per_dim(le, n_steps=n_frames, n_dims=n_dims)
-
-
-def build_nfpf(config: Any, image_shape: Any, source: Path, ae_config: Any = None) -> NFPFModel:
-    """An untrained NFPF model from a stored config dict and image shape (C, H, W), and the
-    stored config of its "codes" proposal's autoencoder (or None); `source` names the checkpoint
-    in errors."""
-    cfg = config_from_dict(NFPFConfig, config, source=source)
-    ae = None if ae_config is None else config_from_dict(AEKFConfig, ae_config, source=source)
-    return NFPFModel(cfg, tuple(int(s) for s in image_shape), ae)  # type: ignore[arg-type]
 
 
 @torch.no_grad()
@@ -113,6 +86,18 @@ class NFPFTrainer(Trainer):
     kind = KIND
     flush_denormal = True
 
+    @classmethod
+    def model_from_checkpoint(cls, ckpt: Checkpoint, source: Path) -> NFPFModel:
+        """An untrained model of the checkpoint's config and image shape."""
+        return build_nfpf(
+            ckpt.config["method"], ckpt.config["image_shape"], source, ckpt.config.get("ae")
+        )
+
+    @classmethod
+    def check_trained(cls, model: Any, ckpt: Checkpoint, source: Path) -> None:
+        """Whether the Glow blocks were released (not held in the weights)."""
+        model.flow.active = bool(ckpt.state.get("flow_active", True))
+
     def __init__(self, train: SplitData, val: SplitData, cfg: NFPFConfig, device: str) -> None:
         cfg.validate()
         self.train, self.val, self.config = train.without_states(), val, cfg
@@ -120,7 +105,6 @@ class NFPFTrainer(Trainer):
         self.noise_seed = self.data_seed = cfg.seed
         self.image_shape = tuple(int(s) for s in train.images.shape[1:])
         self.model: NFPFModel
-        self.progress = False  # set by train_nfpf: the pretraining stage draws its own bar
         self.pretrain_stats: dict[str, float] = {}
         self.ae_config: AEKFConfig | None = None
 
@@ -161,7 +145,7 @@ class NFPFTrainer(Trainer):
                 self.config,
                 generator=gens.noise,
                 data_generator=gens.data,
-                progress=self.progress,
+                progress=self.run.progress,
             )
 
     def steps_per_epoch(self) -> int:
@@ -221,63 +205,3 @@ class NFPFTrainer(Trainer):
     def load_extra_state(self, state: dict[str, Any]) -> None:
         self.model.flow.active = bool(state["flow_active"])
         self.pretrain_stats = dict(state.get("pretrain", {}))
-
-
-def train_nfpf(
-    train: SplitData,
-    val: SplitData,
-    cfg: NFPFConfig,
-    *,
-    out: Path | None = None,
-    resume: bool = False,
-    device: str = "cpu",
-    progress: bool = False,
-    dataset_checksum: str = "",
-) -> NFPFTrainer:
-    """Train an NFPF model with the shared loop; returns the trained trainer (`.model`, `.history`).
-
-    See `latentbench.training.fit` for `out`, `resume`, `progress` and `dataset_checksum`.
-    """
-    trainer = NFPFTrainer(train, val, cfg, device)
-    trainer.progress = progress
-    fit(trainer, out=out, resume=resume, progress=progress, dataset_checksum=dataset_checksum)
-    return trainer
-
-
-def shared_nfpf(
-    train: SplitData, val: SplitData, cfg: NFPFConfig, cache_dir: Path, *, device: str = "cpu"
-) -> tuple[NFPFModel, Checkpoint, float, bool]:
-    """`train_nfpf` once per compare: the model of `cfg` on these splits from the compare's
-    shared folder (`latentbench.model_cache`), trained here if no run has trained it yet.
-
-    Returns:
-        (model in eval mode, its checkpoint, the seconds its training took, True if reused).
-    """
-    key = {
-        "config": asdict(cfg),
-        "train": split_digest(train),
-        "val": split_digest(val),
-        "device": str(device),
-    }
-
-    def run(path: Path) -> None:
-        train_nfpf(train, val, cfg, out=path, resume=True, device=device)
-
-    path, fit_s, reused = shared_checkpoint(Path(cache_dir), KIND, key, run)
-    model, ckpt = load_nfpf(path, device)
-    return model, ckpt, fit_s, reused
-
-
-def load_nfpf(path: Path, device: str = "cpu") -> tuple[NFPFModel, Checkpoint]:
-    """A trained NFPF model from its checkpoint: (model in eval mode on `device`, checkpoint)."""
-    model, ckpt = load_trained(
-        path,
-        kind=KIND,
-        build=lambda c: build_nfpf(
-            c.config["method"], c.config["image_shape"], path, c.config.get("ae")
-        ),
-        device=device,
-    )
-    assert isinstance(model, NFPFModel)
-    model.flow.active = bool(ckpt.state.get("flow_active", True))
-    return model, ckpt

@@ -1,27 +1,26 @@
 """The SINDy autoencoder as an estimator (Champion, Lusch, Kutz & Brunton 2019, second order).
 
-`fit` trains with `latentbench.methods.sindy_ae.train`; `filter` encodes every frame and runs
-the exact Kalman filter of the sparse second-order model on the codes, so the latent is
-(z, z') with means and covariances (state NLL and coverage are scored); `predict(k)` rolls the
-sparse model open loop. There is no pixel density: log_evidence is None (bits/dim NaN).
+`fit` trains with `latentbench.methods.sindy_ae.train.SindyAETrainer`; `filter` encodes every
+frame and runs the exact Kalman filter of the sparse second-order model on the codes, so the
+latent is (z, z') with means and covariances (state NLL and coverage are scored); `predict(k)`
+rolls the sparse model open loop. There is no pixel density: log_evidence is None (bits/dim NaN).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any, ClassVar
 
 from latentbench.config import ParamSpec, config_params
 from latentbench.datatypes import SplitData
-from latentbench.methods.ae_kf.estimator import AEKFEstimator
+from latentbench.estimators.code_kalman import CodeKalmanEstimator
 from latentbench.methods.sindy_ae.config import SindyAEConfig
 from latentbench.methods.sindy_ae.model import SindyAE
-from latentbench.methods.sindy_ae.train import SindyAETrainer, load_sindy_ae, train_sindy_ae
+from latentbench.methods.sindy_ae.train import SindyAETrainer
 
-__all__ = ["SindyAEEstimator", "physics_report", "training_report"]
+__all__ = ["SindyAEEstimator", "physics_report"]
 
 
-class SindyAEEstimator(AEKFEstimator):
+class SindyAEEstimator(CodeKalmanEstimator):
     """Autoencoder codes with a sparse second-order (SINDy) model and its Kalman filter."""
 
     name: ClassVar[str] = "sindy-ae"
@@ -30,16 +29,16 @@ class SindyAEEstimator(AEKFEstimator):
         "its codes, Kalman filter"
     )
     params: ClassVar[dict[str, ParamSpec]] = config_params(SindyAEConfig)
-    config_class: ClassVar[type[SindyAEConfig]] = SindyAEConfig
+    config_class: ClassVar[type] = SindyAEConfig
+    trainer_class = SindyAETrainer
     model: SindyAE | None  # type: ignore[assignment]
 
-    @staticmethod
-    def _train(train: SplitData, val: SplitData, cfg: Any, *, device: str) -> Any:
-        return train_sindy_ae(train, val, cfg, device=device)
-
-    @staticmethod
-    def _load(path: Path, device: str) -> tuple[SindyAE, Any]:
-        return load_sindy_ae(path, device)
+    @classmethod
+    def training_report(cls, trainer: Any, split: SplitData) -> str:
+        """The discovered model in physical units (`physics_report`)."""
+        est = cls()
+        est.model = trainer.model.eval()
+        return physics_report(est, split)
 
     def extra_columns(self) -> dict[str, Any]:
         """{"sindy_equations": text, "sindy_active_terms": n}."""
@@ -59,13 +58,8 @@ def physics_report(est: SindyAEEstimator, split: SplitData, length: int = 50) ->
     (shorter if no episode is that long; the first 5 frames of each left out), as the harness
     fits it on train segments.
     """
-    from latentbench.metrics import (
-        PHYSICS_COLUMNS,
-        burn_in_mask,
-        fit_probe,
-        physics_columns,
-        true_physics,
-    )
+    from latentbench.metrics import burn_in_mask, fit_probe
+    from latentbench.physics import PHYSICS_COLUMNS, physics_columns, true_physics
 
     length = min(length, int(split.lengths.max()))
     if length <= 10:
@@ -82,10 +76,3 @@ def physics_report(est: SindyAEEstimator, split: SplitData, length: int = 50) ->
     lines += [f"  {c}: {learned[c]:.3f} / {true[c]:.3f}" for c, _, _ in PHYSICS_COLUMNS]
     lines.append(f"  phys_err {learned['phys_err']:.3f} (largest relative error)")
     return "\n".join(lines)
-
-
-def training_report(trainer: SindyAETrainer, split: SplitData) -> str:
-    """`train sindy-ae`'s physics lines (`physics_report`) for a split with true states."""
-    est = SindyAEEstimator()
-    est.model = trainer.model.eval()
-    return physics_report(est, split)

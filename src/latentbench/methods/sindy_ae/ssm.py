@@ -26,6 +26,7 @@ import numpy as np
 
 from latentbench import kalman
 from latentbench.errors import UsageError
+from latentbench.methods.ae_kf.ssm import fit_code_ssm
 
 __all__ = [
     "term_names",
@@ -192,8 +193,6 @@ def smoothed_codes(
     Returns:
         (per episode (T_e, p) smoothed codes, (p,) the dense model's code noise variances).
     """
-    from latentbench.methods.ae_kf.train import fit_code_ssm
-
     dense, _ = fit_code_ssm(codes, controls, em_iters=em_iters, r_floor=r_floor)
     lengths = np.array([len(a) for a in codes])
     y = kalman.pad(np.concatenate(codes), lengths)

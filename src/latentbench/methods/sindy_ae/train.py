@@ -1,6 +1,6 @@
 """Training of the SINDy autoencoder: ae-kf's `Trainer` with the sparse second-order model.
 
-1. The autoencoder, exactly as in ae-kf (`methods/ae_kf/train.py`): random train frames, the
+1. The autoencoder, exactly as in ae-kf (`methods/ae_kf/autoencoder.py`): random train frames, the
    spatial broadcast decoder, the mean squared error on standardized pixels. This is the
    pre-training of Champion et al.'s recipe, with the decoder that puts the pole angle into a
    2-d code.
@@ -17,26 +17,20 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from latentbench import kalman
-from latentbench.checkpoint import Checkpoint, config_from_dict
-from latentbench.datatypes import SplitData
-from latentbench.errors import UsageError
-from latentbench.methods.ae_kf.train import AEKFTrainer
+from latentbench.methods.ae_kf.autoencoder import AutoencoderTrainer
 from latentbench.methods.sindy_ae.config import SindyAEConfig
 from latentbench.methods.sindy_ae.model import SindyAE
 from latentbench.methods.sindy_ae.ssm import fit_sparse_ssm
-from latentbench.training import fit, load_trained
 
-__all__ = ["KIND", "SindyAETrainer", "train_sindy_ae", "load_sindy_ae"]
+__all__ = ["KIND", "SindyAETrainer"]
 
 KIND = "sindy-ae"
 
 
-class SindyAETrainer(AEKFTrainer):
+class SindyAETrainer(AutoencoderTrainer):
     """SINDy-AE's part of the shared training loop (ae-kf's, with the sparse model of the codes).
 
     Arguments:
@@ -46,6 +40,7 @@ class SindyAETrainer(AEKFTrainer):
 
     kind = KIND
     model_class = SindyAE
+    config_type = SindyAEConfig
     config: SindyAEConfig
     model: SindyAE
 
@@ -90,36 +85,3 @@ class SindyAETrainer(AEKFTrainer):
             kept = max(final, key=final.__getitem__)
             lines.append(f"EM starts, final log-likelihood per frame: {scores} (kept: {kept})")
         return "\n".join(lines)
-
-
-def train_sindy_ae(
-    train: SplitData,
-    val: SplitData,
-    cfg: SindyAEConfig,
-    *,
-    out: Path | None = None,
-    resume: bool = False,
-    device: str = "cpu",
-    progress: bool = False,
-    dataset_checksum: str = "",
-) -> SindyAETrainer:
-    """Train the autoencoder with the shared loop and fit the sparse model of its codes; returns
-    the trainer (`.model`, `.history`, `.em_history`, `.summary()`)."""
-    trainer = SindyAETrainer(train, val, cfg, device)
-    fit(trainer, out=out, resume=resume, progress=progress, dataset_checksum=dataset_checksum)
-    return trainer
-
-
-def load_sindy_ae(path: Path, device: str = "cpu") -> tuple[SindyAE, Checkpoint]:
-    """A trained model from its checkpoint: (model in eval mode on `device`, checkpoint)."""
-
-    def build(ckpt: Checkpoint) -> SindyAE:
-        cfg = config_from_dict(SindyAEConfig, ckpt.config["method"], source=path)
-        shape = tuple(int(s) for s in ckpt.config["image_shape"])
-        return SindyAE(cfg, shape)  # type: ignore[arg-type]
-
-    model, ckpt = load_trained(path, kind=KIND, build=build, device=device)
-    assert isinstance(model, SindyAE)
-    if not model.ssm_fitted:
-        raise UsageError(f"{path}: checkpoint has no fitted sparse model")
-    return model, ckpt

@@ -1,4 +1,4 @@
-"""The particle sweep's tables (`latentbench.particle_sweep`): the summary's means and the
+"""The particle sweep's tables (`latentbench.studies.particles`): the summary's means and the
 log-evidence variance across filter seeds, and the targets read from them."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from latentbench.errors import UsageError
-from latentbench.particle_sweep import R2_COLUMNS, SweepSettings, summarize, targets
+from latentbench.studies.particles import R2_COLUMNS, SweepSettings, summarize, targets
 
 
 def _tables(var_flow: float, var_prior: float, r2_flow30: float, ms_ratio: float) -> tuple:

@@ -1,5 +1,6 @@
-"""Tests of latentbench.models.proposal: the conditional vector flows, the flow proposal and the
-flow transition, against exact references (autograd Jacobians, quadrature, the Kalman filter)."""
+"""Tests of latentbench.methods.cnfpf.proposal: the conditional vector flows, the flow proposal
+and the flow transition, against exact references (autograd Jacobians, quadrature, the Kalman
+filter)."""
 
 from __future__ import annotations
 
@@ -12,8 +13,8 @@ from filterpy.kalman import KalmanFilter
 from torch import nn
 
 from latentbench.filtering import GaussianInitial, LinearGaussianTransition, particle_filter
+from latentbench.methods.cnfpf.proposal import ConditionalVectorFlow, FlowDynamics, FlowProposal
 from latentbench.models.dynamics import LinearDynamics
-from latentbench.models.proposal import ConditionalVectorFlow, FlowDynamics, FlowProposal
 
 torch.set_num_threads(1)
 

@@ -142,9 +142,17 @@ def sweep_cell(
     with isolated(settings.threads):
         est = CNFPFEstimator(particles=m, filter_proposal=proposal)
         est.load_checkpoint(checkpoint, device=settings.device)
-        probe_out, _ = _filter_timed(est, probe_obs, PROBE_SEED)
+        try:
+            probe_out, _ = _filter_timed(est, probe_obs, PROBE_SEED)
+            probe_error = ""
+        except LatentbenchError as exc:  # no probe: every seed of this cell is an error row
+            probe_error = "probe segments: " + str(exc).splitlines()[0]
         for seed in range(settings.filter_seeds):
             row: dict[str, Any] = {"proposal": proposal, "particles": m, "seed": seed}
+            if probe_error:
+                row.update(status="error", reason=probe_error)
+                rows.append(row)
+                continue
             try:
                 test_out, secs = _filter_timed(est, test_obs, seed)
                 metrics, _ = score(

@@ -1,0 +1,250 @@
+"""The autoencoder stage that ae-kf, SINDy-AE and NFPF's staged start all begin with: a
+`Trainer` for the shared loop (`latentbench.training.fit`), in two parts.
+
+1. The autoencoder: each step takes `batch` train frames (with their predecessors when
+   `frames=2`) in a random order, encodes each to a code a_t and decodes it with the spatial
+   broadcast decoder; the loss is the mean squared error on standardized pixels.
+2. `finish`: the codes of every train episode are standardized and a state-space model of them
+   is fitted (`fit_code_model`, the method's own: ae-kf's dense linear-Gaussian one,
+   `latentbench.methods.ae_kf.ssm`, or SINDy-AE's sparse one).
+
+Optionally (`finetune_epochs` > 0) the last epochs train the autoencoder jointly: the model of
+the codes is fitted as in `finish` when they begin and then held fixed, and each step adds to
+the reconstruction error of its random frames `w_kf` times the negative Kalman log-likelihood
+per code value (`code_nll`) of batch // window random windows of `window` frames (encoded only)
+and `w_norm` times a penalty keeping the batch's codes standardized (else shrinking them would
+raise their likelihood). Windows are drawn besides the frames, not instead of them: batches of
+a few windows of correlated frames made the reconstruction 3 times worse on the dot system.
+`finish` refits the model of the codes afterwards.
+
+See docs/ae_kf.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from latentbench import kalman
+from latentbench.checkpoint import Checkpoint, config_from_dict
+from latentbench.datatypes import Observations, SplitData
+from latentbench.errors import UsageError
+from latentbench.methods.ae_kf.config import AEKFConfig
+from latentbench.methods.ae_kf.model import AEKF, encode_split
+from latentbench.methods.ae_kf.ssm import KFTerms, code_nll, window_prior
+from latentbench.metrics import fit_probe, r2_per_dim
+from latentbench.training import Generators, Trainer, cosine_factor, seeded
+
+__all__ = ["AutoencoderTrainer"]
+
+_VAL_FRAMES = 1024  # val frames of the per-epoch reconstruction error
+_LR_FLOOR = 0.02  # the cosine schedule ends at this fraction of lr
+
+
+def _previous_index(split: SplitData) -> Tensor:
+    """(F,) index of each frame's predecessor; an episode's first frame is its own."""
+    prev = torch.arange(split.n_frames) - 1
+    prev[split.starts] = split.starts
+    return prev
+
+
+def _frames(split: SplitData, idx: Tensor, prev: Tensor, frames: int) -> Observations:
+    """Frames idx (B,) as Observations (B, frames, ...): [predecessor, frame] or [frame]."""
+    cols = idx[:, None] if frames == 1 else torch.stack([prev[idx], idx], 1)
+    return Observations(
+        images=split.images[cols], controls=torch.zeros(cols.shape + (1,), dtype=torch.float32)
+    )
+
+
+def _window_starts(split: SplitData, window: int) -> Tensor:
+    """First frames of every window of `window` frames that has a predecessor in its episode."""
+    out = [
+        torch.arange(a + 1, a + n - window + 1)
+        for a, n in zip(split.starts.tolist(), split.lengths.tolist(), strict=True)
+        if n > window
+    ]
+    return torch.cat(out) if out else torch.zeros(0, dtype=torch.long)
+
+
+def _recon_loss(model: AEKF, images: Tensor) -> tuple[Tensor, Tensor]:
+    """MSE on standardized pixels of the last frame of each (B, frames, C, H, W) float batch,
+    and the codes (B, code_dim)."""
+    cur = images[:, -1:]
+    prev = images[:, 0] if images.shape[1] == 2 else None
+    code = model.encode(cur, prev)
+    return (model.decode(code) - model.standardize(cur)).pow(2).mean(), code[:, 0]
+
+
+class AutoencoderTrainer(Trainer):
+    """The autoencoder stage's part of the shared training loop; a subclass sets `kind` and
+    `fit_code_model` (the state-space model of the codes).
+
+    Arguments:
+        train, val: splits (true states, if present, are never used). cfg: settings.
+        device: torch device.
+    """
+
+    model_class: type[AEKF] = AEKF  #: what `build` makes (a subclass's model may add buffers)
+    config_type: type[AEKFConfig] = AEKFConfig  #: the settings a checkpoint's config holds
+    shared_generator = True  # one CPU stream: pixel statistics and batch order
+    # ELU's exp of large negative pre-activations underflows to denormal floats; without
+    # flush-to-zero an epoch on the standard preset slowed from 90 s to 260 s as training went on
+    flush_denormal = True
+
+    def __init__(self, train: SplitData, val: SplitData, cfg: AEKFConfig, device: str) -> None:
+        cfg.validate()
+        if train.n_frames < cfg.batch:
+            raise UsageError(
+                f"{cfg.method}: the train split has {train.n_frames} frames, fewer than --batch "
+                f"{cfg.batch}"
+            )
+        self.train, self.val = train.without_states(), val.without_states()
+        # diagnostic only (never a training signal): the val frames' true positions
+        self._val_states = None if val.states is None else val.states[:_VAL_FRAMES]
+        self.config, self.device = cfg, torch.device(device)
+        self.noise_seed = self.data_seed = cfg.seed
+        self.image_shape = tuple(int(s) for s in train.images.shape[1:])
+        self._prev = _previous_index(self.train)
+        self.em_history: list[float] = []
+        self.joint = False
+        self._kf: KFTerms | None = None
+        self.model: AEKF
+        self._starts = _window_starts(self.train, cfg.window)
+        if cfg.finetune_epochs and len(self._starts) == 0:
+            raise UsageError(
+                f"{cfg.method}: the train split has no episode of {cfg.window + 1} frames "
+                "(--window)"
+            )
+
+    @classmethod
+    def model_from_checkpoint(cls, ckpt: Checkpoint, source: Path) -> AEKF:
+        """An untrained model of the checkpoint's config (`model_class` of this trainer)."""
+        cfg = config_from_dict(cls.config_type, ckpt.config["method"], source=source)
+        shape = tuple(int(s) for s in ckpt.config["image_shape"])
+        return cls.model_class(cfg, shape)  # type: ignore[arg-type]
+
+    @classmethod
+    def check_trained(cls, model: Any, ckpt: Checkpoint, source: Path) -> None:
+        """UsageError unless the checkpoint holds a fitted model of the codes."""
+        if not model.ssm_fitted:
+            raise UsageError(f"{source}: checkpoint has no fitted model of the codes")
+
+    def build(self, checkpoint: Checkpoint | None) -> None:
+        with seeded(self.config.seed):
+            self.model = self.model_class(self.config, self.image_shape).to(self.device)  # type: ignore[arg-type]
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.config.lr)
+
+    def initialize(self, gens: Generators) -> None:
+        """Per-pixel mean and std of (at most 8192) train frames."""
+        idx = torch.randperm(self.train.n_frames, generator=gens.data)[:8192]
+        x = self.train.images[idx].float().div(255.0)
+        self.model.pix_mean.copy_(x.mean(0))
+        self.model.pix_scale.copy_(x.std(0) + self.config.pixel_eps)
+
+    def steps_per_epoch(self) -> int:
+        return math.ceil(self.train.n_frames / self.config.batch)
+
+    def lr_factor(self, progress: float) -> float | None:
+        return cosine_factor(progress, _LR_FLOOR) if self.config.lr_decay == "cosine" else None
+
+    def start_epoch(self, epoch: int) -> None:
+        """The first joint epoch fits the model of the codes that fine-tuning holds fixed."""
+        self.joint = epoch >= self.config.epochs - self.config.finetune_epochs
+        if self.joint and self._kf is None:
+            codes, controls = self._fit_ssm()
+            prior = window_prior(self.model.lgssm(), codes, controls)
+            self._kf = KFTerms(self.model.lgssm(), *prior).to(self.device)
+            self.model.train()
+
+    def batches(self, epoch: int, gens: Generators) -> Iterator[Observations]:
+        order = torch.randperm(self.train.n_frames, generator=gens.data)
+        for a in range(0, len(order), self.config.batch):
+            yield _frames(
+                self.train, order[a : a + self.config.batch], self._prev, self.config.frames
+            )
+
+    def loss(
+        self, batch: Observations, *, epoch: int, frac: float, gens: Generators
+    ) -> tuple[Tensor, dict[str, float]]:
+        recon, codes = _recon_loss(self.model, batch.float_images(self.device))
+        if not self.joint:
+            return recon, {}
+        assert self._kf is not None
+        cfg = self.config
+        pick = torch.randint(
+            len(self._starts), (max(1, cfg.batch // cfg.window),), generator=gens.data
+        )
+        idx = self._starts[pick, None] + torch.arange(-1, cfg.window)[None]  # predecessor first
+        x = self.train.images[idx].to(self.device).float().div_(255.0)
+        u = self.train.controls[idx[:, 1:]].to(self.device)
+        wcodes = self.model.encode(x[:, 1:], x[:, 0])
+        nll = code_nll(self._kf, wcodes, u).float()
+        norm = (codes.mean(0).pow(2) + codes.var(0).log().pow(2)).sum()
+        total = recon + cfg.w_kf * nll + cfg.w_norm * norm
+        logged = {"recon": recon, "kf_nll": nll, "norm": norm}
+        return total, {k: float(v.detach()) for k, v in logged.items()}
+
+    @torch.no_grad()
+    def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:
+        """Reconstruction error on (the first 1024) val frames; where val has states, the
+        in-sample R^2 of an affine probe of their codes on x and theta (a diagnostic)."""
+        n = min(self.val.n_frames, _VAL_FRAMES)
+        if n == 0:
+            return {}
+        prev = _previous_index(self.val)
+        total, codes = 0.0, []
+        for a in range(0, n, 256):
+            idx = torch.arange(a, min(a + 256, n))
+            obs = _frames(self.val, idx, prev, self.config.frames)
+            loss, code = _recon_loss(self.model, obs.float_images(self.device))
+            total += float(loss) * len(idx)
+            codes.append(code.double().cpu().numpy())
+        out = {"val_mse": total / n}
+        if self._val_states is not None:  # affine probe of the codes alone, in-sample on val
+            z, s = np.concatenate(codes), self._val_states[:n].numpy()
+            r2 = r2_per_dim(fit_probe(z, s).apply(z), s)
+            out.update({"val_code_r2_x": float(r2[0]), "val_code_r2_theta": float(r2[2])})
+        return out
+
+    def finish(self, gens: Generators) -> None:
+        """Standardize the codes and fit the state-space model on the encoded train episodes."""
+        self._fit_ssm()
+
+    @torch.no_grad()
+    def _fit_ssm(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Standardize the codes, fit the model of them; returns the codes and controls."""
+        model = self.model.eval()
+        codes = encode_split(model, self.train, self.device)
+        flat = torch.from_numpy(np.concatenate(codes))
+        mean, std = flat.mean(0), flat.std(0)
+        model.standardize_codes_(mean.float(), std.float())
+        codes = [(a - mean.numpy()) / std.clamp(min=1e-8).numpy() for a in codes]
+        controls = [
+            self.train.episode(i).controls[0].double().numpy() for i in range(self.train.n_episodes)
+        ]
+        model.set_lgssm(self.fit_code_model(codes, controls))
+        return codes, controls
+
+    def fit_code_model(
+        self, codes: list[np.ndarray], controls: list[np.ndarray]
+    ) -> kalman.LGSSMParams:
+        """The state-space model of the standardized codes (per episode (T_e, p) codes and
+        (T_e, 1) controls); sets `em_history`."""
+        raise NotImplementedError
+
+    def extra_state(self) -> dict[str, Any]:
+        """The EM log-likelihood history (nats, total over the train episodes)."""
+        return {"em_log_lik": list(self.em_history)}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        self.em_history = [float(v) for v in state.get("em_log_lik", [])]
+
+    def checkpoint_config(self) -> dict[str, Any]:
+        return {"method": asdict(self.config), "image_shape": list(self.image_shape)}

@@ -1,0 +1,160 @@
+"""ae-kf's linear-Gaussian state-space model of the codes, for every method that builds on
+an ae-kf autoencoder (ae-kf itself, SINDy-AE's dense start, NFPF's staged start).
+
+The state is x_t = [a_t, a_t - a_{t-1}] (a_t the code, p numbers; d = 2p):
+
+    x_t = A x_{t-1} + B u_{t-1} + drift + q_t,    a_t = C x_t + c + e_t,
+
+started by least squares (`init_code_ssm`), then EM with Kalman smoothing (`fit_code_ssm`).
+`KFTerms` and `code_nll` score windows of codes under a fixed model (joint fine-tuning), and
+`window_prior` is the latent's spread over the train frames (a window's prior).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from latentbench import kalman
+from latentbench.errors import UsageError
+
+__all__ = ["init_code_ssm", "fit_code_ssm", "KFTerms", "code_nll", "window_prior"]
+
+
+def init_code_ssm(
+    codes: list[np.ndarray], controls: list[np.ndarray], *, r_floor: float
+) -> kalman.LGSSMParams:
+    """Second-order least-squares start of the state-space model of the codes.
+
+    The state is x_t = [a_t, a_t - a_{t-1}]: on each episode without its first frame,
+    `kalman.init_params` regresses x_t on [x_{t-1}, u_{t-1}, 1] (so the code rows and the
+    velocity rows of A, B share the same acceleration model) and a_t on [x_t, 1] (C = [I 0],
+    c = 0, exactly). The code noise, which that regression cannot see, starts at a sixth of the
+    velocity residual variance (the variance of a second difference of white noise is 6 times
+    its own), floored at `r_floor`.
+
+    Arguments:
+        codes: per episode (T_e, p) codes; controls: per episode (T_e, 1) controls.
+        r_floor: lower bound of the code noise variances.
+
+    Raises:
+        UsageError: too few pairs of consecutive velocities to fit the model.
+    """
+    z, y, u, lengths = [], [], [], []
+    for a, ctl in zip(codes, controls, strict=True):
+        if len(a) < 3:
+            continue
+        z.append(np.concatenate([a[1:], a[1:] - a[:-1]], 1))
+        y.append(a[1:])
+        u.append(ctl[1:])
+        lengths.append(len(a) - 1)
+    p = codes[0].shape[1] if codes else 0
+    n_pairs = sum(n - 1 for n in lengths)
+    if n_pairs < 4 * (2 * p + 2):
+        raise UsageError(
+            f"ae-kf: the train split has {n_pairs} steps of code velocity; the state-space model "
+            f"needs at least {4 * (2 * p + 2)} (more or longer episodes)"
+        )
+    params = kalman.init_params(
+        np.concatenate(z), np.concatenate(y), np.concatenate(u), np.array(lengths), r_floor=r_floor
+    )
+    r = np.maximum(np.diag(params.Q)[p:] / 6.0, r_floor)
+    return kalman.LGSSMParams(
+        A=params.A,
+        B=params.B,
+        Q=params.Q + 1e-6 * np.eye(2 * p),
+        C=params.C,
+        c=params.c,
+        R_diag=r,
+        mu0=params.mu0,
+        P0=params.P0,
+        drift=params.drift,
+    )
+
+
+def fit_code_ssm(
+    codes: list[np.ndarray], controls: list[np.ndarray], *, em_iters: int, r_floor: float
+) -> tuple[kalman.LGSSMParams, list[float]]:
+    """The state-space model of the codes: `init_code_ssm`, then `em_iters` EM iterations.
+
+    Returns:
+        the parameters and the total log-likelihood of the codes (nats) under the start and
+        after each EM iteration (em_iters + 1 values, non-decreasing up to rounding).
+    """
+    params = init_code_ssm(codes, controls, r_floor=r_floor)
+    y = np.concatenate(codes)
+    u = np.concatenate(controls).astype(np.float64)
+    lengths = np.array([len(a) for a in codes])
+    return kalman.em_fit(params, y, u, lengths, iters=em_iters, r_floor=r_floor)
+
+
+class KFTerms:
+    """The fixed model of the codes that joint fine-tuning scores windows with (float64 tensors).
+
+    Arguments:
+        params: the model. prior_mean (d,), prior_cov (d, d): the distribution of the latent at
+            a window's first frame (the spread of the filtered latent over the train frames).
+    """
+
+    def __init__(
+        self, params: kalman.LGSSMParams, prior_mean: np.ndarray, prior_cov: np.ndarray
+    ) -> None:
+        def t(a: np.ndarray) -> Tensor:
+            return torch.from_numpy(np.asarray(a, dtype=np.float64))
+
+        self.a, self.b, self.q, self.cmat = t(params.A), t(params.B), t(params.Q), t(params.C)
+        self.c, self.r, self.drift = t(params.c), t(params.R_diag), t(params.drift_or_zero())
+        self.mean, self.cov = t(prior_mean), t(prior_cov)
+
+    def to(self, device: torch.device) -> KFTerms:
+        for k, v in vars(self).items():
+            setattr(self, k, v.to(device))
+        return self
+
+
+def code_nll(kf: KFTerms, codes: Tensor, u: Tensor, skip: int = 2) -> Tensor:
+    """Negative Kalman log-likelihood of windows of codes per code value, steps >= `skip`.
+
+    Arguments:
+        kf: the fixed model. codes: (B, K, p) codes; u: (B, K, 1) controls (u_t after frame t).
+        skip: first steps whose likelihood is left out (the window's prior is broad).
+
+    Returns:
+        a scalar (float64), differentiable with respect to the codes.
+    """
+    y, u = codes.double(), u.double()
+    n, k, p = y.shape
+    mu = kf.mean.expand(n, -1)
+    cov = kf.cov
+    total = y.new_zeros(())
+    for t in range(k):
+        if t > 0:
+            mu = mu @ kf.a.T + u[:, t - 1] @ kf.b.T + kf.drift
+            cov = kf.a @ cov @ kf.a.T + kf.q
+        s = kf.cmat @ cov @ kf.cmat.T + torch.diag(kf.r)
+        chol = torch.linalg.cholesky(0.5 * (s + s.T))
+        e = y[:, t] - mu @ kf.cmat.T - kf.c  # (B, p)
+        w = torch.cholesky_solve(e[:, :, None], chol)[:, :, 0]  # S^-1 e
+        if t >= skip:
+            logdet = 2.0 * torch.log(torch.diagonal(chol)).sum()
+            total = total + 0.5 * ((e * w).sum(1) + logdet + p * math.log(2 * math.pi)).sum()
+        gain = cov @ kf.cmat.T  # P C^T; the update is mu + P C^T S^-1 e
+        mu = mu + w @ gain.T
+        cov = cov - gain @ torch.cholesky_solve(gain.T, chol)
+    return total / (n * max(k - skip, 1) * p)
+
+
+def window_prior(
+    params: kalman.LGSSMParams, codes: list[np.ndarray], controls: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of the filtered latent over all train frames (a window's prior)."""
+    lengths = np.array([len(a) for a in codes])
+    y = kalman.pad(np.concatenate(codes), lengths)
+    u = kalman.pad(np.concatenate(controls), lengths)
+    res = kalman.kalman_filter(params, y, u, lengths)
+    means = kalman.unpad(res.means, lengths)
+    covs = kalman.unpad(np.ascontiguousarray(res.covs), lengths)
+    return means.mean(0), np.cov(means.T, bias=True) + covs.mean(0)
