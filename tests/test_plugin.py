@@ -26,6 +26,7 @@ def _install_plugin(site: Path) -> None:
     )
     (info / "entry_points.txt").write_text(
         "[latentbench.estimators]\ncentroid = lb_example_plugin:CentroidEstimator\n"
+        "background = lb_example_plugin.background:BackgroundEstimator\n"
     )
 
 
@@ -63,3 +64,31 @@ def test_entry_point_estimator_runs_in_compare(tmp_path: Path, tiny_dataset: Pat
     # the centroid column tracks the cart: x is recovered well through the probe
     assert df["r2_x"].iloc[0] > 0.9
     assert df["p_power"].iloc[0] == 2.0
+
+
+def test_a_plugin_with_a_trainer_is_trained_by_latentbench_train(
+    tmp_path: Path, tiny_dataset: Path
+) -> None:
+    """`latentbench train NAME` reads the plug-in's settings and trainer from its estimator (the
+    same record `compare` reads); its checkpoint then filters in `compare`."""
+    site = tmp_path / "site"
+    site.mkdir()
+    _install_plugin(site)
+    env = dict(os.environ, PYTHONPATH=str(site))
+    cli = [sys.executable, "-m", "latentbench"]
+    ckpt = tmp_path / "bg.pt"
+    args = ["train", "background", "--data", str(tiny_dataset), "--out", str(ckpt)]
+    res = subprocess.run([*cli, *args, "--lr", "0.02"], env=env, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert ckpt.is_file() and "wrote checkpoint" in res.stdout
+    bad = subprocess.run([*cli, *args, "--epochs", "0"], env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    out = tmp_path / "res"
+    res = subprocess.run(
+        [*cli, "compare", "--data", str(tiny_dataset), "--methods", "background", "--out",
+         str(out), "--checkpoint", f"background={ckpt}", "--quiet"],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    df = pd.read_csv(out / "runs.csv")
+    assert df["status"].tolist() == ["ok"] and df["r2_x"].iloc[0] > 0.9

@@ -75,3 +75,14 @@ def test_toml_grid(tmp_path: Path) -> None:
         load_grid_toml(cfg)
     with pytest.raises(UsageError, match="no such config"):
         load_grid_toml(tmp_path / "missing.toml")
+
+
+def test_each_record_names_its_estimators_settings_and_trainer() -> None:
+    """The registry's settings path (read by `latentbench train` without importing torch) is
+    the estimator's own `config_class`; every learned built-in has a trainer."""
+    from latentbench.registry import BUILTIN
+
+    for name, rec in BUILTIN.items():
+        cls = get_class(name)
+        assert rec.config_class() is cls.config_class, name
+        assert (cls.trainer_class is None) == (cls.config_class is None), name
