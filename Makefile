@@ -62,7 +62,7 @@ publish-quick: install
 # and NFPF's codes proposal on the same model at 10-1000 particles, 5 filter seeds each.
 particles: install
 	$(VENV)/bin/latentbench collect --preset standard --out data/standard.h5
-	$(VENV)/bin/latentbench train cnfpf --data data/standard.h5 --nfpf-ae-finetune-epochs 2 \
+	$(VENV)/bin/latentbench train cnfpf --data data/standard.h5 --nfpf.ae-finetune-epochs 2 \
 		--epochs 10 --out models/cnfpf-standard.pt --resume
 	$(VENV)/bin/latentbench particles --checkpoint models/cnfpf-standard.pt --data data/standard.h5 \
 		--preset standard --segments 40 --jobs 2 --out results/particles --force

@@ -24,13 +24,14 @@ from latentbench.training import load_with, train_with
 
 torch.set_num_threads(1)
 
+#: NFPF's from-scratch recipe, one epoch on the PF bound, the Glow blocks free from the start
+SCRATCH = {**FROM_SCRATCH, "epochs": 1, "flow_warmup": 0, "beta_epochs": 1}
+SCRATCH.update(window=8, batch=8, train_particles=4)
 TINY = CNFPFConfig(  # the PF-bound objective end to end on a from-scratch NFPF
-    nfpf_recipe="from-scratch",
+    nfpf=NFPFConfig(**SCRATCH),  # type: ignore[arg-type]
     freeze_model=False,
     objective="bound",
     epochs=1,
-    nfpf_epochs=1,
-    nfpf_flow_warmup=0,
     window=8,
     batch=8,
     train_particles=4,

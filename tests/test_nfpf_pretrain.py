@@ -310,7 +310,7 @@ def rb_cnfpf(rb_estimator, dots, tmp_path_factory):
     init = est.checkpoint_path
     cfg = CNFPFConfig(
         init_checkpoint=str(init), freeze_model=True, objective="inclusive", epochs=1,
-        proposal_context="frames+codes", window=8, batch=8, train_particles=8, embed_dim=8,
+        window=8, batch=8, train_particles=8, embed_dim=8,
         flow_layers=2, flow_hidden=16, val_length=20, val_segments=2,
     )  # fmt: skip
     out = tmp_path_factory.mktemp("cn") / "cnfpf.pt"

@@ -17,7 +17,18 @@ TINY = {
     # the staged default with tiny stages (no PF-bound epochs)
     "nfpf": ["--ae-epochs", "1", "--base-steps", "20", "--flow-steps", "10", "--val-segments", "2"],
     "sindy-ae": ["--epochs", "1", "--batch", "32", "--em-iters", "3", "--threshold-start", "1"],
-    "cnfpf": ["--epochs", "1", "--nfpf-recipe", "from-scratch", "--nfpf-epochs", "1"],
+    "cnfpf": [
+        "--epochs",
+        "1",
+        "--nfpf.ae-epochs",
+        "1",
+        "--nfpf.base-steps",
+        "20",
+        "--nfpf.flow-steps",
+        "10",
+        "--val-segments",
+        "2",
+    ],
     "ae-kf": ["--epochs", "1", "--batch", "32", "--em-iters", "3"],
 }
 

@@ -1,4 +1,4 @@
-"""Checkpoint files: tensors plus a plain config dict, safe to load (DESIGN.md section 7).
+"""Checkpoint files: tensors plus a plain config dict, safe to load (docs/design.md section 7).
 
 A checkpoint is one `torch.save` file holding only tensors and plain Python values (dict, list,
 str, int, float, bool, None), so it loads with ``torch.load(..., weights_only=True)``: no code is
@@ -189,4 +189,9 @@ def config_from_dict(cls: type[C], data: Any, *, source: str | Path) -> C:
             f"{source}: checkpoint config {' and '.join(parts)}; it was written by another "
             "latentbench version, so train it again"
         )
-    return cls(**data)
+    kwargs = dict(data)
+    for f in fields(cls):  # type: ignore[arg-type]
+        inner = f.metadata.get("nested")  # a config holding another (`latentbench.config.nested`)
+        if isinstance(inner, type):
+            kwargs[f.name] = config_from_dict(inner, data[f.name], source=source)
+    return cls(**kwargs)

@@ -166,22 +166,30 @@ def info(path: Annotated[Path, typer.Argument(help="Dataset file.")]) -> None:
 
 
 @app.command(name="list")
-def list_cmd() -> None:
-    """Show the estimators (with parameters and defaults) and the presets."""
+def list_cmd(
+    method: Annotated[
+        str | None, typer.Argument(help="A method: print its parameters, grouped by stage.")
+    ] = None,
+) -> None:
+    """One line per method (name, kind, description) and the presets; with a METHOD, that
+    method's parameters and defaults grouped by the stage of training they set."""
     from latentbench.presets import PRESETS
     from latentbench.registry import available, get_class
 
-    table = Table("method", "parameters (default)", "description", show_lines=True)
+    if method is not None:
+        _list_params(method, get_class(method))
+        return
+    table = Table("method", "kind", "description")
+    table.columns[2].no_wrap, table.columns[2].overflow = True, "ellipsis"
     for name, rec in available().items():
         try:
             cls = get_class(name)
         except UsageError as exc:
-            table.add_row(name, "", f"[red]{exc}[/red]")
+            table.add_row(name, "broken", f"[red]{exc}[/red]")
             continue
-        params = "\n".join(f"{k}={s.default!r}  {s.help}" for k, s in cls.params.items())
-        note = " (sees true states: oracle)" if cls.needs_states or cls.needs_train_states else ""
-        table.add_row(name, params or "-", (cls.description or rec.estimator) + note)
+        table.add_row(name, _kind(cls), cls.description or rec.estimator)
     console.print(table)
+    console.print("[dim]latentbench list METHOD: its parameters[/dim]")
     ptable = Table("preset", "description", "episodes", "max steps", "image", "eval length")
     for p in PRESETS.values():
         c = p.collect
@@ -194,6 +202,39 @@ def list_cmd() -> None:
             str(p.compare.eval_length),
         )
     console.print(ptable)
+
+
+def _kind(cls: Any) -> str:
+    """What a method is, from what it declares: an oracle, a supervised ceiling, learned (it
+    has a trainer) or a reference."""
+    if cls.needs_states:
+        return "oracle"
+    if cls.needs_train_states:
+        return "supervised"
+    return "learned" if cls.trainer_class is not None else "reference"
+
+
+def _list_params(name: str, cls: Any) -> None:
+    """`latentbench list NAME`: the parameters by stage, then the presets' overrides."""
+    from latentbench.presets import PRESETS
+
+    console.print(f"[bold]{name}[/bold] ({_kind(cls)}): {cls.description}")
+    stages: dict[str, list[tuple[str, Any]]] = {}
+    for key, spec in cls.params.items():
+        stages.setdefault(spec.stage or "filtering and other settings", []).append((key, spec))
+    for stage, items in stages.items():
+        table = Table("parameter", "default", "description", title=stage, title_justify="left")
+        for key, spec in items:
+            choices = f" ({' | '.join(map(str, spec.choices))})" if spec.choices else ""
+            table.add_row(key, repr(spec.default), spec.help + choices)
+        console.print(table)
+    for p in PRESETS.values():
+        own = p.compare.method_params.get(name)
+        if own:
+            shown = ", ".join(f"{k}={v!r}" for k, v in own.items())
+            console.print(f"preset {p.name} sets: {shown}")
+    if not cls.params:
+        console.print("no parameters")
 
 
 def _parse_seeds(text: str) -> list[int]:

@@ -1,10 +1,14 @@
 """Config dataclasses and the estimator parameters derived from them (no torch import).
 
 A learned method declares its settings once, as a dataclass whose fields are made with
-`option(default, help, choices)`. From that one declaration come the estimator's parameters
-(`config_params`: default, help text and choices per field), the `latentbench train METHOD`
-flags, the validation of choices (`check_choices`), and the config rebuilt from a run's
+`option(default, help, choices, stage=...)`. From that one declaration come the estimator's
+parameters (`config_params`: default, help text and choices per field), the `latentbench train
+METHOD` flags, the validation of choices (`check_choices`), and the config rebuilt from a run's
 parameters (`config_from_params`).
+
+A field made with `nested(OtherConfig)` holds a whole other method's settings (CNFPF holds the
+NFPF it starts from): its parameters are the other config's, named `field.name` (for example
+`cnfpf[nfpf.flow_steps=1000]`), and they are not copied.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ __all__ = [
     "ParamValue",
     "ParamSpec",
     "option",
+    "nested",
     "config_params",
     "config_from_params",
     "check_choices",
@@ -31,16 +36,38 @@ C = TypeVar("C")
 
 @dataclass
 class ParamSpec:
-    """A declared estimator parameter: its default and a one-line help text."""
+    """A declared estimator parameter: its default, a one-line help text, its allowed values
+    (None: any of its type) and the stage of training it belongs to ("" for test-time and
+    other settings), by which `latentbench list NAME` groups it."""
 
     default: ParamValue
     help: str = ""
     choices: tuple[ParamValue, ...] | None = None
+    stage: str = ""
 
 
-def option(default: ParamValue, help: str, choices: tuple[ParamValue, ...] | None = None) -> Any:
-    """A config field with its one default, one help text and (optionally) allowed values."""
-    return dataclasses.field(default=default, metadata={"help": help, "choices": choices})
+def option(
+    default: ParamValue,
+    help: str,
+    choices: tuple[ParamValue, ...] | None = None,
+    *,
+    stage: str = "",
+) -> Any:
+    """A config field with its one default, one help text, (optionally) allowed values and the
+    stage of training it belongs to."""
+    return dataclasses.field(
+        default=default, metadata={"help": help, "choices": choices, "stage": stage}
+    )
+
+
+def nested(cls: type, help: str) -> Any:
+    """A config field holding another config dataclass `cls` (its defaults unless given)."""
+    return dataclasses.field(default_factory=cls, metadata={"help": help, "nested": cls})
+
+
+def _nested_class(f: dataclasses.Field[Any]) -> type | None:
+    cls = f.metadata.get("nested")
+    return cls if isinstance(cls, type) else None
 
 
 def field_help(f: dataclasses.Field[Any]) -> str:
@@ -53,11 +80,22 @@ def config_params(cls: type, *, exclude: tuple[str, ...] = ("seed",)) -> dict[st
 
     `seed` is excluded by default: the harness gives every run its own seed.
     """
-    out = {}
+    out: dict[str, ParamSpec] = {}
     for f in dataclasses.fields(cls):
         if f.name in exclude:
             continue
-        out[f.name] = ParamSpec(f.default, field_help(f), f.metadata.get("choices"))  # type: ignore[arg-type]
+        inner = _nested_class(f)
+        if inner is not None:  # the other config's fields, all but its seed (this run's)
+            for key, spec in config_params(inner, exclude=("seed",)).items():
+                stage = f"{f.name}: {spec.stage}" if spec.stage else f.name
+                out[f"{f.name}.{key}"] = dataclasses.replace(spec, stage=stage)
+            continue
+        out[f.name] = ParamSpec(
+            f.default,  # type: ignore[arg-type]
+            field_help(f),
+            f.metadata.get("choices"),
+            f.metadata.get("stage", ""),
+        )
     return out
 
 
@@ -67,13 +105,25 @@ def config_from_params(cls: type[C], params: dict[str, Any], **fixed: Any) -> C:
     Parameters that are not fields of `cls` (test-time settings such as particle counts) are
     the estimator's own and are left out; every field of `cls` keeps one default.
     """
-    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    return cls(**{k: v for k, v in params.items() if k in names}, **fixed)
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        inner = _nested_class(f)
+        if inner is not None:
+            prefix = f.name + "."
+            sub = {k[len(prefix) :]: v for k, v in params.items() if k.startswith(prefix)}
+            kwargs[f.name] = config_from_params(inner, sub)
+        elif f.name in params:
+            kwargs[f.name] = params[f.name]
+    return cls(**kwargs, **fixed)
 
 
 def check_choices(cfg: Any, method: str) -> None:
-    """Raise UsageError when a field made with `choices` holds another value."""
+    """Raise UsageError when a field made with `choices` holds another value (nested configs
+    included)."""
     for f in dataclasses.fields(cfg):
+        if _nested_class(f) is not None:
+            check_choices(getattr(cfg, f.name), f"{method} {f.name}")
+            continue
         allowed = f.metadata.get("choices")
         if allowed is not None and getattr(cfg, f.name) not in allowed:
             raise UsageError(

@@ -1,4 +1,4 @@
-"""Closed-loop control from the learned latent (DESIGN.md section 10, "Control").
+"""Closed-loop control from the learned latent (docs/design.md section 9).
 
 A harness metric like every other: n gymnasium CartPole-v1 episodes (seeded initial states from
 the run's seed, at most 500 steps, the environment's own termination). Each step renders the

@@ -1,4 +1,4 @@
-"""The dataset file (DESIGN.md section 3): write, read, validate, and batches for estimators.
+"""The dataset file (docs/design.md section 3): write, read, validate, and batches for estimators.
 
 One HDF5 file per dataset. Frames of an episode are contiguous and in order; splits are by
 episode. The content checksum (sha256) covers images, states, actions, episode, step and

@@ -1,4 +1,4 @@
-"""Error types the CLI maps to exit codes (DESIGN.md section 7).
+"""Error types the CLI maps to exit codes (docs/design.md section 7).
 
 `UsageError` (bad usage or bad input, exit 2) and `WorkError` (a failure while working, exit 1)
 carry a one-line message that names the problem; the CLI prints it without a traceback.

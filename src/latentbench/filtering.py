@@ -1,4 +1,4 @@
-"""A generic, batched particle filter in log space (DESIGN.md sections 4 and 5).
+"""A generic, batched particle filter in log space (docs/design.md sections 4 and 5).
 
 Conventions: N trajectories, T steps, M particles, latent dimension d, control dimension c.
 Observations y_t exist at steps t = 0..T-1; the control u_t is applied after step t, so x_t

@@ -190,7 +190,7 @@ class Probe:
 
 
 def fit_probe(z: np.ndarray, states: np.ndarray, *, ridge: float = 1e-6) -> Probe:
-    """Fit the affine probe by ridge least squares on the train split (DESIGN.md section 5).
+    """Fit the affine probe by ridge least squares on the train split (docs/design.md section 5).
 
     The latents are standardized internally (each column to mean 0, population standard deviation
     1; a constant column is only centred), the penalty is `ridge * n * ||W_std||^2` on the
@@ -471,7 +471,7 @@ def coverage_particles(
 
 
 def bits_per_dim(log_evidence: np.ndarray | None, *, n_steps: int, n_dims: int) -> float:
-    """Bits per image dimension of 8-bit images from a dequantized density (DESIGN.md section 5).
+    """Bits per image dimension of 8-bit images from a dequantized density (docs/design.md section 5).
 
     `log_evidence` is log p(y_1:T) in nats of the density on [0, 1]^(T*D) of uniformly
     dequantized images (integer / 256 plus uniform noise, or the method's equivalent). Rescaling
@@ -504,7 +504,7 @@ def bits_per_dim(log_evidence: np.ndarray | None, *, n_steps: int, n_dims: int) 
 
 
 def burn_in_mask(n_traj: int, n_steps: int, burn_in: int) -> np.ndarray:
-    """Mask of the steps that are fitted and scored (DESIGN.md section 5).
+    """Mask of the steps that are fitted and scored (docs/design.md section 5).
 
     Arguments:
         n_traj: N, number of trajectories (>= 0).

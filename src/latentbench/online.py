@@ -1,4 +1,4 @@
-"""The optional online filter of an estimator (DESIGN.md section 10, "Online filter").
+"""The optional online filter of an estimator (docs/design.md section 4, Online filter).
 
 `Estimator.online(seed)` returns an `OnlineFilter`, or None for a method without one. The
 closed-loop control experiment (`latentbench.control`) feeds it one rendered frame and the

@@ -52,7 +52,7 @@ def physics_coefficients(a: np.ndarray, b: np.ndarray, linear: np.ndarray, dt: f
     With the probe's linear part W = `linear`^T (S x d), the one-step physical dynamics are
     A_phys = W A W^+ and B_phys = W B (u = +-1, force +-force_mag newtons), and the four numbers
     that define CartPole near upright are the continuous-time rates A_phys[1, 2] / dt,
-    A_phys[3, 2] / dt, B_phys[1] / dt and B_phys[3] / dt (DESIGN.md section 10).
+    A_phys[3, 2] / dt, B_phys[1] / dt and B_phys[3] / dt (docs/design.md section 8).
 
     Arguments:
         a: (d, d) and b: (d, 1) the learned one-step dynamics z' = A z + B u.

@@ -90,7 +90,7 @@ PRESETS: dict[str, Preset] = {
             # half of NFPF's flow fit (docs/nfpf.md)
             method_params={
                 "nfpf": {"flow_steps": 1000},
-                "cnfpf": {"nfpf_flow_steps": 1000, "epochs": 4},
+                "cnfpf": {"nfpf.flow_steps": 1000, "epochs": 4},
             },
         ),
     ),
@@ -106,7 +106,7 @@ PRESETS: dict[str, Preset] = {
             method_params={
                 # NFPF's staged start trains its autoencoder as ae-kf's is trained here
                 "nfpf": {"ae_finetune_epochs": 2},
-                "cnfpf": {"nfpf_ae_finetune_epochs": 2},
+                "cnfpf": {"nfpf.ae_finetune_epochs": 2},
                 # ae-kf's budget; the joint epochs use the sparse model (docs/sindy_ae.md)
                 "sindy-ae": {"epochs": 7, "finetune_epochs": 2},
                 # 7 passes of 558 steps (batch 64, cosine learning rate), the last 2 jointly

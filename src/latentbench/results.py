@@ -1,4 +1,4 @@
-"""Results: the per-run CSV schema (DESIGN.md 6), aggregation across seeds, tables.
+"""Results: the per-run CSV schema (docs/design.md section 6), aggregation across seeds, tables.
 
 `runs.csv` has one row per run with the schema's columns in order, then `p_*` parameter
 columns of the methods present, then method-specific columns. `summary.csv` has mean and std

@@ -82,6 +82,7 @@ def run_training(
         the trained `latentbench.training.Trainer` (`.model`, `.history`, `.summary()`) and
         the checkpoint written.
     """
+    from latentbench.config import config_from_params
     from latentbench.data import load_dataset
     from latentbench.defaults import default_model_path, ensure_dataset
     from latentbench.registry import get_class
@@ -91,7 +92,8 @@ def run_training(
     if cls.config_class is None or cls.trainer_class is None:
         raise UsageError(f"method {method!r} has nothing to train")
     check_device(device)
-    cfg = cls.config_class(**{k: v for k, v in overrides.items() if v is not None})
+    given = {k: v for k, v in overrides.items() if v is not None}
+    cfg = config_from_params(cls.config_class, given)
     cfg.validate()
     explicit = []
     if out is None:
@@ -126,6 +128,19 @@ def run_training(
         if report:
             say(report)
     return trainer, out
+
+
+def _flat_fields(cls: type, prefix: str = "") -> list[tuple[str, dataclasses.Field[Any]]]:
+    """(setting name, field) of every field of a config dataclass, a nested config's fields
+    named `field.name` (`latentbench.config.nested`), all but a nested config's seed."""
+    out: list[tuple[str, dataclasses.Field[Any]]] = []
+    for f in dataclasses.fields(cls):
+        inner = f.metadata.get("nested")
+        if isinstance(inner, type):
+            out += [(k, g) for k, g in _flat_fields(inner, f"{f.name}.") if k != f"{f.name}.seed"]
+        else:
+            out.append((prefix + f.name, f))
+    return out
 
 
 def _option(name: str, annotation: Any, default: Any = None) -> inspect.Parameter:
@@ -166,20 +181,21 @@ def _command(method: str, cfg_cls: type, console: Console) -> Any:
         ),
         _option("device", Annotated[str, typer.Option(help="cpu or cuda.")], "cpu"),
     ]
-    names = []
-    for f in dataclasses.fields(cfg_cls):
+    names: dict[str, str] = {}  # python parameter name -> setting (dotted where nested)
+    for key, f in _flat_fields(cfg_cls):
         typ = _TYPES.get(f.type, f.type)
-        if f.name in ("data", "out", "resume", "device") or typ not in (int, float, str, bool):
+        if key in ("data", "out", "resume", "device") or typ not in (int, float, str, bool):
             continue
-        flag = "--" + f.name.replace("_", "-")
-        decl = (f"{flag}/--no-{f.name.replace('_', '-')}",) if typ is bool else (flag,)
+        flag = key.replace("_", "-")
+        decl = (f"--{flag}/--no-{flag}",) if typ is bool else (f"--{flag}",)
         help_text = f"{f.metadata.get('help', '')} [default: {f.default!r}]"
         opt = typer.Option(*decl, help=help_text, show_default=False)
-        params.append(_option(f.name, Annotated[typ | None, opt]))
-        names.append(f.name)
+        ident = key.replace(".", "__")
+        params.append(_option(ident, Annotated[typ | None, opt]))
+        names[ident] = key
 
     def command(**kwargs: Any) -> None:
-        overrides = {k: kwargs[k] for k in names}
+        overrides = {key: kwargs[ident] for ident, key in names.items()}
 
         def say(text: str) -> None:
             console.print(text, markup=False, highlight=False, soft_wrap=True)

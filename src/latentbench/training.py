@@ -277,6 +277,7 @@ def fit(
     progress: bool = False,
     dataset_checksum: str = "",
     cache_dir: Path | None = None,
+    generators: Generators | None = None,
 ) -> list[dict[str, float]]:
     """Train `trainer` for `trainer.config.epochs` epochs; checkpoint to `out` after each.
 
@@ -286,6 +287,10 @@ def fit(
         progress: draw a progress bar.
         dataset_checksum: sha256 of the dataset, recorded in (and checked against) `out`.
         cache_dir: a compare's shared model folder, for a trainer with a shared first stage.
+        generators: the random streams to draw from, for a stage of another trainer's run
+            (NFPF's staged fits); None: the trainer's own, seeded from `noise_seed` and
+            `data_seed`. Either way their states go into the checkpoints and come back on
+            resume.
 
     Returns:
         the history: one dict per epoch (epoch, loss and the method's logged numbers averaged
@@ -297,11 +302,16 @@ def fit(
     """
     trainer.run = RunFiles(out, resume, progress, dataset_checksum, cache_dir)
     with flush_denormal(trainer.flush_denormal):
-        return _fit(trainer, out, resume, progress, dataset_checksum)
+        return _fit(trainer, out, resume, progress, dataset_checksum, generators)
 
 
 def _fit(
-    trainer: Trainer, out: Path | None, resume: bool, progress: bool, dataset_checksum: str
+    trainer: Trainer,
+    out: Path | None,
+    resume: bool,
+    progress: bool,
+    dataset_checksum: str,
+    generators: Generators | None,
 ) -> list[dict[str, float]]:
     cfg = trainer.config
     log = logging.getLogger(f"latentbench.{trainer.kind}")
@@ -314,7 +324,7 @@ def _fit(
         if ckpt.dataset_checksum != dataset_checksum:
             raise UsageError(f"{out}: checkpoint was trained on another dataset; cannot resume")
     trainer.build(ckpt)
-    gens = _generators(trainer)
+    gens = _generators(trainer) if generators is None else generators
     start, history = 0, []
     if ckpt is not None:
         trainer.model.load_state_dict(ckpt.tensors)
@@ -322,6 +332,10 @@ def _fit(
         gens.set_states(list(ckpt.state["generators"]))
         trainer.load_extra_state(ckpt.state)
         start, history = int(ckpt.state["epoch"]), list(ckpt.state["history"])
+        if ckpt.state.get("done", False) and start >= cfg.epochs:  # finished: nothing to redo
+            trainer.history = history
+            trainer.model.eval()
+            return history
     else:
         trainer.initialize(gens)
     n_steps = trainer.steps_per_epoch()

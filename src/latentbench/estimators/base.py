@@ -53,7 +53,7 @@ class Estimator(abc.ABC):
     """
 
     name: ClassVar[str] = ""
-    description: ClassVar[str] = ""
+    description: ClassVar[str] = ""  #: one line (at most ~60 characters: `latentbench list`)
     params: ClassVar[dict[str, ParamSpec]] = {}
     needs_states: ClassVar[bool] = False
     #: the harness runs fit, filter and scoring with denormal floats flushed to zero

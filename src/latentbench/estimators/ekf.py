@@ -121,9 +121,7 @@ class EKFEstimator(Estimator):
     """Oracle EKF on noisy true states with the exact CartPole-v1 physics (no learning)."""
 
     name: ClassVar[str] = "ekf"
-    description: ClassVar[str] = (
-        "oracle: extended Kalman filter on noisy true states with the exact CartPole physics"
-    )
+    description: ClassVar[str] = "EKF on noisy true states, exact CartPole physics"
     needs_states: ClassVar[bool] = True
     params: ClassVar[dict[str, ParamSpec]] = {
         "measure": ParamSpec(

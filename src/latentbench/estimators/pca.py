@@ -114,7 +114,7 @@ class PCAEstimator(Estimator):
     """Per-frame PCA latent with a ridge-fitted linear dynamics model (the floor)."""
 
     name: ClassVar[str] = "pca"
-    description: ClassVar[str] = "floor: per-frame PCA projection plus a linear dynamics fit"
+    description: ClassVar[str] = "the floor: PCA of the frames, linear dynamics"
     params: ClassVar[dict[str, ParamSpec]] = {
         "components": ParamSpec(16, "number of principal components (the latent dimension)"),
         "stack": ParamSpec(

@@ -184,10 +184,7 @@ class ReadoutEstimator(Estimator):
     """Supervised regression of the true state from frames (fitted on train states only)."""
 
     name: ClassVar[str] = "readout"
-    description: ClassVar[str] = (
-        "oracle: supervised readout of the state from 1-3 frames (ridge or CNN), fitted on the "
-        "train split's true states"
-    )
+    description: ClassVar[str] = "the ceiling: the state regressed on 1-3 frames"
     needs_train_states: ClassVar[bool] = True
     params: ClassVar[dict[str, ParamSpec]] = {
         "model": ParamSpec("cnn", "regressor: cnn or ridge", choices=("cnn", "ridge")),

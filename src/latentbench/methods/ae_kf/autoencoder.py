@@ -10,9 +10,9 @@
 
 Optionally (`finetune_epochs` > 0) the last epochs train the autoencoder jointly: the model of
 the codes is fitted as in `finish` when they begin and then held fixed, and each step adds to
-the reconstruction error of its random frames `w_kf` times the negative Kalman log-likelihood
+the reconstruction error of its random frames `W_KF` times the negative Kalman log-likelihood
 per code value (`code_nll`) of batch // window random windows of `window` frames (encoded only)
-and `w_norm` times a penalty keeping the batch's codes standardized (else shrinking them would
+and `W_NORM` times a penalty keeping the batch's codes standardized (else shrinking them would
 raise their likelihood). Windows are drawn besides the frames, not instead of them: batches of
 a few windows of correlated frames made the reconstruction 3 times worse on the dot system.
 `finish` refits the model of the codes afterwards.
@@ -46,6 +46,9 @@ __all__ = ["AutoencoderTrainer"]
 
 _VAL_FRAMES = 1024  # val frames of the per-epoch reconstruction error
 _LR_FLOOR = 0.02  # the cosine schedule ends at this fraction of lr
+PIXEL_EPS = 0.05  #: pixels are standardized by (x - mean) / (std + PIXEL_EPS)
+#: joint fine-tuning's weights of the codes' Kalman NLL and of the code mean/variance penalty
+W_KF, W_NORM = 0.3, 0.1
 
 
 def _previous_index(split: SplitData) -> Tensor:
@@ -146,13 +149,13 @@ class AutoencoderTrainer(Trainer):
         idx = torch.randperm(self.train.n_frames, generator=gens.data)[:8192]
         x = self.train.images[idx].float().div(255.0)
         self.model.pix_mean.copy_(x.mean(0))
-        self.model.pix_scale.copy_(x.std(0) + self.config.pixel_eps)
+        self.model.pix_scale.copy_(x.std(0) + PIXEL_EPS)
 
     def steps_per_epoch(self) -> int:
         return math.ceil(self.train.n_frames / self.config.batch)
 
-    def lr_factor(self, progress: float) -> float | None:
-        return cosine_factor(progress, _LR_FLOOR) if self.config.lr_decay == "cosine" else None
+    def lr_factor(self, progress: float) -> float:
+        return cosine_factor(progress, _LR_FLOOR)
 
     def start_epoch(self, epoch: int) -> None:
         """The first joint epoch fits the model of the codes that fine-tuning holds fixed."""
@@ -187,7 +190,7 @@ class AutoencoderTrainer(Trainer):
         wcodes = self.model.encode(x[:, 1:], x[:, 0])
         nll = code_nll(self._kf, wcodes, u).float()
         norm = (codes.mean(0).pow(2) + codes.var(0).log().pow(2)).sum()
-        total = recon + cfg.w_kf * nll + cfg.w_norm * norm
+        total = recon + W_KF * nll + W_NORM * norm
         logged = {"recon": recon, "kf_nll": nll, "norm": norm}
         return total, {k: float(v.detach()) for k, v in logged.items()}
 

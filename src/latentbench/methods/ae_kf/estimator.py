@@ -18,10 +18,7 @@ class AEKFEstimator(CodeKalmanEstimator):
     """Autoencoder (broadcast decoder) codes with an exact Kalman filter on them."""
 
     name: ClassVar[str] = "ae-kf"
-    description: ClassVar[str] = (
-        "autoencoder (spatial broadcast decoder) + linear-Gaussian model and Kalman filter on "
-        "its codes"
-    )
+    description: ClassVar[str] = "autoencoder, linear-Gaussian model of its codes, KF"
     params: ClassVar[dict[str, ParamSpec]] = config_params(AEKFConfig)
     config_class: ClassVar[type] = AEKFConfig
     trainer_class = AEKFTrainer

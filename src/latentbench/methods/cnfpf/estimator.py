@@ -25,10 +25,7 @@ class CNFPFEstimator(FlowPFEstimator):
     """Particle filter with a conditional normalizing-flow proposal (Chen, Wen & Li 2021)."""
 
     name: ClassVar[str] = "cnfpf"
-    description: ClassVar[str] = (
-        "NFPF's staged model, frozen, filtered with a learned conditional-flow proposal over the "
-        "position in its Rao-Blackwellized PF, trained by the inclusive KL (NASMC)"
-    )
+    description: ClassVar[str] = "NFPF's model, PF with a learned conditional-flow proposal"
     params: ClassVar[dict[str, ParamSpec]] = {
         "particles": ParamSpec(1000, "particles of the filter at test time"),
         "filter_proposal": ParamSpec(

@@ -26,6 +26,9 @@ from latentbench.methods.nfpf.model import FlowProposals, NFPFModel
 from latentbench.methods.nfpf.rao_blackwell import PositionKalman, RBInitial, RBTransition
 from latentbench.torch_settings import seeded
 
+#: the bound on each coupling layer's log-scale and shift of the proposal's flows
+SCALE_BOUND = 3.0
+
 __all__ = ["CNFPFModel", "uses_rao_blackwell"]
 
 
@@ -55,17 +58,12 @@ class CNFPFModel(nn.Module):
         k = nfpf.position_kalman().W.shape[0] if self.rao_blackwell else None
         self.code_dim = 0  # the position dimensions of NFPF's codes in the proposal's context
         has_codes = nfpf.cfg.proposal == "codes" and nfpf.cfg.laplace_steps > 0
-        if cfg.proposal_context == "frames+codes" or (cfg.proposal_context == "auto" and has_codes):
-            if not has_codes:
-                raise UsageError(
-                    "cnfpf: proposal_context=frames+codes needs an NFPF model with "
-                    "proposal=codes and laplace_steps > 0"
-                )
+        if has_codes:  # the proposal sees the frames and, where NFPF has them, its codes
             self.code_dim = int(nfpf.position_kalman().W.shape[0])
         kw: dict[str, Any] = {
             "layers": cfg.flow_layers,
             "hidden": cfg.flow_hidden,
-            "scale_bound": cfg.scale_bound,
+            "scale_bound": SCALE_BOUND,
         }
         with seeded(cfg.seed + 1):
             self.proposal = FlowProposal(

@@ -1,13 +1,13 @@
 """Training of the CNFPF: its `Trainer` for the shared loop (`latentbench.training.fit`).
 
 The trainer (i) gets an NFPF model, either from ``init_checkpoint`` or by training a short one
-with NFPF's own trainer (``nfpf_epochs``; checkpointed beside ``out`` as
+with NFPF's own trainer (the ``nfpf`` settings; checkpointed beside ``out`` as
 ``<out stem>.nfpf<suffix>``), then (ii) adds a `FlowProposal` (and, with ``dynamics="flow"``, a
 `FlowDynamics` over NFPF's linear transition), both starting at the identity, and maximizes the
 differentiable particle-filter estimate of log p(y_k:k+K | u) / (K D) computed with that
 proposal. Samples are reparameterized, so the proposal gets gradients through them; ancestor
 indices are not differentiated (see `latentbench.filtering`). With ``freeze_model`` only the new
-modules learn; otherwise everything learns end to end, the NFPF parameters at ``model_lr`` times
+modules learn; otherwise everything learns end to end, the NFPF parameters at ``MODEL_LR`` times
 the rate.
 """
 
@@ -36,6 +36,7 @@ from latentbench.training import Generators, Trainer, load_with, train_with
 __all__ = ["KIND", "CNFPFTrainer", "build_cnfpf"]
 
 KIND = "cnfpf"
+MODEL_LR = 0.5  #: learning-rate factor of the NFPF parameters, trained end to end
 
 
 def build_cnfpf(ckpt: Checkpoint, source: Path) -> CNFPFModel:
@@ -136,7 +137,7 @@ class CNFPFTrainer(Trainer):
 
     def build(self, checkpoint: Checkpoint | None) -> None:
         """The model (a resumed run rebuilds it from its checkpoint) and Adam: the new modules at
-        lr, the used NFPF parts (flow, dynamics) at lr * model_lr."""
+        lr, the used NFPF parts (flow, dynamics) at lr * MODEL_LR."""
         if checkpoint is not None:
             model = build_cnfpf(checkpoint, Path(str(self.run.out)))
             model.cfg = self.config
@@ -148,11 +149,9 @@ class CNFPFTrainer(Trainer):
             {"params": [p for m in model.new_modules() for p in m.parameters()], "lr": cfg.lr}
         ]
         model.nfpf.requires_grad_(not cfg.freeze_model)
-        if not cfg.freeze_model and cfg.model_lr > 0:
+        if not cfg.freeze_model:
             used = list(model.nfpf.flow.parameters()) + list(model.nfpf.dynamics.parameters())
-            groups.append(
-                {"params": [p for p in used if p.requires_grad], "lr": cfg.lr * cfg.model_lr}
-            )
+            groups.append({"params": [p for p in used if p.requires_grad], "lr": cfg.lr * MODEL_LR})
         self.optimizer = torch.optim.Adam(groups)
 
     def steps_per_epoch(self) -> int:

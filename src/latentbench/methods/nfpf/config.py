@@ -38,93 +38,112 @@ class NFPFConfig:
     """Settings of the NFPF model and its training (`latentbench train nfpf`)."""
 
     epochs: int = option(
-        0, "passes over the train windows on the PF bound (0: none, the staged recipe's choice)"
+        0,
+        "passes over the train windows on the PF bound (0: none, the staged recipe's choice)",
+        stage="particle-filter training",
     )
-    window: int = option(16, "frames per training window (K)")
-    batch: int = option(16, "windows per training step")
-    train_particles: int = option(16, "particles of the training particle filter")
-    latent_dim: int = option(4, "latent dimension d")
-    lr: float = option(2e-3, "Adam learning rate")
-    flow_lr: float = option(0.3, "learning-rate factor of the Glow blocks")
-    scale_lr: float = option(10.0, "learning-rate factor of the noise scales (sigma, Q, P0)")
+    window: int = option(16, "frames per training window (K)", stage="particle-filter training")
+    batch: int = option(16, "windows per training step", stage="particle-filter training")
+    train_particles: int = option(
+        16, "particles of the training particle filter", stage="particle-filter training"
+    )
+    latent_dim: int = option(4, "latent dimension d", stage="model")
+    lr: float = option(2e-3, "Adam learning rate", stage="particle-filter training")
     seed: int = option(0, "seed of initialization, window order, dequantization and PF noise")
     proposal: str = option(
         "codes",
         "training PF proposal: encoder (learned), bootstrap, or codes (the transition "
         "conditioned on an autoencoder's code; needs pretrain=ae-kf)",
         ("encoder", "bootstrap", "codes"),
+        stage="model",
     )
     flow_warmup: int = option(
-        1, "epochs with the Glow blocks held at identity (0: none; pretrain=ae-kf needs >= 1)"
+        1,
+        "epochs with the Glow blocks held at identity (0: none; pretrain=ae-kf needs >= 1)",
+        stage="particle-filter training",
     )
-    beta_start: float = option(0.3, "initial likelihood temperature (1 disables tempering)")
-    beta_epochs: int = option(8, "epochs to anneal the temperature linearly to 1")
-    levels: int = option(2, "multiscale levels of the flow")
-    blocks: int = option(2, "Glow blocks per level")
-    hidden_channels: int = option(32, "width of the coupling networks")
-    prescale: str = option(
-        "affine", "pre-scaling: per-channel affine or logit", ("affine", "logit")
+    beta_epochs: int = option(
+        8, "epochs to anneal the temperature linearly to 1", stage="particle-filter training"
     )
-    decoder_width: int = option(256, "width of the mu_phi MLP (hidden layers width/2, width)")
-    sigma: str = option(
-        "diag", "base covariance: diag or scalar (learned), or fixed", ("diag", "scalar", "fixed")
+    levels: int = option(2, "multiscale levels of the flow", stage="model")
+    blocks: int = option(2, "Glow blocks per level", stage="model")
+    hidden_channels: int = option(32, "width of the coupling networks", stage="model")
+    decoder_width: int = option(
+        256, "width of the mu_phi MLP (hidden layers width/2, width)", stage="model"
     )
-    sigma_init: float = option(0.5, "initial base sigma (standardized units)")
-    sigma_floor: float = option(0.02, "lower bound of the base sigma")
-    dynamics: str = option("global", "(A, B) global or state-dependent", ("global", "state"))
+    dynamics: str = option(
+        "global", "(A, B) global or state-dependent", ("global", "state"), stage="model"
+    )
     constraint: str = option(
-        "none", "constraint on A: none, frobenius or spectral", ("none", "frobenius", "spectral")
+        "none",
+        "constraint on A: none, frobenius or spectral",
+        ("none", "frobenius", "spectral"),
+        stage="model",
     )
-    spectral_margin: float = option(0.0, "spectral constraint bounds ||A||_2 by 1 - margin")
-    ctrb_weight: float = option(0.0, "weight of the controllability penalty")
-    q_init: float = option(0.01, "initial diagonal of the process noise Q")
-    a_init: str = option(
-        "identity", "initial A: identity, or integrator (second-order)", ("identity", "integrator")
-    )
-    encoder_width: int = option(256, "width of the training proposal's encoder")
-    proposal_std: float = option(0.7, "initial standard deviation of the learned proposal")
+    encoder_width: int = option(256, "width of the training proposal's encoder", stage="model")
     proposal_frames: int = option(
-        1, "proposal input: frame t (1), or frame t and y_t - y_{t-1} (2)", (1, 2)
+        1, "proposal input: frame t (1), or frame t and y_t - y_{t-1} (2)", (1, 2), stage="model"
     )
     pretrain: str = option(
         "ae-kf",
         "stage 1: none, or ae-kf (an autoencoder's Kalman-smoothed codes start the dynamics and "
         "mu_phi; docs/nfpf.md)",
         ("none", "ae-kf"),
+        stage="staged pre-training",
     )
-    ae_epochs: int = option(7, "pretrain=ae-kf: epochs of the autoencoder")
+    ae_epochs: int = option(
+        7, "pretrain=ae-kf: epochs of the autoencoder", stage="staged pre-training"
+    )
     ae_finetune_epochs: int = option(
         0,
         "pretrain=ae-kf: last autoencoder epochs trained jointly with its codes' Kalman "
         "likelihood (ae-kf's finetune_epochs; the standard preset sets 2, as for ae-kf)",
+        stage="staged pre-training",
     )
     ae_checkpoint: str = option(
-        "", "pretrain=ae-kf: start from this trained ae-kf checkpoint instead of training one"
+        "",
+        "pretrain=ae-kf: start from this trained ae-kf checkpoint instead of training one",
+        stage="staged pre-training",
     )
     base_steps: int = option(
-        2000, "pretrain=ae-kf: Adam steps (256 frames) of the mu_phi regression"
+        2000, "pretrain=ae-kf: Adam steps of the mu_phi regression", stage="staged pre-training"
+    )
+    pretrain_lr: float = option(
+        1e-3,
+        "pretrain=ae-kf: Adam learning rate of the mu_phi regression and the flow fit",
+        stage="staged pre-training",
+    )
+    base_batch: int = option(
+        256, "pretrain=ae-kf: frames per step of the mu_phi regression", stage="staged pre-training"
+    )
+    flow_batch: int = option(
+        64, "pretrain=ae-kf: frames per step of the flow fit", stage="staged pre-training"
     )
     q_min: float = option(
         1e-4,
         "pretrain=ae-kf: lower bound of the process noise variances copied from the codes' model "
         "(EM's are 1e-6 to 1e-4 per step, too confident for a particle filter to recover from "
         "a wrong start; docs/nfpf.md)",
+        stage="staged pre-training",
     )
     flow_steps: int = option(
         2000,
-        "pretrain=ae-kf: Adam steps (64 frames) of maximum likelihood of the Glow blocks and "
+        "pretrain=ae-kf: Adam steps of maximum likelihood of the Glow blocks and "
         "the base given the smoothed codes, before any PF training (0: Glow stays at identity)",
+        stage="staged pre-training",
     )
     base_input: str = option(
         "position",
         "mu_phi input: the whole state, or position (a learned linear map to d/2 numbers)",
         ("state", "position"),
+        stage="model",
     )
-    fourier: int = option(6, "sine/cosine frequencies of mu_phi's input (0: none)")
+    fourier: int = option(6, "sine/cosine frequencies of mu_phi's input (0: none)", stage="model")
     laplace_steps: int = option(
         3,
         "proposal=codes: Gauss-Newton steps from the autoencoder's code to the mode of "
         "log p(y | p), whose curvature sets the proposal's code noise (0: learned noise)",
+        stage="model",
     )
     position_noise: str = option(
         "modes",
@@ -132,12 +151,19 @@ class NFPFConfig:
         "covariance is the scatter of the Laplace modes around the smoothed codes; needs "
         "laplace_steps; docs/nfpf.md)",
         ("none", "modes"),
+        stage="model",
     )
-    grad_clip: float = option(10.0, "max gradient norm")
-    max_bad_steps: int = option(20, "consecutive non-finite steps before the run stops")
-    val_length: int = option(50, "frames per validation segment")
-    val_segments: int = option(16, "validation segments used each epoch (at most)")
-    val_particles: int = option(128, "bootstrap particles of the validation filter")
+    grad_clip: float = option(10.0, "max gradient norm", stage="training (every stage)")
+    max_bad_steps: int = option(
+        20, "consecutive non-finite steps before the run stops", stage="training (every stage)"
+    )
+    val_length: int = option(50, "frames per validation segment", stage="particle-filter training")
+    val_segments: int = option(
+        16, "validation segments used each epoch (at most)", stage="particle-filter training"
+    )
+    val_particles: int = option(
+        128, "bootstrap particles of the validation filter", stage="particle-filter training"
+    )
 
     def allows_rao_blackwell(self) -> bool:
         """Whether this model can be filtered Rao-Blackwellized: mu_phi reads the position only
@@ -176,5 +202,5 @@ class NFPFConfig:
             raise UsageError("nfpf: base_steps, flow_steps and q_min must be >= 0")
         if self.val_particles < 1 or self.max_bad_steps < 1:
             raise UsageError("nfpf: val_particles and max_bad_steps must be at least 1")
-        if self.lr <= 0 or not 0 < self.beta_start <= 1 or self.sigma_init <= self.sigma_floor:
-            raise UsageError("nfpf: need lr > 0, 0 < beta_start <= 1, sigma_init > sigma_floor")
+        if self.lr <= 0 or self.pretrain_lr <= 0 or self.base_batch < 1 or self.flow_batch < 1:
+            raise UsageError("nfpf: need lr, pretrain_lr > 0 and base_batch, flow_batch >= 1")

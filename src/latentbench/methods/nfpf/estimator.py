@@ -28,10 +28,7 @@ class NFPFEstimator(FlowPFEstimator):
     """Normalizing-flow particle filter (the NFPF report's method)."""
 
     name: ClassVar[str] = "nfpf"
-    description: ClassVar[str] = (
-        "Glow image flow with a state-conditioned Gaussian base and linear latent dynamics, "
-        "trained with a differentiable PF bound or staged from ae-kf's codes, filtered by a PF"
-    )
+    description: ClassVar[str] = "flow image likelihood, linear dynamics, particle filter"
     params: ClassVar[dict[str, ParamSpec]] = {
         "particles": ParamSpec(1000, "particles of the bootstrap filter at test time"),
         "filter_proposal": ParamSpec(

@@ -41,6 +41,10 @@ from latentbench.models.dynamics import LinearDynamics
 from latentbench.models.encoders import FrameEncoder
 from latentbench.models.flow import ImageFlow
 
+#: the base's initial sigma and its floor (standardized units), and the encoder proposal's
+#: initial standard deviation; the staged recipe sets sigma from the residuals
+SIGMA_INIT, SIGMA_FLOOR, PROPOSAL_STD = 0.5, 0.02, 0.7
+
 __all__ = [
     "NFPFModel",
     "FlowProposals",
@@ -174,11 +178,10 @@ class NFPFModel(nn.Module):
             levels=cfg.levels,
             blocks=cfg.blocks,
             hidden_channels=cfg.hidden_channels,
-            prescale=cfg.prescale,
             decoder_hidden=(w // 2, w),
-            sigma=cfg.sigma,
-            sigma_init=cfg.sigma_init,
-            sigma_floor=cfg.sigma_floor,
+            sigma="diag",
+            sigma_init=SIGMA_INIT,
+            sigma_floor=SIGMA_FLOOR,
             position_dim=cfg.latent_dim // 2 if cfg.base_input == "position" else None,
             fourier=cfg.fourier,
             position_noise=cfg.position_noise != "none",
@@ -188,9 +191,6 @@ class NFPFModel(nn.Module):
             1,
             mode=cfg.dynamics,
             constraint=cfg.constraint,
-            spectral_margin=cfg.spectral_margin,
-            q_init=cfg.q_init,
-            a_init=cfg.a_init,
             drift=cfg.pretrain != "none",  # the codes' model has a constant term
         )
         d, e, f = cfg.latent_dim, cfg.encoder_width, 64
@@ -220,7 +220,7 @@ class NFPFModel(nn.Module):
                     last = net[-1]
                     assert isinstance(last, nn.Linear)
                     last.weight[d:].mul_(0.1)
-                    last.bias[d:].fill_(math.log(math.expm1(cfg.proposal_std)))
+                    last.bias[d:].fill_(math.log(math.expm1(PROPOSAL_STD)))
         if cfg.flow_warmup > 0:
             self.flow.reset_to_identity()
             self.flow.active = False

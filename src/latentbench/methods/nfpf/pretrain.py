@@ -25,8 +25,11 @@ Only images and controls are used (the autoencoder and its model see no states).
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,23 +38,28 @@ import torch
 from torch import Tensor, nn
 
 from latentbench import kalman
-from latentbench.checkpoint import config_from_dict, load_checkpoint
+from latentbench.checkpoint import Checkpoint, config_from_dict, load_checkpoint
 from latentbench.datatypes import SplitData
 from latentbench.dequant import dequantize
 from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.model import AEKF, encode_split
 from latentbench.methods.nfpf.config import NFPFConfig
-from latentbench.progress import Bar
 from latentbench.registry import get_class
-from latentbench.training import load_with, train_with
+from latentbench.training import (
+    Generators,
+    RunFiles,
+    Trainer,
+    fit,
+    load_with,
+    train_with,
+)
 
 __all__ = ["ae_config_of", "pretrain_from_ae_kf", "smoothed_codes_state"]
 
 LOG = logging.getLogger("latentbench.nfpf")
-_BATCH = 256  # frames per step of the mu_phi regression
-_FLOW_BATCH = 64  # frames per step of the flow's maximum likelihood
-_LR = 1e-3
+_BATCH = 256  # frames at a time of the sigma and position-noise fits (no gradient)
+STAGE_CHUNK = 500  # steps of a staged fit between two checkpoints
 
 
 def ae_config_of(cfg: NFPFConfig) -> AEKFConfig:
@@ -70,7 +78,7 @@ def ae_config_of(cfg: NFPFConfig) -> AEKFConfig:
 
 
 def _autoencoder(
-    train: SplitData, val: SplitData, cfg: NFPFConfig, device: torch.device, progress: bool
+    train: SplitData, val: SplitData, cfg: NFPFConfig, device: torch.device, run: RunFiles
 ) -> AEKF:
     """Stage 1: the trained ae-kf (loaded from `ae_checkpoint`, or trained here)."""
     code_dim = cfg.latent_dim // 2
@@ -91,7 +99,10 @@ def _autoencoder(
         val.without_states(),
         ae_config_of(cfg),
         device=str(device),
-        progress=progress,
+        out=_stage_path(run.out, "ae"),
+        resume=run.resume,
+        progress=run.progress,
+        dataset_checksum=run.dataset_checksum,
     )
     assert isinstance(trainer.model, AEKF)
     return trainer.model
@@ -161,51 +172,164 @@ def _set_code_proposal(model: Any, ae: AEKF, params: kalman.LGSSMParams, v: np.n
         model.code_r_raw.copy_((r + torch.log(-torch.expm1(-r))).to(dev))
 
 
-def _cosine_lr(opt: torch.optim.Optimizer, step: int, steps: int) -> None:
-    """Set every group's learning rate to `_LR` on a cosine from 1 at step 0 towards 0.
+@dataclass
+class StageConfig:
+    """Settings of one staged fit, as the shared loop reads them (`latentbench.training.fit`):
+    `steps` Adam steps of `batch` random train frames at `lr` on a cosine to 0, in epochs of
+    `STAGE_CHUNK` steps (a checkpoint after each); `parent` is a digest of the NFPF settings,
+    so that a stage resumes only into the run it belongs to."""
 
-    Not `training.cosine_factor`: it rounds pi * (step / steps) where this rounds
-    (pi * step) / steps, which would move the staged fits (and their published numbers) by
-    float noise.
+    steps: int
+    batch: int
+    lr: float
+    grad_clip: float
+    max_bad_steps: int
+    parent: str
+    epochs: int = 1
+
+    def __post_init__(self) -> None:
+        self.epochs = max(1, math.ceil(self.steps / STAGE_CHUNK))
+
+
+class StageTrainer(Trainer):
+    """A staged fit of NFPF's model on the train frames given their smoothed latents, on the
+    NFPF run's own random streams (`fit(..., generators=)`).
+
+    Arguments:
+        model: the NFPF model. train: the train split. states: (F, d) smoothed latents of its
+            frames, float32 on the model's device. cfg: the stage's settings.
     """
-    for g in opt.param_groups:
-        g["lr"] = _LR * 0.5 * (1 + math.cos(math.pi * step / steps))
+
+    flush_denormal = True
+
+    def __init__(self, model: Any, train: SplitData, states: Tensor, cfg: StageConfig) -> None:
+        self.model, self.train, self.states, self.config = model, train, states, cfg
+        self.device = states.device
+        self.params: list[Tensor] = []
+
+    def build(self, checkpoint: Checkpoint | None) -> None:
+        """Adam over the stage's parameters (`stage_parameters`)."""
+        self.params = self.stage_parameters()
+        self.optimizer = torch.optim.Adam(self.params, lr=self.config.lr)
+
+    def stage_parameters(self) -> list[Tensor]:
+        """The parameters this stage fits."""
+        raise NotImplementedError
+
+    def steps_per_epoch(self) -> int:
+        return min(self.config.steps, STAGE_CHUNK)
+
+    def batches(self, epoch: int, gens: Generators) -> Iterator[Tensor]:
+        """Indices (batch,) of random train frames, a fresh draw per step."""
+        for _ in range(min(STAGE_CHUNK, self.config.steps - epoch * STAGE_CHUNK)):
+            yield torch.randint(self.train.n_frames, (self.config.batch,), generator=gens.data)
+
+    def to_device(self, batch: Tensor) -> Tensor:
+        return batch  # indices into the CPU frames; `loss` moves the frames it reads
+
+    def frames(self, batch: Tensor) -> int:
+        return int(batch.numel())
+
+    def lr_factor(self, progress: float) -> float:
+        """Cosine from 1 at the first step towards 0 at `steps`."""
+        step = round(progress * self.config.epochs * STAGE_CHUNK)
+        return 0.5 * (1 + math.cos(math.pi * step / self.config.steps))
+
+    def clip_parameters(self) -> Iterable[Tensor]:
+        return self.params
+
+    def checkpoint_config(self) -> dict[str, Any]:
+        return {"method": asdict(self.config)}
 
 
-def _fit_base(
-    model: Any,
-    train: SplitData,
-    states: Tensor,
-    steps: int,
-    generator: torch.Generator,
-    data_generator: torch.Generator,
-) -> float:
-    """Least squares of the flow outputs on mu_phi(states), then the base sigma from the
-    residuals; returns the residual mean square per dimension (standardized units)."""
-    base, flow = model.flow.base, model.flow
-    dev = states.device
-    params = list(base.decoder.parameters())
-    opt = torch.optim.Adam(params, lr=_LR)
-    n = train.n_frames
-    with torch.enable_grad():
-        for step in range(steps):  # cosine learning rate, a fresh random batch each step
-            _cosine_lr(opt, step, steps)
-            idx = torch.randint(n, (_BATCH,), generator=data_generator)
-            with torch.no_grad():
-                z, _ = flow.encode(dequantize(train.images[idx].to(dev), generator))
-            loss = (base.decoder(states[idx]) - z).square().mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-    with torch.no_grad():  # sigma: the residual std per dimension
-        total = torch.zeros(flow.n_dims, device=dev)
+class BaseFit(StageTrainer):
+    """Stage 5: least squares of the flow outputs on mu_phi(smoothed latents); `finish` sets the
+    base sigma to the residual standard deviation per dimension (`mse`: its mean square)."""
+
+    kind = "nfpf-base"
+    mse = math.nan
+
+    def stage_parameters(self) -> list[Tensor]:
+        return list(self.model.flow.base.decoder.parameters())
+
+    def loss(
+        self, batch: Tensor, *, epoch: int, frac: float, gens: Generators
+    ) -> tuple[Tensor, dict[str, float]]:
+        flow = self.model.flow
+        with torch.no_grad():
+            z, _ = flow.encode(dequantize(self.train.images[batch].to(self.device), gens.noise))
+        return (flow.base.decoder(self.states[batch]) - z).square().mean(), {}
+
+    @torch.no_grad()
+    def finish(self, gens: Generators) -> None:
+        base, flow, n = self.model.flow.base, self.model.flow, self.train.n_frames
+        total = torch.zeros(flow.n_dims, device=self.device)
         for a in range(0, n, _BATCH):
             idx = torch.arange(a, min(a + _BATCH, n))
-            z, _ = flow.encode(dequantize(train.images[idx].to(dev), generator))
-            total += (base.decoder(states[idx]) - z).square().sum(0)
+            z, _ = flow.encode(dequantize(self.train.images[idx].to(self.device), gens.noise))
+            total += (base.decoder(self.states[idx]) - z).square().sum(0)
         var = total / n
         base.set_sigma(var.sqrt())
-    return float(var.mean())
+        self.mse = float(var.mean())
+
+    def extra_state(self) -> dict[str, Any]:
+        return {"mse": self.mse}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        self.mse = float(state.get("mse", math.nan))
+
+
+class FlowFit(StageTrainer):
+    """Stage 6: the Glow blocks released, maximum likelihood of the train frames given their
+    smoothed latents over the blocks, mu_phi after its input map, sigma and the position noise;
+    logs bits/dim (of the dequantized frames) per step (`bpd`: all of them)."""
+
+    kind = "nfpf-flow"
+
+    def __init__(self, model: Any, train: SplitData, states: Tensor, cfg: StageConfig) -> None:
+        super().__init__(model, train, states, cfg)
+        self.bpd: list[float] = []
+
+    def stage_parameters(self) -> list[Tensor]:
+        flow, base = self.model.flow, self.model.flow.base
+        flow.active = True
+        position = (
+            {id(p) for p in base.decoder[0].parameters()}
+            if self.model.cfg.base_input == "position"
+            else set()
+        )
+        return [p for p in flow.parameters() if p.requires_grad and id(p) not in position]
+
+    def loss(
+        self, batch: Tensor, *, epoch: int, frac: float, gens: Generators
+    ) -> tuple[Tensor, dict[str, float]]:
+        flow = self.model.flow
+        y = dequantize(self.train.images[batch].to(self.device), gens.noise)
+        log_p = flow.log_prob(y, self.states[batch][:, None])[:, 0]
+        loss = -log_p.mean() / flow.n_dims
+        bpd = (loss.item() + math.log(256)) / math.log(2)  # nats on [0,1]^D -> bits on 0..255
+        self.bpd.append(bpd)
+        return loss, {"bpd": bpd}
+
+    def extra_state(self) -> dict[str, Any]:
+        return {"bpd": list(self.bpd)}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        self.bpd = [float(v) for v in state.get("bpd", [])]
+
+
+def _stage_path(out: Path | None, kind: str) -> Path | None:
+    """The checkpoint of stage `kind` beside the NFPF checkpoint `out` (None: none)."""
+    return None if out is None else out.with_name(f"{out.stem}.{kind}{out.suffix}")
+
+
+def _run_stage(stage: StageTrainer, run: RunFiles, gens: Generators) -> None:
+    """`fit` the stage on the NFPF run's streams, checkpointed beside the run's checkpoint."""
+    with torch.enable_grad():
+        fit(
+            stage, out=_stage_path(run.out, stage.kind), resume=run.resume,
+            progress=run.progress, dataset_checksum=run.dataset_checksum, generators=gens,
+        )  # fmt: skip
 
 
 @torch.no_grad()
@@ -242,72 +366,35 @@ def _fit_position_noise(
     return s
 
 
-def _fit_flow(
-    model: Any,
-    train: SplitData,
-    states: Tensor,
-    steps: int,
-    generator: torch.Generator,
-    data_generator: torch.Generator,
-    progress: bool = False,
-) -> tuple[float, float]:
-    """Stage 6: release the Glow blocks and maximize log p(y_t | x_hat_t) over the blocks,
-    mu_phi after its input map, sigma and the position noise, `steps` Adam steps of
-    `_FLOW_BATCH` random train frames (cosine learning rate); returns the first and the last
-    50 steps' mean bits/dim (of the dequantized frames, given the smoothed latents)."""
-    flow, base = model.flow, model.flow.base
-    flow.active = True
-    position = (
-        {id(p) for p in base.decoder[0].parameters()}
-        if model.cfg.base_input == "position"
-        else set()
-    )
-    params = [p for p in flow.parameters() if p.requires_grad and id(p) not in position]
-    opt = torch.optim.Adam(params, lr=_LR)
-    n, dims, dev = train.n_frames, flow.n_dims, states.device
-    history: list[float] = []
-    with torch.enable_grad(), Bar("nfpf flow", steps, enabled=progress) as bar:
-        for step in range(steps):
-            _cosine_lr(opt, step, steps)
-            idx = torch.randint(n, (_FLOW_BATCH,), generator=data_generator)
-            y = dequantize(train.images[idx].to(dev), generator)
-            log_p = flow.log_prob(y, states[idx][:, None])[:, 0]
-            loss = -log_p.mean() / dims
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, model.cfg.grad_clip)
-            opt.step()
-            bpd = (loss.item() + math.log(256)) / math.log(2)  # nats on [0,1]^D -> bits on 0..255
-            history.append(bpd)
-            bar.advance(info=f"{bpd:.3f} bits/dim")
-    return float(np.mean(history[:50])), float(np.mean(history[-50:]))
-
-
 def pretrain_from_ae_kf(
     model: Any,
     train: SplitData,
     val: SplitData,
     cfg: NFPFConfig,
     *,
-    generator: torch.Generator,
-    data_generator: torch.Generator,
-    progress: bool = False,
+    gens: Generators,
+    run: RunFiles,
 ) -> dict[str, float]:
-    """Stages 1-5 of the module docstring on an untrained `NFPFModel` (flow at identity).
+    """Stages 1-6 of the module docstring on an untrained `NFPFModel` (flow at identity).
 
     Arguments:
         model: the NFPF model, pre-scaling already initialized. train, val: splits (images and
             controls are used; val only by the autoencoder's validation error).
-        cfg: NFPF settings (`latent_dim`, `ae_epochs`, `ae_checkpoint`, `base_steps`, `seed`).
-        generator: dequantization noise (on the model's device). data_generator: batch order.
+        cfg: NFPF settings (`latent_dim`, `ae_epochs`, `ae_checkpoint`, the stages' budgets,
+            `seed`).
+        gens: the NFPF run's random streams (dequantization noise, batch order).
+        run: the NFPF run's files: the autoencoder and each fit checkpoint beside its
+            checkpoint and resume with it.
 
     Returns:
-        numbers to log: the mu_phi regression's residual mean square (`base_mse`).
+        numbers to log: the mu_phi regression's residual mean square (`base_mse`), the position
+        noise's mean std and the flow fit's first and last 50 steps' bits/dim, where they ran.
     """
     if model.flow.active:
         raise UsageError("nfpf: pretrain=ae-kf needs flow_warmup >= 1 (Glow blocks at identity)")
     device = next(model.parameters()).device
-    ae = _autoencoder(train, val, cfg, device, progress)
+    generator, data_generator = gens.noise, gens.data
+    ae = _autoencoder(train, val, cfg, device, run)
     states_np, params = smoothed_codes_state(ae, train, device)
     v = _set_dynamics(model, params, states_np)
     states = torch.as_tensor(states_np @ v, dtype=torch.float32, device=device)  # x' = V^T x
@@ -319,17 +406,24 @@ def pretrain_from_ae_kf(
             position.bias.copy_(torch.as_tensor(params.c, dtype=torch.float32))
     if cfg.proposal == "codes":  # the proposal encodes frames with this autoencoder
         _set_code_proposal(model, ae, params, v)
-    mse = _fit_base(model, train, states, cfg.base_steps, generator, data_generator)
-    LOG.info("nfpf: pretrain=ae-kf: mu_phi regression residual %.4f per dimension", mse)
-    out = {"base_mse": mse}
+    parent = hashlib.sha256(repr(sorted(asdict(cfg).items())).encode()).hexdigest()[:16]
+
+    def stage(steps: int, batch: int, clip: float) -> StageConfig:
+        return StageConfig(steps, batch, cfg.pretrain_lr, clip, cfg.max_bad_steps, parent)
+
+    # the regression is not clipped (a least-squares fit), the flow fit at grad_clip
+    base = BaseFit(model, train, states, stage(cfg.base_steps, cfg.base_batch, 0.0))
+    _run_stage(base, run, gens)
+    LOG.info("nfpf: pretrain=ae-kf: mu_phi regression residual %.4f per dimension", base.mse)
+    out = {"base_mse": base.mse}
     if cfg.position_noise == "modes":
         s = _fit_position_noise(model, train, states, generator, data_generator)
         LOG.info("nfpf: pretrain=ae-kf: position noise std %s", np.sqrt(np.diag(s)))
         out["position_noise_std"] = float(np.sqrt(np.diag(s)).mean())
     if cfg.flow_steps > 0:
-        first, last = _fit_flow(
-            model, train, states, cfg.flow_steps, generator, data_generator, progress
-        )
+        flow = FlowFit(model, train, states, stage(cfg.flow_steps, cfg.flow_batch, cfg.grad_clip))
+        _run_stage(flow, run, gens)
+        first, last = float(np.mean(flow.bpd[:50])), float(np.mean(flow.bpd[-50:]))
         LOG.info("nfpf: pretrain=ae-kf: flow %.3f -> %.3f bits/dim given the codes", first, last)
         out["flow_bpd_start"], out["flow_bpd"] = first, last
     return out

@@ -2,7 +2,7 @@
 
 Each step draws windows of `window` frames across episodes and maximizes the differentiable
 particle-filter estimate of log p(y_k:k+K | u) (nats on [0, 1]^D, dequantized images), divided
-by K*D, minus `ctrb_weight` times the controllability penalty. Only images and controls are
+by K*D. Only images and controls are
 used; true states are read only by the validation probe, a diagnostic in the history.
 
 What makes it learn (docs/nfpf.md has the experiments):
@@ -14,7 +14,7 @@ What makes it learn (docs/nfpf.md has the experiments):
 - curriculum: the first `flow_warmup` epochs hold the Glow blocks at identity (a Gaussian on
   standardized pixels); then the blocks are released, starting from an exact identity.
 - tempering: the Gaussian term of log p(y|x) is scaled by beta, annealed linearly from
-  `beta_start` to 1 over the first `beta_epochs` epochs; a floor on the base sigma.
+  `BETA_START` to 1 over the first `beta_epochs` epochs; a floor on the base sigma.
 - resampling gradient: ancestor indices are computed from detached weights and the gradient
   flows through the resampled particle values only (see `latentbench.filtering`).
 - stability: actnorm / pre-scaling initialized on a real batch, gradient clipping; non-finite
@@ -47,6 +47,9 @@ __all__ = ["KIND", "NFPFTrainer"]
 
 KIND = "nfpf"
 LOG = logging.getLogger("latentbench.nfpf")
+#: learning-rate factors of the Glow blocks and of the noise scales (sigma, Q, P0), and the
+#: likelihood temperature tempering starts from (PF training)
+FLOW_LR, SCALE_LR, BETA_START = 0.3, 10.0, 0.3
 _PROBE_BURN_IN = 5  # validation probe: steps left out at the start, as the harness's burn-in
 
 
@@ -125,8 +128,8 @@ class NFPFTrainer(Trainer):
         self.optimizer = torch.optim.Adam(
             [
                 {"params": rest, "lr": cfg.lr},
-                {"params": flow, "lr": cfg.lr * cfg.flow_lr},
-                {"params": [p for p in scales if p.requires_grad], "lr": cfg.lr * cfg.scale_lr},
+                {"params": flow, "lr": cfg.lr * FLOW_LR},
+                {"params": [p for p in scales if p.requires_grad], "lr": cfg.lr * SCALE_LR},
             ]
         )
 
@@ -139,13 +142,7 @@ class NFPFTrainer(Trainer):
         self.model.flow.initialize(images.flatten(0, 1))
         if self.config.pretrain == "ae-kf":  # staged start: dynamics and mu_phi from codes
             self.pretrain_stats = pretrain_from_ae_kf(
-                self.model,
-                self.train,
-                self.val,
-                self.config,
-                generator=gens.noise,
-                data_generator=gens.data,
-                progress=self.run.progress,
+                self.model, self.train, self.val, self.config, gens=gens, run=self.run
             )
 
     def steps_per_epoch(self) -> int:
@@ -165,12 +162,12 @@ class NFPFTrainer(Trainer):
         cfg = self.config
         if cfg.beta_epochs <= 0:
             return 1.0
-        return min(1.0, cfg.beta_start + (1 - cfg.beta_start) * (epoch + frac) / cfg.beta_epochs)
+        return min(1.0, BETA_START + (1 - BETA_START) * (epoch + frac) / cfg.beta_epochs)
 
     def loss(
         self, batch: Observations, *, epoch: int, frac: float, gens: Generators
     ) -> tuple[Tensor, dict[str, float]]:
-        """-PF bound / (K D) (+ controllability penalty); logs train bits/dim and beta."""
+        """-PF bound / (K D); logs train bits/dim and beta."""
         cfg, model = self.config, self.model
         beta = self.beta(epoch, frac)
         res = model.evidence(
@@ -183,8 +180,6 @@ class NFPFTrainer(Trainer):
         )
         k, dims = batch.n_steps, model.flow.n_dims
         loss = -res.log_evidence.mean() / (k * dims)
-        if cfg.ctrb_weight > 0:
-            loss = loss + cfg.ctrb_weight * model.dynamics.controllability_penalty()
         return loss, {"train_bpd": evidence_bpd(res.log_evidence, k, dims), "beta": beta}
 
     def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:

@@ -28,19 +28,29 @@ class SindyAEConfig(AEKFConfig):
         1e-6,
         "floor of the code noise variances (the codes have unit variance; ae-kf's 1e-2 held the "
         "sparse model's filter off codes that are far more precise: docs/sindy_ae.md, run 10)",
+        stage="sparse model of the codes",
     )
-    dt: float = option(0.02, "seconds between frames (Xi is in code units per second squared)")
+    dt: float = option(
+        0.02,
+        "seconds between frames (Xi is in code units per second squared)",
+        stage="sparse model of the codes",
+    )
     threshold: float = option(
-        0.05, "sequential thresholding: coefficients |Xi| below this are removed (units/s^2)"
+        0.05,
+        "sequential thresholding: coefficients |Xi| below this are removed (units/s^2)",
+        stage="sparse model of the codes",
     )
     threshold_start: int = option(
-        50, "EM iteration from which thresholding runs in every M-step (>= em_iters: never)"
+        50,
+        "EM iteration from which thresholding runs in every M-step (>= em_iters: never)",
+        stage="sparse model of the codes",
     )
     em_starts: str = option(
         "smooth",
         "EM start: smooth (differences of a dense model's smoothed codes), raw (of the codes), "
         "or smooth,raw (both; the fit with the higher code likelihood is kept)",
         ("smooth", "raw", "smooth,raw"),
+        stage="sparse model of the codes",
     )
 
     def validate(self) -> None:

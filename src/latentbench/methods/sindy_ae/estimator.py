@@ -24,10 +24,7 @@ class SindyAEEstimator(CodeKalmanEstimator):
     """Autoencoder codes with a sparse second-order (SINDy) model and its Kalman filter."""
 
     name: ClassVar[str] = "sindy-ae"
-    description: ClassVar[str] = (
-        "SINDy autoencoder: broadcast-decoder AE, sparse second-order model z'' = Theta Xi of "
-        "its codes, Kalman filter"
-    )
+    description: ClassVar[str] = "autoencoder, sparse SINDy model of its codes, KF"
     params: ClassVar[dict[str, ParamSpec]] = config_params(SindyAEConfig)
     config_class: ClassVar[type] = SindyAEConfig
     trainer_class = SindyAETrainer
