@@ -471,7 +471,7 @@ def coverage_particles(
 
 
 def bits_per_dim(log_evidence: np.ndarray | None, *, n_steps: int, n_dims: int) -> float:
-    """Bits per image dimension of 8-bit images from a dequantized density (docs/design.md section 5).
+    """Bits per image dimension of 8-bit images from a dequantized density (docs/design.md 5).
 
     `log_evidence` is log p(y_1:T) in nats of the density on [0, 1]^(T*D) of uniformly
     dequantized images (integer / 256 plus uniform noise, or the method's equivalent). Rescaling

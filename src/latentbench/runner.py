@@ -2,9 +2,9 @@
 
 A run is identified by its label, resolved parameters, dataset checksum and replicate seed; its
 seed is hashed from that identity, so results do not depend on the order jobs run in
-(docs/design.md section 7). `execute_run` is a top-level function of picklable arguments so any backend
-(sequential, local processes, dask, ray: `latentbench.backends`) can run it; it writes its own
-result file `runs/<run_id>.json` atomically the moment it ends. A run that raises, or yields a
+(docs/design.md section 7). `execute_run` is a top-level function of picklable arguments so any
+backend (sequential, local processes, dask, ray: `latentbench.backends`) can run it; it writes its
+own result file `runs/<run_id>.json` atomically the moment it ends. A run that raises, or yields a
 non-finite output, becomes an error row with the reason; the grid goes on.
 """
 

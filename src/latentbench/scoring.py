@@ -1,4 +1,4 @@
-"""Scoring one run: from the estimator's FilterOutputs to the metric columns (docs/design.md section 5).
+"""Scoring one run: from the estimator's FilterOutputs to the metric columns (docs/design.md 5).
 
 Only this module (through `latentbench.metrics`) turns estimator outputs into numbers.
 The probe is fitted on the TRAIN split's filtered means and applied unchanged to the test split.

@@ -9,7 +9,8 @@ A conv decoder that upsamples a dense layer must learn where things are from scr
 pixel sees its own coordinates and the code, so an object's position is one linear map of the
 code away from the coordinates. That is why a 2-d code of a broadcast autoencoder holds the cart
 position and the pole angle of CartPole where a mirrored conv decoder's does not (docs/ae_kf.md
-and docs/sindy_ae.md, "Before"). Used by `ae-kf`; meant for NFPF's base mean and SINDy-AE's decoder as well.
+and docs/sindy_ae.md, "Before"). Used by `ae-kf`; meant for NFPF's base mean and SINDy-AE's
+decoder as well.
 """
 
 from __future__ import annotations
