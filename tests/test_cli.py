@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,8 +12,11 @@ import pytest
 CLI = [sys.executable, "-m", "latentbench"]
 
 
-def run(*args: str, timeout: int = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout)
+def run(
+    *args: str, timeout: int = 120, env_extra: dict[str, str] | None = None
+) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, **(env_extra or {})}
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def assert_usage_error(res: subprocess.CompletedProcess[str], needle: str) -> None:
@@ -130,11 +134,25 @@ def test_compare_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
     )
 
 
-def test_list_shows_methods_and_presets() -> None:
-    res = run("list")
+def test_list_shows_one_line_per_method_and_the_presets() -> None:
+    res = run("list", env_extra={"COLUMNS": "80"})
     assert res.returncode == 0, res.stderr
-    for word in ("ekf", "pca", "measure", "quick", "standard"):
+    for word in ("ekf", "pca", "quick", "standard"):
         assert word in res.stdout
+    rows = [line for line in res.stdout.splitlines() if line.startswith("│ ")]
+    methods = [r.split("│")[1].strip() for r in rows[:8]]  # one line each, at 80 columns
+    assert methods == ["ekf", "pca", "nfpf", "sindy-ae", "cnfpf", "lgssm", "readout", "ae-kf"]
+
+
+def test_list_method_shows_its_parameters_by_stage() -> None:
+    res = run("list", "nfpf", env_extra={"COLUMNS": "120"})
+    assert res.returncode == 0, res.stderr
+    for word in ("staged pre-training", "particle-filter training", "flow_steps", "particles"):
+        assert word in res.stdout
+    cn = run("list", "cnfpf", env_extra={"COLUMNS": "120"})
+    assert "nfpf.flow_steps" in cn.stdout and "preset quick sets" in cn.stdout
+    bad = run("list", "nosuch")
+    assert bad.returncode == 2 and "unknown method" in bad.stderr
 
 
 @pytest.mark.parametrize(

@@ -179,9 +179,11 @@ def list_cmd(
     if method is not None:
         _list_params(method, get_class(method))
         return
+    known = available()
     table = Table("method", "kind", "description")
-    table.columns[2].no_wrap, table.columns[2].overflow = True, "ellipsis"
-    for name, rec in available().items():
+    table.columns[0].min_width = max(map(len, known))
+    table.columns[1].min_width = len("supervised")
+    for name, rec in known.items():
         try:
             cls = get_class(name)
         except UsageError as exc:

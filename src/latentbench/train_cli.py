@@ -37,6 +37,7 @@ def trainable() -> dict[str, type]:
 
     out: dict[str, type] = {}
     for name, rec in available().items():
+        cfg: type | None
         if name in BUILTIN:
             cfg = rec.config_class()
         else:
@@ -93,7 +94,7 @@ def run_training(
         raise UsageError(f"method {method!r} has nothing to train")
     check_device(device)
     given = {k: v for k, v in overrides.items() if v is not None}
-    cfg = config_from_params(cls.config_class, given)
+    cfg: Any = config_from_params(cls.config_class, given)
     cfg.validate()
     explicit = []
     if out is None:

@@ -443,7 +443,8 @@ def train_with(
     Returns:
         the trained trainer (`.model`, `.history`, `.summary()`).
     """
-    trainer = trainer_class(train, val, cfg, device)
+    # every Trainer subclass is made from (train, val, cfg, device); the base has no __init__
+    trainer = trainer_class(train, val, cfg, device)  # type: ignore[call-arg]
     fit(
         trainer, out=out, resume=resume, progress=progress, dataset_checksum=dataset_checksum,
         cache_dir=cache_dir,

@@ -72,7 +72,7 @@ class LGSSMEstimator(Estimator):
     """Linear-Gaussian state-space model of the pixels, fitted by EM; exact Kalman filter."""
 
     name: ClassVar[str] = "lgssm"
-    description: ClassVar[str] = "linear-Gaussian model of the pixels: EM, Kalman filter"
+    description: ClassVar[str] = "linear-Gaussian model of the pixels, Kalman filter"
     params: ClassVar[dict[str, ParamSpec]] = {
         "latent_dim": ParamSpec(
             32, "state dimension d (even: PCA(d/2) codes and their differences start EM)"

@@ -18,7 +18,7 @@ class AEKFEstimator(CodeKalmanEstimator):
     """Autoencoder (broadcast decoder) codes with an exact Kalman filter on them."""
 
     name: ClassVar[str] = "ae-kf"
-    description: ClassVar[str] = "autoencoder, linear-Gaussian model of its codes, KF"
+    description: ClassVar[str] = "autoencoder, linear-Gaussian code model, KF"
     params: ClassVar[dict[str, ParamSpec]] = config_params(AEKFConfig)
     config_class: ClassVar[type] = AEKFConfig
     trainer_class = AEKFTrainer

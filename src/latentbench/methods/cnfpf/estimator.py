@@ -25,7 +25,7 @@ class CNFPFEstimator(FlowPFEstimator):
     """Particle filter with a conditional normalizing-flow proposal (Chen, Wen & Li 2021)."""
 
     name: ClassVar[str] = "cnfpf"
-    description: ClassVar[str] = "NFPF's model, PF with a learned conditional-flow proposal"
+    description: ClassVar[str] = "NFPF's model, a learned flow proposal in its PF"
     params: ClassVar[dict[str, ParamSpec]] = {
         "particles": ParamSpec(1000, "particles of the filter at test time"),
         "filter_proposal": ParamSpec(
@@ -55,6 +55,7 @@ class CNFPFEstimator(FlowPFEstimator):
             CNFPFTrainer, train.without_states(), val, self.config(seed), device=device,
             cache_dir=self.cache_dir,
         )  # fmt: skip
+        assert isinstance(trainer, CNFPFTrainer)
         self.model, self.history = trainer.model, trainer.history
         self.nfpf_fit_s = trainer.nfpf_fit_s
         self.reused_fit_s = trainer.nfpf_fit_s if trainer.nfpf_reused else 0.0

@@ -28,7 +28,7 @@ class NFPFEstimator(FlowPFEstimator):
     """Normalizing-flow particle filter (the NFPF report's method)."""
 
     name: ClassVar[str] = "nfpf"
-    description: ClassVar[str] = "flow image likelihood, linear dynamics, particle filter"
+    description: ClassVar[str] = "flow likelihood, linear dynamics, particle filter"
     params: ClassVar[dict[str, ParamSpec]] = {
         "particles": ParamSpec(1000, "particles of the bootstrap filter at test time"),
         "filter_proposal": ParamSpec(

@@ -45,6 +45,7 @@ from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.model import AEKF, encode_split
 from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.model import NFPFModel
 from latentbench.registry import get_class
 from latentbench.training import (
     Generators,
@@ -201,8 +202,11 @@ class StageTrainer(Trainer):
     """
 
     flush_denormal = True
+    model: NFPFModel
 
-    def __init__(self, model: Any, train: SplitData, states: Tensor, cfg: StageConfig) -> None:
+    def __init__(
+        self, model: NFPFModel, train: SplitData, states: Tensor, cfg: StageConfig
+    ) -> None:
         self.model, self.train, self.states, self.config = model, train, states, cfg
         self.device = states.device
         self.params: list[Tensor] = []
@@ -286,7 +290,9 @@ class FlowFit(StageTrainer):
 
     kind = "nfpf-flow"
 
-    def __init__(self, model: Any, train: SplitData, states: Tensor, cfg: StageConfig) -> None:
+    def __init__(
+        self, model: NFPFModel, train: SplitData, states: Tensor, cfg: StageConfig
+    ) -> None:
         super().__init__(model, train, states, cfg)
         self.bpd: list[float] = []
 
