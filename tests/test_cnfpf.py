@@ -75,7 +75,7 @@ def _untrained(dynamics: str = "linear") -> CNFPFModel:
     )  # fmt: skip
     nfpf = NFPFModel(cfg, (1, 8, 8))
     nfpf.flow.initialize(_split(2, 5).images.float().div(255) + 0.002)
-    return CNFPFModel(dataclasses.replace(TINY, dynamics=dynamics), nfpf).eval()
+    return CNFPFModel(dataclasses.replace(TINY, transition=dynamics), nfpf).eval()
 
 
 def _obs(n: int = 3) -> Observations:
@@ -211,9 +211,9 @@ def test_nan_step_is_skipped_and_repeated_nans_stop_the_run(
 
 
 def test_estimator_params_map_to_the_config() -> None:
-    est = CNFPFEstimator(train_particles=7, freeze_model=True, dynamics="flow", epochs=2)
+    est = CNFPFEstimator(train_particles=7, freeze_model=True, transition="flow", epochs=2)
     cfg = est.config(seed=5)
-    assert (cfg.train_particles, cfg.freeze_model, cfg.dynamics, cfg.epochs, cfg.seed) == (
+    assert (cfg.train_particles, cfg.freeze_model, cfg.transition, cfg.epochs, cfg.seed) == (
         7, True, "flow", 2, 5,
     )  # fmt: skip
 

@@ -20,6 +20,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from latentbench.config import ParamSpec
 from latentbench.datatypes import FilterOutput, Observations
 from latentbench.errors import UsageError
 from latentbench.estimators.base import Estimator
@@ -30,7 +31,10 @@ from latentbench.online import OnlineFilter
 from latentbench.torch_settings import flush_denormal
 from latentbench.training import load_with
 
-__all__ = ["FlowPFEstimator"]
+__all__ = ["FlowPFEstimator", "PARTICLES"]
+
+#: the test-time particle count, a parameter of every particle-filter estimator
+PARTICLES = ParamSpec(1000, "particles of the filter at test time")
 
 
 class FlowPFEstimator(Estimator):

@@ -41,11 +41,11 @@ class CNFPFConfig:
         "inclusive",
         "proposal objective: bound (maximize the PF bound, reparameterized draws) or inclusive "
         "(NASMC's inclusive KL: maximize the weighted particles' log q at detached draws; "
-        "needs freeze_model and dynamics=linear)",
+        "needs freeze_model and transition=linear)",
         ("bound", "inclusive"),
         stage="proposal training",
     )
-    dynamics: str = option(
+    transition: str = option(
         "linear",
         "linear (NFPF's A, B, Q) or flow (conditional-flow transition)",
         ("linear", "flow"),
@@ -87,10 +87,10 @@ class CNFPFConfig:
             raise UsageError(f"cnfpf: lr must be positive, got {self.lr}")
         if not 0.0 <= self.defensive < 1.0:
             raise UsageError(f"cnfpf: defensive must be in [0, 1), got {self.defensive}")
-        if self.objective == "inclusive" and not (self.freeze_model and self.dynamics == "linear"):
+        if self.objective == "inclusive" and not (self.freeze_model and self.transition == "linear"):
             raise UsageError(
                 "cnfpf: objective=inclusive trains the proposal only: it needs freeze_model "
-                "and dynamics=linear"
+                "and transition=linear"
             )
         if self.init_checkpoint and not Path(self.init_checkpoint).is_file():
             raise UsageError(f"init_checkpoint {self.init_checkpoint}: no such checkpoint file")

@@ -11,7 +11,7 @@ import torch
 
 from latentbench.config import ParamSpec, config_params
 from latentbench.datatypes import Observations, SplitData
-from latentbench.estimators.flow_pf import FlowPFEstimator
+from latentbench.estimators.flow_pf import PARTICLES, FlowPFEstimator
 from latentbench.filtering import PFResult
 from latentbench.methods.cnfpf.config import CNFPFConfig
 from latentbench.methods.cnfpf.train import CNFPFTrainer
@@ -27,7 +27,7 @@ class CNFPFEstimator(FlowPFEstimator):
     name: ClassVar[str] = "cnfpf"
     description: ClassVar[str] = "NFPF's model, a learned flow proposal in its PF"
     params: ClassVar[dict[str, ParamSpec]] = {
-        "particles": ParamSpec(1000, "particles of the filter at test time"),
+        "particles": PARTICLES,
         "filter_proposal": ParamSpec(
             "flow",
             "test-time proposal: flow (the learned one), prior (bootstrap PF, same model) or "

@@ -37,13 +37,13 @@ def uses_rao_blackwell(cfg: CNFPFConfig, nfpf: NFPFConfig) -> bool:
     where the NFPF model allows it, a position base and global linear dynamics, and the CNFPF
     transition is NFPF's linear one)."""
     allowed = nfpf.allows_rao_blackwell()
-    if cfg.rao_blackwell == "on" and not (allowed and cfg.dynamics == "linear"):
+    if cfg.rao_blackwell == "on" and not (allowed and cfg.transition == "linear"):
         raise UsageError(
             "cnfpf: rao_blackwell=on needs an NFPF model with base_input=position and "
-            "dynamics=global, and dynamics=linear"
+            "dynamics=global, and transition=linear"
         )
     return cfg.rao_blackwell == "on" or (
-        cfg.rao_blackwell == "auto" and allowed and cfg.dynamics == "linear"
+        cfg.rao_blackwell == "auto" and allowed and cfg.transition == "linear"
     )
 
 
@@ -70,7 +70,7 @@ class CNFPFModel(nn.Module):
                 nfpf.image_shape, d, 1, embed_dim=cfg.embed_dim, defensive=cfg.defensive,
                 flow_dim=k, extra_context=2 * self.code_dim, **kw,
             )  # fmt: skip
-            self.flow_dynamics = FlowDynamics(d, 1, **kw) if cfg.dynamics == "flow" else None
+            self.flow_dynamics = FlowDynamics(d, 1, **kw) if cfg.transition == "flow" else None
 
     def transition(self, generator: torch.Generator | None) -> Any:
         """The filtering `Transition`: NFPF's linear-Gaussian one, or the flow over it."""
@@ -135,7 +135,7 @@ class CNFPFModel(nn.Module):
             if self.nfpf.cfg.proposal != "codes" or self.flow_dynamics is not None:
                 raise UsageError(
                     "cnfpf: filter_proposal=codes needs an NFPF model trained with "
-                    "proposal=codes and dynamics=linear"
+                    "proposal=codes and transition=linear"
                 )
             return self.nfpf.filter_parts(
                 generator, proposal=True, rao_blackwell=self.rao_blackwell

@@ -2,7 +2,7 @@
 
 The trainer (i) gets an NFPF model, either from ``init_checkpoint`` or by training a short one
 with NFPF's own trainer (the ``nfpf`` settings; checkpointed beside ``out`` as
-``<out stem>.nfpf<suffix>``), then (ii) adds a `FlowProposal` (and, with ``dynamics="flow"``, a
+``<out stem>.nfpf<suffix>``), then (ii) adds a `FlowProposal` (and, with ``transition="flow"``, a
 `FlowDynamics` over NFPF's linear transition), both starting at the identity, and maximizes the
 differentiable particle-filter estimate of log p(y_k:k+K | u) / (K D) computed with that
 proposal. Samples are reparameterized, so the proposal gets gradients through them; ancestor

@@ -13,7 +13,7 @@ import torch
 
 from latentbench.config import ParamSpec, config_params
 from latentbench.datatypes import Observations, SplitData
-from latentbench.estimators.flow_pf import FlowPFEstimator
+from latentbench.estimators.flow_pf import PARTICLES, FlowPFEstimator
 from latentbench.filtering import PFResult
 from latentbench.methods.nfpf.config import NFPFConfig
 from latentbench.methods.nfpf.model import NFPFModel
@@ -30,7 +30,7 @@ class NFPFEstimator(FlowPFEstimator):
     name: ClassVar[str] = "nfpf"
     description: ClassVar[str] = "flow likelihood, linear dynamics, particle filter"
     params: ClassVar[dict[str, ParamSpec]] = {
-        "particles": ParamSpec(1000, "particles of the bootstrap filter at test time"),
+        "particles": PARTICLES,
         "filter_proposal": ParamSpec(
             "auto",
             "test-time proposal: bootstrap, encoder (the training proposal: the codes proposal "
