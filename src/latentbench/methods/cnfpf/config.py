@@ -87,7 +87,8 @@ class CNFPFConfig:
             raise UsageError(f"cnfpf: lr must be positive, got {self.lr}")
         if not 0.0 <= self.defensive < 1.0:
             raise UsageError(f"cnfpf: defensive must be in [0, 1), got {self.defensive}")
-        if self.objective == "inclusive" and not (self.freeze_model and self.transition == "linear"):
+        frozen_linear = self.freeze_model and self.transition == "linear"
+        if self.objective == "inclusive" and not frozen_linear:
             raise UsageError(
                 "cnfpf: objective=inclusive trains the proposal only: it needs freeze_model "
                 "and transition=linear"
