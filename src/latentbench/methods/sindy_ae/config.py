@@ -27,7 +27,7 @@ class SindyAEConfig(AEKFConfig):
     r_floor: float = option(
         1e-6,
         "floor of the code noise variances (the codes have unit variance; ae-kf's 1e-2 held the "
-        "sparse model's filter off codes that are far more precise: docs/sindy_ae.md, run 10)",
+        "sparse model's filter off codes that are far more precise: docs/sindy_ae.md)",
         stage="sparse model of the codes",
     )
     dt: float = option(
