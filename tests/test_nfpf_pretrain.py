@@ -365,3 +365,37 @@ def test_cnfpf_pretrains_the_nfpf_of_its_preset(preset: str) -> None:
     cnfpf.validate()
     assert cnfpf.nfpf_config() == NFPFEstimator(**params.get("nfpf", {})).config(3)
     assert cnfpf.freeze_model and cnfpf.objective == "inclusive"
+
+
+def test_an_interrupted_staged_fit_resumes_to_the_same_model(
+    dots, ae_path, tmp_path, monkeypatch
+) -> None:
+    """The staged fits run through the shared loop, each checkpointed beside the run's file: a
+    run killed in the middle of the flow fit resumes from that stage's last checkpoint (the
+    regression's finished one, the run's random streams as they were) and ends bit for bit
+    where an uninterrupted run ends."""
+    from latentbench.methods.nfpf import pretrain
+
+    monkeypatch.setattr(pretrain, "STAGE_CHUNK", 4)  # a checkpoint every 4 steps
+    cfg = replace(CFG, ae_checkpoint=str(ae_path), base_steps=6, flow_steps=10)
+    train, val = dots[0].without_states(), dots[1]
+    whole = train_with(NFPFTrainer, train, val, cfg, out=tmp_path / "whole.pt").model
+
+    calls = {"n": 0}
+    real = pretrain.FlowFit.loss
+
+    def dies_at_step_7(self, batch, **kw):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 7:
+            raise KeyboardInterrupt
+        return real(self, batch, **kw)
+
+    out = tmp_path / "cut.pt"
+    monkeypatch.setattr(pretrain.FlowFit, "loss", dies_at_step_7)
+    with pytest.raises(KeyboardInterrupt):
+        train_with(NFPFTrainer, train, val, cfg, out=out)
+    assert not out.exists() and (tmp_path / "cut.nfpf-base.pt").exists()
+    monkeypatch.setattr(pretrain.FlowFit, "loss", real)
+    resumed = train_with(NFPFTrainer, train, val, cfg, out=out, resume=True).model
+    for k, v in whole.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), k
