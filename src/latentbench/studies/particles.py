@@ -203,7 +203,7 @@ def run_sweep(
     if ckpt.dataset_checksum and ckpt.dataset_checksum != ds.checksum:
         raise UsageError(f"{checkpoint}: the CNFPF checkpoint was trained on another dataset")
     test, probe = _segments(data, settings)
-    linear = ckpt.config["method"]["dynamics"] == "linear"
+    linear = ckpt.config["method"]["transition"] == "linear"
     has_codes = ckpt.config["nfpf"].get("proposal") == "codes" and linear
     proposals = [p for p in PROPOSALS if p != "codes" or has_codes]
     commit, dirty = git_info()
