@@ -1,9 +1,12 @@
 """`latentbench collect`: roll out CartPole-v1 under a policy, render the frames, write a dataset.
 
-Physics is gymnasium's own `env.step`; the recorded states are its internal float64 state, so
-replaying an episode's actions from its first state reproduces every later state exactly. An
-episode ends when gymnasium terminates it, after `max_steps` steps, or when the next state would
-take the cart or pole out of the rendered view (so every frame shows the whole scene).
+This is the one loop that runs every task (`latentbench.tasks`). Physics is gymnasium's own
+`step`; the recorded states are its internal float64 state, so replaying an episode's actions
+from its first state reproduces every later state exactly. An episode ends when gymnasium
+terminates it (tasks that keep gymnasium's termination), after `max_steps` steps, or when the
+next state would take the cart or pole out of the rendered view (so every frame shows the whole
+scene). A task that ignores termination steps the unwrapped CartPoleEnv (no TimeLimit, no
+termination bookkeeping) and sets its initial state through `env.unwrapped.state`.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from latentbench import __version__
 from latentbench.data import SPLITS, checksum, write_dataset
 from latentbench.envs.cartpole import ENV_ID, PARAMS, make_env
 from latentbench.presets import CollectConfig
+from latentbench.tasks import get_task
 
 __all__ = ["CollectResult", "rollout", "assign_splits", "build", "collect", "collect_or_reuse"]
 
@@ -65,6 +69,7 @@ def rollout(
     env_seq, act_seq = seeds.spawn(2)
     act_rng = np.random.default_rng(act_seq)
     reset_seeds = env_seq.generate_state(cfg.episodes, dtype=np.uint32)
+    task = get_task(cfg.task)
     env = make_env()
     bound = 0.05 * cfg.init_scale
     states, actions, episode, step = [], [], [], []
@@ -72,10 +77,18 @@ def rollout(
         for ep in range(cfg.episodes):
             env.reset(seed=int(reset_seeds[ep]), options={"low": -bound, "high": bound})
             s = np.array(env.unwrapped.state, dtype=np.float64)
+            if task.start != "gymnasium":
+                s = task.initial_state(s)
+                env.unwrapped.state = s.copy()
             ep_states, ep_actions = [s], []
             for _ in range(cfg.max_steps):
                 a = int(policy.act(s, act_rng))
-                _, _, terminated, truncated, _ = env.step(a)
+                if task.terminate:
+                    _, _, terminated, truncated, _ = env.step(a)
+                else:
+                    terminated = truncated = False
+                    env.unwrapped.steps_beyond_terminated = None  # no "step after done" warning
+                    env.unwrapped.step(a)
                 nxt = np.array(env.unwrapped.state, dtype=np.float64)
                 if not in_view(nxt[None], cfg.view)[0]:
                     break
@@ -130,13 +143,18 @@ def build(
     """
     import gymnasium
 
+    from latentbench.errors import UsageError
     from latentbench.render import VIEWS, render
 
     cfg.validate()
+    task = get_task(cfg.task)
     if cfg.view not in VIEWS:
-        from latentbench.errors import UsageError
-
         raise UsageError(f"unknown view {cfg.view!r}; known views: {', '.join(VIEWS)}")
+    if cfg.renderer == "gymnasium" and not VIEWS[cfg.view].clip:
+        raise UsageError(
+            f"the {cfg.view} view leaves gymnasium's screen, which cuts the hanging pole off; "
+            "use --renderer raster"
+        )
     cache_dir = out.parent / ".latentbench-agents"
     arrays, policy = rollout(cfg, cache_dir=cache_dir, progress=progress)
     n = len(arrays["states"])
@@ -171,6 +189,7 @@ def build(
         "view": asdict(VIEWS[cfg.view]) | {"name": cfg.view},
         "dt": PARAMS.tau,
         "state_names": "x,x_dot,theta,theta_dot",
+        "task": task.describe(),
     }
     return arrays, attrs
 
@@ -223,6 +242,8 @@ def collect_or_reuse(
     except DatasetError as exc:
         raise UsageError(f"{out} exists and is not a usable dataset ({exc}); {hint}") from None
     stored = old.attrs.get("collect_config")
+    if isinstance(stored, dict) and "task" not in stored:  # written before tasks: standard
+        stored = {"task": "standard", **stored}
     if not isinstance(stored, dict) or stored != asdict(cfg):
         diff = _first_difference(stored, asdict(cfg))
         raise UsageError(f"{out} exists and holds another dataset ({diff}); {hint}")

@@ -10,6 +10,9 @@ randomness comes from the `rng` passed to `act`, so the same rng seed gives the 
   (seed 0, default timesteps), then `cache_dir/dqn-<key>.pt`, then training (saved to the cache).
 - lqr: discrete-time LQR on the upright linearization; the sign of the LQR force picks the push.
 - random: uniform actions (epsilon is 1 by definition).
+- swingup: the swing-up task's behaviour policy (`SwingUpPolicy`): energy pumping from the
+  hanging pole, the LQR catch near upright, a cart-centring override; from epsilon-random
+  actions the balanced pole falls again and rotates.
 
 The DQN agent's training, cache and file format are in `latentbench.dqn`. The state-coverage
 table behind `DEFAULT_POLICY` / `DEFAULT_EPSILON` is printed by `python bench/policy_coverage.py`.
@@ -26,8 +29,15 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from latentbench.circular import wrap_angle
 from latentbench.dqn import DQN_DEFAULT_TIMESTEPS, build_q_network, check_int, resolve_dqn_agent
-from latentbench.envs.cartpole import PARAMS, CartPoleParams, linearize_upright, make_env
+from latentbench.envs.cartpole import (
+    PARAMS,
+    CartPoleParams,
+    linearize_upright,
+    make_env,
+    pole_energy,
+)
 from latentbench.errors import UsageError
 
 __all__ = [
@@ -41,17 +51,21 @@ __all__ = [
     "DQNPolicy",
     "LQRPolicy",
     "RandomPolicy",
+    "SwingUpPolicy",
+    "SWINGUP",
     "make_policy",
     "lqr_gain",
     "measure_coverage",
 ]
 
-POLICIES = ("dqn", "lqr", "random")
+POLICIES = ("dqn", "lqr", "random", "swingup")
 # Chosen for state coverage (`--coverage`; 100 episodes of at most 200 steps from gymnasium's
 # reset): lqr at 0.5 gives theta std 3.4 deg, x std 0.36 m, mean length 138 (median 170), and
 # changes smoothly with epsilon; dqn at 0.2 is close (3.5 deg, 0.23 m, 135) but its lengths fall
 # off a cliff above it (0.3: median 38). The greedy LQR alone leaves theta std under 0.5 deg.
-RECOMMENDED_EPSILON: Mapping[str, float] = MappingProxyType({"dqn": 0.2, "lqr": 0.5, "random": 1.0})
+RECOMMENDED_EPSILON: Mapping[str, float] = MappingProxyType(
+    {"dqn": 0.2, "lqr": 0.5, "random": 1.0, "swingup": 0.15}
+)
 DEFAULT_POLICY = "lqr"
 DEFAULT_EPSILON = RECOMMENDED_EPSILON[DEFAULT_POLICY]
 LQR_Q = (1.0, 1.0, 10.0, 1.0)  # state cost diag(x, x_dot, theta, theta_dot)
@@ -158,6 +172,64 @@ class LQRPolicy(_EpsilonGreedy):
         }
 
 
+#: the swing-up policy's constants: the LQR catch region (rad, wrapped angle from upright), the
+#: braking-point bounds of the cart while pumping and while balancing (m), the energy band
+#: around upright in which the cart only holds its speed (J), and the cart's deceleration that
+#: predicts its braking point (m/s^2, about force_mag / total mass). Chosen by a coverage sweep
+#: (docs/tasks.md): wider bounds swing up sooner but leave the view; a tighter balancing bound
+#: drops the pole sooner.
+SWINGUP: Mapping[str, float] = MappingProxyType(
+    {"catch": 0.4, "pump_bound": 0.45, "balance_bound": 0.5, "energy_band": 0.05, "brake": 9.0}
+)
+
+
+class SwingUpPolicy(_EpsilonGreedy):
+    """Swing-up by energy pumping, the LQR catch near upright and a cart-centring override.
+
+    Greedy action for a state (x, x_dot, theta, theta_dot), theta wrapped to [-pi, pi):
+
+    1. centring: the cart's braking point b = x + x_dot |x_dot| / (2 brake); beyond
+       `balance_bound` (inside the catch region) or `pump_bound` (outside it) push toward the
+       centre, whatever the pole does (a balanced pole then falls: the task wants falls);
+    2. catch: within `catch` rad of upright, the dataset LQR policy's push (`lqr_gain`);
+    3. pumping: with the pole energy E (`pole_energy`, 0 upright), push with
+       -sign(theta_dot cos theta) below -energy_band (adds energy: Astrom-Furuta), the opposite
+       above +energy_band, and inside the band hold the cart's speed (push against x_dot).
+    """
+
+    name = "swingup"
+
+    def __init__(self, epsilon: float) -> None:
+        super().__init__(epsilon)
+        self.gain = lqr_gain()[0]
+
+    def greedy(self, state: np.ndarray) -> int:
+        """Return 0 or 1 for a (4,) float64 state."""
+        x, x_dot, theta, theta_dot = (float(v) for v in state)
+        th = float(wrap_angle(theta))
+        brake = x + x_dot * abs(x_dot) / (2.0 * SWINGUP["brake"])
+        if abs(th) < SWINGUP["catch"]:
+            if abs(brake) > SWINGUP["balance_bound"]:
+                return int(brake < 0)
+            return int(-float(self.gain @ np.array([x, x_dot, th, theta_dot])) > 0.0)
+        if abs(brake) > SWINGUP["pump_bound"]:
+            return int(brake < 0)
+        energy = float(pole_energy(np.array([x, x_dot, th, theta_dot])))
+        w = theta_dot * math.cos(th)
+        if energy < -SWINGUP["energy_band"]:
+            return int(w < 0)
+        if energy > SWINGUP["energy_band"]:
+            return int(w > 0)
+        return int(x_dot < 0)
+
+    def describe(self) -> dict[str, str | int | float]:
+        return {
+            **super().describe(),
+            **{f"swingup_{k}": v for k, v in SWINGUP.items()},
+            "lqr_gain": ",".join(f"{v:.6g}" for v in self.gain),
+        }
+
+
 class DQNPolicy(_EpsilonGreedy):
     """Greedy action: argmax of the Q-network on the float32 observation, as it was trained."""
 
@@ -234,6 +306,8 @@ def make_policy(
         return RandomPolicy()
     if name == "lqr":
         return LQRPolicy(epsilon)
+    if name == "swingup":
+        return SwingUpPolicy(epsilon)
     state_dict, config, source = resolve_dqn_agent(seed, dqn_timesteps, cache_dir, progress)
     return DQNPolicy(state_dict, config, epsilon=epsilon, agent_source=source)
 

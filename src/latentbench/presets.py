@@ -19,10 +19,12 @@ __all__ = ["CollectConfig", "CompareConfig", "Preset", "PRESETS", "get_preset", 
 class CollectConfig:
     """Settings of `latentbench collect`."""
 
+    #: the task (`latentbench.tasks`): initial state, termination, policy, view, probe targets
+    task: str = "standard"
     seed: int = 0  #: base seed of the environment resets, exploration and split
     episodes: int = 40  #: number of episodes
     max_steps: int = 200  #: truncate episodes after this many steps
-    #: dqn, lqr or random; lqr at epsilon 0.5 covers theta best (std ~3.5 degrees, episodes
+    #: dqn, lqr, random or swingup; lqr at epsilon 0.5 covers theta best (std ~3.5 degrees, episodes
     #: ~140 steps); the DQN's episodes collapse above epsilon 0.2 (see docs in policies.py)
     policy: str = "lqr"
     epsilon: float = 0.5  #: probability of a uniformly random action at each step

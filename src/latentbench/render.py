@@ -82,6 +82,10 @@ class View:
     """Side of the square in screen pixels, centred horizontally on the screen (x = 0)."""
     center_y: float = 150.0
     """Screen y (from the bottom) of the square's centre."""
+    clip: bool = True
+    """Clip the scene to gymnasium's 600x400 screen as pygame does (white beyond it); False
+    draws the scene on an unbounded canvas (the swing-up view: the hanging pole reaches 18
+    screen pixels below the screen's bottom edge). Only the raster renderer can draw that."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.width) and self.width > 0):
@@ -103,7 +107,16 @@ class View:
 # crop: screen rows 0..299 from the bottom and columns 150..449. The scene spans y 85 (cart
 # bottom) to 228 (pole top, upright), so the margins are 85 below and 72 above; the cart body
 # stays in view for |x| < 0.996. full: the whole screen width, 100 white rows above and below.
-VIEWS: dict[str, View] = {"crop": View(300.0, 150.0), "full": View(600.0, 200.0)}
+# swingup: a square centred on the axle (y 107.5), which the pole's footprint (its corners
+# 125.6 screen pixels from the axle) leaves by no angle: 251 pixels are the least side that
+# holds the pole at every angle; 480 also hold the swing-up policy's cart travel, the whole pole
+# in view for |x| <= 0.915 m (the policy's braking bounds keep |x| under about 0.9). Not clipped
+# to the screen (`View.clip`).
+VIEWS: dict[str, View] = {
+    "crop": View(300.0, 150.0),
+    "full": View(600.0, 200.0),
+    "swingup": View(480.0, 107.5, clip=False),
+}
 DEFAULT_VIEW = "crop"
 RENDERERS = ("raster", "gymnasium")
 
@@ -324,7 +337,7 @@ def render_raster_torch(
         _paint(img, r0 - b0, j0, cov, color)
     line = _static_cover(0.0, SCREEN_WIDTH, *_TRACK_Y, vw, n, dev)[t0:t1, :, None]
     img[:, t0 - b0 : t1 - b0].lerp_(colors[4].expand(line.shape[:2] + (channels,)), line)
-    if (
+    if vw.clip and (
         vw.left < 0
         or vw.bottom < 0
         or vw.left + vw.width > SCREEN_WIDTH
@@ -478,6 +491,11 @@ def render(
     arr = _check_states(states)
     _check_size(image_size, channels)
     vw = resolve_view(view)
+    if renderer == "gymnasium" and not vw.clip and not _on_screen(vw):
+        raise UsageError(
+            "the gymnasium renderer clips the scene to its 600x400 screen and this view leaves "
+            "it (the hanging pole is cut off); use the raster renderer"
+        )
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise UsageError(f"batch_size must be a positive integer, got {batch_size!r}")
     if renderer == "raster":
@@ -498,6 +516,16 @@ def render(
         if progress is not None:
             progress(len(chunk))
     return out
+
+
+def _on_screen(view: View) -> bool:
+    """Whether the view's square lies inside gymnasium's 600x400 screen."""
+    return (
+        view.left >= 0
+        and view.bottom >= 0
+        and view.left + view.width <= SCREEN_WIDTH
+        and view.bottom + view.width <= SCREEN_HEIGHT
+    )
 
 
 def _pole_corners(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

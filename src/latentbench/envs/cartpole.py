@@ -23,6 +23,7 @@ __all__ = [
     "step_torch",
     "jacobian",
     "linearize_upright",
+    "pole_energy",
 ]
 
 ENV_ID = "CartPole-v1"
@@ -165,3 +166,21 @@ def linearize_upright(p: CartPoleParams = PARAMS) -> tuple[np.ndarray, np.ndarra
     eps = 1e-6
     b = (step(np.zeros(4), eps, p) - step(np.zeros(4), -eps, p)) / (2 * eps)
     return a, b.reshape(4, 1)
+
+
+def pole_energy(state: np.ndarray, p: CartPoleParams = PARAMS) -> np.ndarray:
+    """The pole's mechanical energy about the axle, relative to resting upright (joules).
+
+    E = 1/2 J theta_dot^2 + m g l (cos theta - 1), J = 4/3 m l^2 (the rod about its end, as in
+    gymnasium's equations); 0 upright at rest, -2 m g l = -0.98 J hanging at rest. The cart's
+    motion is left out: it is the quantity a swing-up controller pumps, not a conserved one.
+
+    Arguments:
+        state: (..., 4) states.
+
+    Returns:
+        (...) energies.
+    """
+    s = np.asarray(state, dtype=np.float64)
+    inertia = 4.0 / 3.0 * p.masspole * p.length**2
+    return 0.5 * inertia * s[..., 3] ** 2 + p.polemass_length * p.gravity * (np.cos(s[..., 2]) - 1)
