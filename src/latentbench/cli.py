@@ -69,16 +69,20 @@ def collect(
         ),
     ] = None,
     preset: Annotated[str, typer.Option(help="quick or standard; flags override it.")] = "quick",
+    task: Annotated[
+        str,
+        typer.Option(help="standard (balance from gymnasium's reset) or swingup (docs/tasks.md)."),
+    ] = "standard",
     seed: Annotated[int | None, typer.Option(help="Base seed.")] = None,
     episodes: Annotated[int | None, typer.Option(help="Number of episodes.")] = None,
     max_steps: Annotated[int | None, typer.Option(help="Truncate episodes after this.")] = None,
-    policy: Annotated[str | None, typer.Option(help="dqn, lqr or random.")] = None,
+    policy: Annotated[str | None, typer.Option(help="dqn, lqr, random or swingup.")] = None,
     epsilon: Annotated[float | None, typer.Option(help="Random-action probability.")] = None,
     init_scale: Annotated[float | None, typer.Option(help="Widen the initial range.")] = None,
     image_size: Annotated[int | None, typer.Option(help="Frame side in pixels.")] = None,
     channels: Annotated[int | None, typer.Option(help="1 grayscale or 3 RGB.")] = None,
     renderer: Annotated[str | None, typer.Option(help="raster or gymnasium.")] = None,
-    view: Annotated[str | None, typer.Option(help="crop or full.")] = None,
+    view: Annotated[str | None, typer.Option(help="crop, full or swingup.")] = None,
     train_frac: Annotated[float | None, typer.Option(help="Train fraction of episodes.")] = None,
     val_frac: Annotated[float | None, typer.Option(help="Validation fraction.")] = None,
     test_frac: Annotated[float | None, typer.Option(help="Test fraction.")] = None,
@@ -89,16 +93,19 @@ def collect(
 ) -> None:
     """Roll out CartPole-v1 under a policy, render frames and write a dataset file.
 
-    Bare `latentbench collect` writes the quick preset to data/quick.h5.
+    Bare `latentbench collect` writes the quick preset of the standard task to data/quick.h5;
+    `--task swingup` writes data/swingup-<preset>.h5.
     """
     from latentbench.collect import collect_or_reuse
     from latentbench.defaults import default_data_path, describe_collect
     from latentbench.policies import POLICIES
     from latentbench.presets import get_preset, with_overrides
     from latentbench.render import RENDERERS
+    from latentbench.tasks import get_task
 
+    get_preset(preset)  # an unknown preset is named before an unknown task
     cfg = with_overrides(
-        get_preset(preset).collect,
+        get_task(task).collect_config(preset),
         seed=seed,
         episodes=episodes,
         max_steps=max_steps,
@@ -122,8 +129,8 @@ def collect(
             f"unknown renderer {cfg.renderer!r}; known renderers: {', '.join(RENDERERS)}"
         )
     if out is None:
-        out = default_data_path(preset)
-        _say_defaults("collect", f"--preset {preset} --out {out}")
+        out = default_data_path(preset, task)
+        _say_defaults("collect", f"--preset {preset} --task {task} --out {out}")
     with Stages() as stages:
         res = collect_or_reuse(cfg, out, force=force, progress=stages.update)
     _say(describe_collect(res))
@@ -136,6 +143,8 @@ def info(path: Annotated[Path, typer.Argument(help="Dataset file.")]) -> None:
 
     from latentbench.data import SPLITS, load_dataset
     from latentbench.render import motion_pixels_per_std
+    from latentbench.tasks import task_of
+    from latentbench.tasks.coverage import COVERAGE_TARGETS, coverage
 
     ds = load_dataset(path)
     a = ds.attrs
@@ -155,6 +164,15 @@ def info(path: Annotated[Path, typer.Argument(help="Dataset file.")]) -> None:
         f"{a.get('renderer')}, view {view_name}; policy {pol_text}; env {a.get('env_id')} "
         f"(gymnasium {a.get('gymnasium_version')}), dt {a.get('dt')} s, seed {a.get('seed')}"
     )
+    task = task_of(a)
+    params = {**task.describe(), **{k: v for k, v in a.get("task", {}).items() if k != "name"}}
+    console.print(
+        f"task {task.name}: {task.description}; "
+        + ", ".join(f"{k}={v}" for k, v in params.items() if k != "name"),
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
+    )
     std = ds.states.std(axis=0)
     px = motion_pixels_per_std(std, image_size=int(a["image_size"]), view=str(view_name))
     table = Table("state", "min", "max", "std", "image px per std")
@@ -162,6 +180,14 @@ def info(path: Annotated[Path, typer.Argument(help="Dataset file.")]) -> None:
         col = ds.states[:, i]
         table.add_row(name, f"{col.min():.4f}", f"{col.max():.4f}", f"{std[i]:.4f}", f"{px[i]:.2f}")
     console.print(table)
+    cov = coverage(ds.states, ds.episode, str(view_name))
+    ctable = Table("coverage (theta wrapped)", "value", "swing-up target")
+    targets = dict(COVERAGE_TARGETS)
+    for key, value in cov.items():
+        text = f"{value:.1f}" if key == "mean_episode_length" else f"{value:.3f}"
+        goal = targets.get(key)
+        ctable.add_row(key, text, "" if goal is None else f">= {goal:g}")
+    console.print(ctable)
     del np
 
 

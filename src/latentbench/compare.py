@@ -21,11 +21,12 @@ import pandas as pd
 from latentbench.backends import check_backend, run_all, threads_per_job
 from latentbench.errors import UsageError
 from latentbench.io import atomic_write_text
-from latentbench.presets import Preset, preset_of_dataset
+from latentbench.presets import Preset
 from latentbench.progress import Bar
 from latentbench.registry import MethodSpec
 from latentbench.results import runs_frame, write_runs_csv, write_summary
 from latentbench.runner import CompareContext, RunSpec, build_grid, load_run, store_run
+from latentbench.tasks import preset_of_dataset
 
 __all__ = ["CompareOutcome", "run_compare", "report"]
 
@@ -148,7 +149,7 @@ def run_compare(
     t_start = time.perf_counter()
     check_backend(backend, address)
     ds = load_dataset(data)
-    collected_as = preset_of_dataset(ds.attrs.get("collect_config"))
+    collected_as = preset_of_dataset(ds.attrs)  # the dataset's task's sizes
     if collected_as is not None and collected_as != preset.name:
         warnings.warn(
             f"{data} has the {collected_as} preset's size but compare runs --preset "

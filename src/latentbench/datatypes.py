@@ -127,7 +127,8 @@ class SplitData:
         images: (F, C, H, W) uint8.
         controls: (F, 1) float32, u_t applied after frame t (0 after an episode's last frame).
         lengths: (E,) int64 episode lengths (frames), in file order.
-        states: (F, 4) float64 true states, or None when the harness withholds them.
+        states: (F, 4) float64 true states, or None when the harness withholds them; for a
+            supervised readout on a task with other probe targets, (F, S) those targets.
     """
 
     images: Tensor

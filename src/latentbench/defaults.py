@@ -30,9 +30,10 @@ __all__ = [
 DEFAULT_PRESET = "quick"
 
 
-def default_data_path(preset: str = DEFAULT_PRESET) -> Path:
-    """The dataset file `latentbench collect --preset PRESET` writes: `data/<preset>.h5`."""
-    return Path("data") / f"{preset}.h5"
+def default_data_path(preset: str = DEFAULT_PRESET, task: str = "standard") -> Path:
+    """The dataset file `latentbench collect --preset PRESET --task TASK` writes:
+    `data/<preset>.h5` for the standard task, `data/<task>-<preset>.h5` for another."""
+    return Path("data") / (f"{preset}.h5" if task == "standard" else f"{task}-{preset}.h5")
 
 
 #: the dataset `train` and `compare` use when no --data is given

@@ -13,6 +13,8 @@ from latentbench.io import atomic_path
 __all__ = ["plot_trajectory", "plot_bars", "plot_brackets", "write_plots", "BRACKETS"]
 
 _DIM_LABELS = ("x [m]", "x_dot [m/s]", "theta [rad]", "theta_dot [rad/s]")
+#: the probe targets of a task whose pole rotates (`latentbench.circular`)
+_CIRCULAR_LABELS = ("x [m]", "x_dot [m/s]", "cos theta", "sin theta", "theta_dot [rad/s]")
 _DT = 0.02
 
 
@@ -22,10 +24,12 @@ def _savefig(fig: object, path: Path) -> None:
 
 
 def plot_trajectory(traj: dict[str, np.ndarray], title: str, path: Path) -> None:
-    """Four panels: the probed filtered state (mean, +-2 std band if any) and the true state.
+    """One panel per probe target: the probed filtered state (mean, +-2 std band if any) and
+    the true state.
 
     Arguments:
-        traj: true (T, 4), mean (T, 4) and optionally std (T, 4).
+        traj: true (T, S), mean (T, S) and optionally std (T, S); S = 4 (the state) or 5 (the
+            circular targets).
     """
     import matplotlib
 
@@ -34,7 +38,8 @@ def plot_trajectory(traj: dict[str, np.ndarray], title: str, path: Path) -> None
 
     true, mean = traj["true"], traj["mean"]
     t = np.arange(len(true)) * _DT
-    fig, axes = plt.subplots(4, 1, figsize=(7, 8), sharex=True)
+    labels = _CIRCULAR_LABELS if true.shape[1] == len(_CIRCULAR_LABELS) else _DIM_LABELS
+    fig, axes = plt.subplots(len(labels), 1, figsize=(7, 2 * len(labels)), sharex=True)
     for d, ax in enumerate(axes):
         ax.plot(t, true[:, d], color="black", lw=1.5, label="true state")
         ax.plot(t, mean[:, d], color="tab:blue", lw=1.2, label="filtered (probed)")
@@ -49,7 +54,7 @@ def plot_trajectory(traj: dict[str, np.ndarray], title: str, path: Path) -> None
                 lw=0,
                 label="+-2 std",
             )
-        ax.set_ylabel(_DIM_LABELS[d])
+        ax.set_ylabel(labels[d])
     axes[0].legend(loc="upper right", fontsize=8)
     axes[0].set_title(title)
     axes[-1].set_xlabel("time [s] (one test trajectory)")
@@ -68,6 +73,8 @@ def plot_bars(summary: pd.DataFrame, path: Path) -> None:
     panels = [
         ("r2_x", "R2 x"),
         ("r2_theta", "R2 theta"),
+        ("r2_cos_theta", "R2 cos theta"),
+        ("r2_sin_theta", "R2 sin theta"),
         ("r2_x_dot", "R2 x_dot"),
         ("r2_theta_dot", "R2 theta_dot"),
         ("nrmse", "nRMSE"),
@@ -76,6 +83,8 @@ def plot_bars(summary: pd.DataFrame, path: Path) -> None:
         ("filter_ms_per_step", "ms / step"),
     ]
     panels = [p for p in panels if f"{p[0]}_mean" in summary.columns]
+    if "r2_cos_theta_mean" in summary.columns:  # the pole rotates: no raw-angle panel
+        panels = [p for p in panels if p[0] != "r2_theta"]
     labels = summary["method_label"].astype(str).tolist()
     fig, axes = plt.subplots(2, math.ceil(len(panels) / 2), figsize=(3.2 * len(panels) / 2, 6.5))
     for ax, (col, title) in zip(np.ravel(axes), panels, strict=False):
@@ -104,6 +113,8 @@ BRACKETS = (
 )
 _R2_PANELS = (("r2_x", "x"), ("r2_x_dot", "x_dot"), ("r2_theta", "theta"), ("r2_theta_dot",
     "theta_dot"))  # fmt: skip
+_R2_CIRCULAR = (("r2_x", "x"), ("r2_x_dot", "x_dot"), ("r2_cos_theta", "cos theta"),
+    ("r2_sin_theta", "sin theta"), ("r2_theta_dot", "theta_dot"))  # fmt: skip
 _R2_LEFT = -0.5  # R^2 below this is drawn at the edge, with its value
 
 
@@ -124,8 +135,10 @@ def plot_brackets(summary: pd.DataFrame, path: Path) -> bool:
         return False
     rows = summary[~summary["method_label"].isin([b[0] for b in BRACKETS])]
     y = np.arange(len(rows))[::-1]
-    fig, axes = plt.subplots(1, 4, figsize=(13, 0.45 * len(rows) + 2.2), sharey=True)
-    for ax, (col, title) in zip(axes, _R2_PANELS, strict=True):
+    panels = _R2_CIRCULAR if "r2_cos_theta_mean" in summary.columns else _R2_PANELS
+    width = 13 * len(panels) / 4
+    fig, axes = plt.subplots(1, len(panels), figsize=(width, 0.45 * len(rows) + 2.2), sharey=True)
+    for ax, (col, title) in zip(axes, panels, strict=True):
         for label, role, colour in refs:
             ref = summary.loc[summary["method_label"] == label, f"{col}_mean"].astype(float)
             v = float(ref.iloc[0])

@@ -78,6 +78,12 @@ LATER_COLUMNS = ["ctrl_steps_mean", "ctrl_steps_min", "ctrl_success", "ctrl_ms_p
 #: method-specific but common columns placed right after the schema
 EXTRA_COLUMNS = [
     "run_seed",
+    # a task whose pole rotates (the swing-up task) scores these instead of r2_theta, rmse_theta
+    "r2_cos_theta",
+    "r2_sin_theta",
+    "rmse_cos_theta",
+    "rmse_sin_theta",
+    "angle_err_deg",
     "particles",
     "ess_mean",
     "phys_xacc_theta",
@@ -85,13 +91,21 @@ EXTRA_COLUMNS = [
     "phys_xacc_u",
     "phys_thacc_u",
     "phys_err",
+    "phys_reason",
     "ctrl_reason",
+]
+#: the circular columns that `aggregate` averages where a dataset has them
+CIRCULAR_COLUMNS = [c for c in EXTRA_COLUMNS if c.endswith(("_cos_theta", "_sin_theta"))] + [
+    "angle_err_deg"
 ]
 #: (column, header, format) of the headline table
 HEADLINE = [
     ("r2_x", "R2 x", "{:.3f}"),
     ("r2_x_dot", "R2 xdot", "{:.3f}"),
     ("r2_theta", "R2 th", "{:.3f}"),
+    ("r2_cos_theta", "R2 cos", "{:.3f}"),
+    ("r2_sin_theta", "R2 sin", "{:.3f}"),
+    ("angle_err_deg", "ang err", "{:.1f}"),
     ("r2_theta_dot", "R2 thdot", "{:.3f}"),
     ("nrmse", "nRMSE", "{:.3f}"),
     ("state_nll", "NLL", "{:.2f}"),
@@ -150,7 +164,10 @@ def aggregate(df: pd.DataFrame) -> pd.DataFrame:
         one row per method label: method, method_label, p_* values, n_ok, n_failed, then
         `<metric>_mean` and `<metric>_std` columns.
     """
-    extra = ["ess_mean", "particles"] + [c for c in EXTRA_COLUMNS if c.startswith("phys_")]
+    extra = ["ess_mean", "particles"] + [
+        c for c in EXTRA_COLUMNS if c.startswith("phys_") and c != "phys_reason"
+    ]
+    extra += CIRCULAR_COLUMNS
     metric_cols = [c for c in METRIC_COLUMNS + extra if c in df.columns]
     params = [c for c in df.columns if c.startswith("p_")]
     out = []
@@ -184,6 +201,8 @@ def headline_rows(
 ) -> tuple[list[str], list[list[str]]]:
     """Header and cell texts of the headline table (markdown with std, terminal without)."""
     cols = [(c, h, f) for c, h, f in HEADLINE if f"{c}_mean" in summary.columns]
+    if "r2_cos_theta_mean" in summary.columns:  # the pole rotates: no raw-angle column
+        cols = [x for x in cols if x[0] != "r2_theta"]
     if not with_std:
         cols = [x for x in cols if x[0] not in ("state_nll", "coverage90", "nrmse")]
     header = ["method", "runs"] + [h for _, h, _ in cols]
@@ -199,7 +218,17 @@ def headline_rows(
 
 #: headers the terminal table always shows (method, R^2 per dimension, one cost column), then
 #: the others in the order they are added as the width allows
-TERMINAL_REQUIRED = ["method", "R2 x", "R2 xdot", "R2 th", "R2 thdot", "fit s"]
+TERMINAL_REQUIRED = [
+    "method",
+    "R2 x",
+    "R2 xdot",
+    "R2 th",
+    "R2 cos",
+    "R2 sin",
+    "R2 thdot",
+    "ang err",
+    "fit s",
+]
 TERMINAL_PRIORITY = ["ms/step", "runs", "bits/dim", "pred k10", "ESS", "nRMSE", "NLL", "cov90"]
 
 

@@ -316,7 +316,9 @@ def _run_estimator(
     keep: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     from latentbench.scoring import score, trajectory_for_plot
+    from latentbench.tasks import task_of
 
+    task = task_of(ds.attrs)
     est: Estimator = cls(**spec.params)
     reason = est.skip(dict(ds.attrs))
     if reason:
@@ -326,11 +328,14 @@ def _run_estimator(
     test_obs = test.segments(ctx.eval_length)
     probe_obs = probe_subset(train.segments(ctx.eval_length), ctx.probe_segments, spec.seed)
     assert test_obs.states is not None and probe_obs.states is not None  # from the file
-    test_states = test_obs.states.numpy()
-    probe_states = probe_obs.states.numpy()
+    # the scores are on the task's probe targets (the states themselves on the standard task)
+    test_states = task.targets(test_obs.states.numpy())
+    probe_states = task.targets(probe_obs.states.numpy())
     if not cls.needs_states:  # the harness enforces: estimators see images and controls only
         if not cls.needs_train_states:  # a supervised readout keeps the train split's states
             train = train.without_states()
+        elif task.circular:  # ... as the probe targets it is scored on
+            train = _with_targets(train, task)
         val = val.without_states()
         test_obs, probe_obs = test_obs.without_states(), probe_obs.without_states()
 
@@ -358,7 +363,13 @@ def _run_estimator(
         peak_mb = mem.stop()
     n_pixels = int(np.prod(test_obs.images.shape[2:]))
     metrics, probe = score(
-        probe_out, probe_states, test_out, test_states, burn_in=ctx.burn_in, n_pixels=n_pixels
+        probe_out,
+        probe_states,
+        test_out,
+        test_states,
+        burn_in=ctx.burn_in,
+        n_pixels=n_pixels,
+        names=task.target_names,
     )
     traj.update(trajectory_for_plot(test_out, test_states, probe))
     bad = [k for k in ("r2_x", "nrmse") if not math.isfinite(metrics[k])]
@@ -382,8 +393,18 @@ def _run_estimator(
         a, b = (np.asarray(m, dtype=np.float64) for m in ab)
         out["spectral_radius"] = spectral_radius(a)
         out["ctrb_rank"] = controllability_rank(a, b)
-        out.update(_physics(a, b, probe))
-    if ctx.control_episodes > 0:  # after scoring, with its probe; not part of filter timing
+        if task.physics_reason:
+            from latentbench.results import EXTRA_COLUMNS
+
+            phys = [c for c in EXTRA_COLUMNS if c.startswith("phys_") and c != "phys_reason"]
+            out.update({c: math.nan for c in phys} | {"phys_reason": task.physics_reason})
+        else:
+            out.update(_physics(a, b, probe))
+    if ctx.control_episodes > 0 and task.control_reason:
+        from latentbench.control import CTRL_COLUMNS
+
+        out.update({c: math.nan for c in CTRL_COLUMNS} | {"ctrl_reason": task.control_reason})
+    elif ctx.control_episodes > 0:  # after scoring, with its probe; not part of filter timing
         from latentbench.control import control_columns
 
         record = None if keep is None else keep.get("record")
@@ -401,6 +422,14 @@ def _run_estimator(
         keep.update(estimator=est, probe=probe)
     out.update(est.extra_columns())
     return out
+
+
+def _with_targets(split: Any, task: Any) -> Any:
+    """`split` (SplitData with states) with its states replaced by the task's probe targets."""
+    from latentbench.datatypes import SplitData
+
+    targets = torch.from_numpy(task.targets(split.states.numpy()))
+    return SplitData(split.images, split.controls, split.lengths, targets, split.name)
 
 
 def _physics(a: np.ndarray, b: np.ndarray, probe: Any) -> dict[str, float]:

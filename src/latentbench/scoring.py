@@ -2,6 +2,9 @@
 
 Only this module (through `latentbench.metrics`) turns estimator outputs into numbers.
 The probe is fitted on the TRAIN split's filtered means and applied unchanged to the test split.
+It regresses the task's probe targets (`Task.targets`): the state itself on the standard task,
+(x, x_dot, cos theta, sin theta, theta_dot) where the pole rotates, which adds `angle_err_deg`
+(`latentbench.circular`). Every score (R^2, RMSE, NLL, coverage, k-step) is on those targets.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import numpy as np
 import torch
 
 from latentbench import metrics as M
+from latentbench.circular import CIRCULAR_NAMES, angle_error_deg
 from latentbench.datatypes import FilterOutput
 
 __all__ = ["PRED_STEPS", "score", "trajectory_for_plot"]
@@ -31,17 +35,23 @@ def score(
     *,
     burn_in: int,
     n_pixels: int,
+    names: tuple[str, ...] = M.STATE_NAMES,
 ) -> tuple[dict[str, float], M.Probe]:
     """Metric columns of one run, and the probe fitted on the train outputs.
 
     Arguments:
         train_out: filter output on train segments (N_a, T, ...), used only to fit the probe.
-        train_states: (N_a, T, 4) true states of those segments.
+        train_states: (N_a, T, S) probe targets of those segments (the true states on the
+            standard task).
         test_out: filter output on test segments (N_b, T, ...).
-        test_states: (N_b, T, 4) true states of the test segments.
+        test_states: (N_b, T, S) probe targets of the test segments.
         burn_in: steps left out at the start of each trajectory.
         n_pixels: D = C * H * W of a frame, for bits per dimension.
+        names: the S target names (`r2_<name>`, `rmse_<name>` columns); with `cos_theta` and
+            `sin_theta` among them the row also has `angle_err_deg`.
     """
+    if train_states.shape[-1] != len(names) or test_states.shape[-1] != len(names):
+        raise ValueError(f"targets must have {len(names)} columns ({', '.join(names)})")
     n_a, t_a = train_states.shape[:2]
     n_b, t_b = test_states.shape[:2]
     mask_a = M.burn_in_mask(n_a, t_a, burn_in)
@@ -54,10 +64,12 @@ def score(
     row: dict[str, float] = {}
     r2 = M.r2_per_dim(pred_b, true_b)
     rmse = M.rmse_per_dim(pred_b, true_b)
-    for i, name in enumerate(M.STATE_NAMES):
+    for i, name in enumerate(names):
         row[f"r2_{name}"] = float(r2[i])
         row[f"rmse_{name}"] = float(rmse[i])
     row["nrmse"] = M.nrmse(pred_b, true_b)
+    if names == CIRCULAR_NAMES:
+        row["angle_err_deg"] = angle_error_deg(pred_b, true_b)
 
     row["state_nll"], row["coverage90"] = math.nan, math.nan
     if test_out.particles is not None and test_out.log_weights is not None:
@@ -96,8 +108,11 @@ def trajectory_for_plot(
 ) -> dict[str, np.ndarray]:
     """Probed posterior of test trajectory i for the report's trajectory plot.
 
+    Arguments:
+        states: (N, T, S) probe targets of the test trajectories.
+
     Returns:
-        true (T, 4), mean (T, 4) and, where the method has a posterior spread, std (T, 4).
+        true (T, S), mean (T, S) and, where the method has a posterior spread, std (T, S).
     """
     res = {"true": states[i], "mean": probe.apply(_np(out.means[i]))}
     if out.particles is not None and out.log_weights is not None:

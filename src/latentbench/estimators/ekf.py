@@ -24,18 +24,27 @@ Joseph form.
 
 `dynamics_matrices()` is the upright linearization in the harness's control u = -1 / +1:
 B = d step / d u = force_mag * d step / d force.
+
+Wrapped angles. On a task whose pole rotates (`Task.circular`, read from the dataset's
+attributes in `skip`), the oracle measures the wrapped angle (in [-pi, pi), plus noise), wraps
+the angle innovation z - H x and its own angle after each update (the physics is 2 pi periodic,
+so the prediction is unchanged), and returns its posterior as the exact moments of the task's
+probe targets (x, x_dot, cos theta, sin theta, theta_dot) under the Gaussian state
+(`circular.gaussian_circular_moments`): means (N, T, 5) and full-rank covariances (N, T, 5, 5).
+Its k-step prediction maps the rolled mean to cos and sin; it has no single (A, B) there.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import torch
 from filterpy.kalman import ExtendedKalmanFilter  # type: ignore[import-untyped]
 from torch import Tensor
 
+from latentbench.circular import circular_targets, gaussian_circular_moments, wrap_angle
 from latentbench.envs import cartpole
 from latentbench.errors import UsageError
 from latentbench.estimators.base import (
@@ -89,12 +98,23 @@ class CartPoleEKF(ExtendedKalmanFilter):
     P: np.ndarray  # (4, 4) state covariance
     F: np.ndarray  # (4, 4) Jacobian of the last predict
 
-    def __init__(self, h: np.ndarray, r: np.ndarray, q: np.ndarray) -> None:
-        """Arguments: h (m, 4) measurement matrix, r (m, m) and q (4, 4) noise covariances."""
+    def __init__(
+        self, h: np.ndarray, r: np.ndarray, q: np.ndarray, *, angle_row: int | None = None
+    ) -> None:
+        """Arguments: h (m, 4) measurement matrix, r (m, m) and q (4, 4) noise covariances;
+        angle_row: the measurement row of the wrapped angle (its innovation and the state's
+        angle are then wrapped to [-pi, pi)), or None (no wrapping)."""
         super().__init__(dim_x=4, dim_z=h.shape[0])
         self.H = np.asarray(h, dtype=np.float64)
         self.R = np.asarray(r, dtype=np.float64)
         self.Q = np.asarray(q, dtype=np.float64)
+        self.angle_row = angle_row
+
+    def _residual(self, z: np.ndarray, hx: np.ndarray) -> np.ndarray:
+        y = np.subtract(z, hx)
+        if self.angle_row is not None:
+            y[self.angle_row] = wrap_angle(y[self.angle_row])
+        return y
 
     def predict_x(self, u: float = 0.0) -> None:
         """Mean prediction: x <- step(x, u * force_mag), the exact nonlinear physics."""
@@ -112,7 +132,9 @@ class CartPoleEKF(ExtendedKalmanFilter):
         if z.shape != (self.dim_z, 1):
             raise ValueError(f"measurement must be a ({self.dim_z}, 1) column, got {z.shape}")
         h = self.H
-        self.update(z, HJacobian=lambda _x: h, Hx=lambda x: h @ x)
+        self.update(z, HJacobian=lambda _x: h, Hx=lambda x: h @ x, residual=self._residual)
+        if self.angle_row is not None:
+            self.x[2, 0] = wrap_angle(self.x[2, 0])
         if self.x.shape != (4, 1):
             raise ValueError(f"EKF state lost its (4, 1) shape: {self.x.shape}")
 
@@ -145,6 +167,15 @@ class EKFEstimator(Estimator):
                 raise UsageError(f"parameter {key} of method 'ekf' must be positive")
         if not float(self.hparams["process_noise"]) >= 0:
             raise UsageError("parameter process_noise of method 'ekf' must be >= 0")
+        #: the pole rotates: wrapped angles, circular outputs (set from the dataset in `skip`)
+        self.circular = False
+
+    def skip(self, data_attrs: dict[str, Any]) -> str | None:
+        """Never declines; reads whether the dataset's task is circular (`Task.circular`)."""
+        from latentbench.tasks import task_of
+
+        self.circular = task_of(data_attrs).circular
+        return None
 
     def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
         """Nothing to learn: the oracle knows the physics."""
@@ -159,10 +190,11 @@ class EKFEstimator(Estimator):
 
     def make_filter(self) -> CartPoleEKF:
         """A fresh CartPoleEKF with this estimator's H, R and Q (x and P still unset)."""
+        measured = _MEASURED[str(self.hparams["measure"])]
         h = measurement_matrix(str(self.hparams["measure"]))
         r = np.diag(self.measurement_std() ** 2)
         q = np.eye(4) * float(self.hparams["process_noise"]) ** 2
-        return CartPoleEKF(h, r, q)
+        return CartPoleEKF(h, r, q, angle_row=measured.index(2) if self.circular else None)
 
     def start_filter(self, z0: np.ndarray) -> CartPoleEKF:
         """A CartPoleEKF holding the posterior at t = 0 given the first measurement z0 (m,).
@@ -193,10 +225,14 @@ class EKFEstimator(Estimator):
         Returns:
             FilterOutput with means (N, T, 4) and covariances (N, T, 4, 4), float64, in state
             coordinates; log_evidence None (no image density); predict(k) (N, T - k, 4).
+            Where `circular` (module docstring): means (N, T, 5), covariances (N, T, 5, 5) and
+            predict(k) (N, T - k, 5) of (x, x_dot, cos theta, sin theta, theta_dot).
         """
         if obs.states is None:
             raise UsageError("method 'ekf' needs the true states (it is the oracle)")
         states = obs.states.detach().cpu().numpy().astype(np.float64)
+        if self.circular:
+            states[..., 2] = wrap_angle(states[..., 2])
         controls = obs.controls.detach().cpu().numpy().astype(np.float64)[..., 0]
         h = measurement_matrix(str(self.hparams["measure"]))
         rng = np.random.default_rng(seed)
@@ -204,10 +240,13 @@ class EKFEstimator(Estimator):
             self.measurement_std()
         )
         means, covs = self._filter_numpy(z, controls)
+        predict = self._predict_hook(means, controls, circular=self.circular)
+        if self.circular:
+            means, covs = gaussian_circular_moments(means, covs)
         return FilterOutput(
             means=torch.from_numpy(means),
             covariances=torch.from_numpy(covs),
-            predict=self._predict_hook(means, controls),
+            predict=predict,
         )
 
     def _filter_numpy(self, z: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -229,16 +268,23 @@ class EKFEstimator(Estimator):
         return means, covs
 
     @staticmethod
-    def _predict_hook(means: np.ndarray, controls: np.ndarray) -> Callable[[int], Tensor]:
+    def _predict_hook(
+        means: np.ndarray, controls: np.ndarray, *, circular: bool = False
+    ) -> Callable[[int], Tensor]:
         def predict(k: int) -> Tensor:
-            """(N, T - k, 4): the exact physics rolled k steps from each filtered mean."""
-            return torch.from_numpy(rollout(means, controls, k))
+            """(N, T - k, 4): the exact physics rolled k steps from each filtered mean
+            ((N, T - k, 5) circular targets of the rolled means where `circular`)."""
+            rolled = rollout(means, controls, k)
+            return torch.from_numpy(circular_targets(rolled) if circular else rolled)
 
         return predict
 
-    def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+    def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The upright linearization in the ±1 control: A (4, 4) = d step / d state and
-        B (4, 1) = d step / d u = force_mag * d step / d force, at state 0 and u = 0."""
+        B (4, 1) = d step / d u = force_mag * d step / d force, at state 0 and u = 0. None
+        where `circular`: the oracle's latent is then the 5-d targets, with no (A, B)."""
+        if self.circular:
+            return None
         a, b_force = cartpole.linearize_upright()
         return a, b_force * cartpole.PARAMS.force_mag
 
@@ -262,6 +308,8 @@ class _EKFOnline:
         if state is None:
             raise UsageError("method 'ekf' needs the true state (it is the oracle)")
         s = np.asarray(state, dtype=np.float64).reshape(4)
+        if self.est.circular:
+            s = np.array([s[0], s[1], wrap_angle(s[2]), s[3]])
         z = s @ self.h.T + self.rng.standard_normal(self.h.shape[0]) * self.std
         if self.ekf is None:
             self.ekf = self.est.start_filter(z)
@@ -270,4 +318,7 @@ class _EKFOnline:
                 raise UsageError("the EKF needs the previous control after the first step")
             self.ekf.predict(float(u_prev))
             self.ekf.update_z(z.reshape(-1, 1))
+        if self.est.circular:
+            mean, _ = gaussian_circular_moments(self.ekf.x[:, 0], self.ekf.P)
+            return torch.from_numpy(mean)
         return torch.from_numpy(self.ekf.x[:, 0].copy())

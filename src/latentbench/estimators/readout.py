@@ -2,9 +2,11 @@
 
 An oracle of a new kind: it is fitted on the TRAIN split's true states (the harness gives it
 those and nothing else: `needs_train_states = True`; val, probe and test states are withheld) and
-outputs its predicted 4-d state as its latent. What it scores is what the frames themselves show
-about the state, with no dynamics and no filtering: a learned filter that integrates the known
-controls should beat it on the velocities.
+outputs its predicted 4-d state as its latent (on a task whose probe targets are not the state,
+such as the swing-up task's (x, x_dot, cos theta, sin theta, theta_dot), the harness gives it
+those targets as the train "states", and it predicts them). What it scores is what the frames
+themselves show about the state, with no dynamics and no filtering: a learned filter that
+integrates the known controls should beat it on the velocities.
 
 Features of frame t (`frames` = 1, 2 or 3): y_t, then y_t - y_{t-1}, then y_{t-1} - y_{t-2}
 (floats in [0, 1]); at the start of an episode or trajectory the first frame stands in for its
@@ -130,11 +132,11 @@ class CNNConfig:
     max_bad_steps: int = option(20, "consecutive non-finite steps before the run stops")
 
 
-def readout_cnn(in_channels: int, size: tuple[int, int]) -> nn.Module:
+def readout_cnn(in_channels: int, size: tuple[int, int], out_dim: int = 4) -> nn.Module:
     """The shared frame encoder as the readout CNN: three stride-2 4x4 convolutions (16, 32, 32
-    channels, ELU) and an MLP (128) to the 4 state dimensions: (B, G, H, W) -> (B, 4)."""
+    channels, ELU) and an MLP (128) to the S = `out_dim` targets: (B, G, H, W) -> (B, S)."""
     return FrameEncoder(
-        (in_channels, *size), 4, conv=(16, 32, 32), kernel=4, hidden=(128,), activation="elu"
+        (in_channels, *size), out_dim, conv=(16, 32, 32), kernel=4, hidden=(128,), activation="elu"
     )
 
 
@@ -151,7 +153,11 @@ class _CNNTrainer(Trainer):
 
     def build(self, checkpoint: Checkpoint | None) -> None:
         with seeded(self.config.seed):
-            self.model = readout_cnn(self.x.shape[1], tuple(self.x.shape[2:])).to(self.device)  # type: ignore[arg-type]
+            self.model = readout_cnn(
+                self.x.shape[1],
+                tuple(self.x.shape[2:]),  # type: ignore[arg-type]
+                self.target.shape[1],
+            ).to(self.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.config.lr)
 
     def steps_per_epoch(self) -> int:
@@ -228,7 +234,7 @@ class ReadoutEstimator(Estimator):
         """Regress the train split's true states on the train frames' features.
 
         Arguments:
-            train: the train split WITH states (F, 4).
+            train: the train split WITH states (F, S): the state, or the task's probe targets.
             val: unused (its states are withheld).
             seed: seeds the CNN's initialization and batch order.
             device: where the CNN trains.
@@ -270,7 +276,7 @@ class ReadoutEstimator(Estimator):
         self._cnn = trainer.model
 
     def filter(self, obs: Observations, *, seed: int) -> FilterOutput:
-        """Predicted states as the latent: means (N, T, 4) float64; nothing else.
+        """Predicted states (or targets) as the latent: means (N, T, S) float64; nothing else.
 
         The first frame of each trajectory stands in for its missing predecessors.
         """
@@ -300,7 +306,8 @@ class ReadoutEstimator(Estimator):
         x = feats.reshape(f, g * c, h, w) - self._feat_mean
         mean, std = self._target
         outs = [self._cnn(x[s].to(self.device)).cpu().double() for s in _slices(f)]
-        return (torch.cat(outs) if outs else torch.zeros(0, 4, dtype=torch.float64)) * std + mean
+        empty = torch.zeros(0, len(mean), dtype=torch.float64)
+        return (torch.cat(outs) if outs else empty) * std + mean
 
     def online(self, seed: int) -> PrefixOnline:
         """The readout of each frame window as it comes (exact; the window is at most 3 frames)."""
