@@ -121,3 +121,14 @@ def dot_split(n_ep: int, steps: int, seed: int, size: int = 16) -> SplitData:
         torch.tensor(states),
         name="dot",
     )
+
+
+@pytest.fixture(scope="session")
+def swingup_quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The swing-up task's quick dataset (30 episodes of 251 frames, 32x32), as collected."""
+    from latentbench.collect import collect
+    from latentbench.tasks import get_task
+
+    path = tmp_path_factory.mktemp("data") / "swingup-quick.h5"
+    collect(get_task("swingup").collect_config("quick"), path)
+    return path

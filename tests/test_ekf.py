@@ -190,3 +190,40 @@ def test_dynamics_matrices_are_upright_linearization_in_the_unit_control() -> No
     np.testing.assert_array_equal(a, cartpole.jacobian(np.zeros(4), 0.0))
     # step is affine in the force: one step from rest with u = +1 moves the state by B.
     np.testing.assert_allclose(b[:, 0], cartpole.step(np.zeros(4), 10.0), rtol=1e-8)
+
+
+def test_wrapped_innovation_crosses_the_cut() -> None:
+    """Circular: a measurement just past -pi of a state just below +pi is 0.02 rad away, not
+    2 pi - 0.02; the update moves the angle by a fraction of 0.02 and keeps it wrapped."""
+    est = EKFEstimator()
+    est.circular = True
+    ekf = est.start_filter(np.array([0.0, np.pi - 0.01]))
+    ekf.update_z(np.array([[0.0], [-np.pi + 0.01]]))
+    theta = float(ekf.x[2, 0])
+    assert -np.pi <= theta < np.pi
+    assert abs(abs(theta) - np.pi) < 0.011
+    plain = EKFEstimator().start_filter(np.array([0.0, np.pi - 0.01]))
+    plain.update_z(np.array([[0.0], [-np.pi + 0.01]]))
+    assert abs(float(plain.x[2, 0])) < 1.0  # without wrapping it jumps most of the way round
+
+
+def test_circular_ekf_on_the_swingup_task(swingup_quick) -> None:
+    """Through the harness on the swing-up quick dataset: the EKF reads the task from the file,
+    filters wrapped angles and is scored on (x, x_dot, cos, sin, theta_dot)."""
+    from latentbench import runner
+    from latentbench.data import load_dataset
+    from latentbench.registry import MethodSpec
+
+    checksum = load_dataset(swingup_quick).checksum
+    (spec,) = runner.build_grid([MethodSpec("ekf")], [0], checksum)
+    ctx = runner.CompareContext(str(swingup_quick), checksum, "unused", control_episodes=2)
+    row, traj = runner.execute_run(spec, ctx)
+    assert row["status"] == "ok", row["reason"]
+    for name in ("x", "x_dot", "cos_theta", "sin_theta", "theta_dot"):
+        assert row[f"r2_{name}"] >= 0.98, (name, row[f"r2_{name}"])
+    assert row["angle_err_deg"] < 1.0
+    assert np.isnan(row["r2_theta"]) and np.isnan(row["spectral_radius"])
+    assert 0.5 < row["coverage90"] <= 1.0 and np.isfinite(row["state_nll"])
+    assert row["pred_rmse_k10"] < 0.2
+    assert np.isnan(row["ctrl_steps_mean"]) and "swingup" in row["ctrl_reason"]
+    assert traj["true"].shape[1] == 5

@@ -36,7 +36,7 @@ def balance_steps(policy: Policy, seed: int, max_steps: int = 200) -> int:
 
 
 def test_defaults_are_consistent() -> None:
-    assert POLICIES == ("dqn", "lqr", "random")
+    assert POLICIES == ("dqn", "lqr", "random", "swingup")
     assert DEFAULT_POLICY in POLICIES
     assert 0.0 <= DEFAULT_EPSILON <= 1.0
     assert make_policy(DEFAULT_POLICY).describe()["epsilon"] == DEFAULT_EPSILON
@@ -230,3 +230,48 @@ def test_measure_coverage_reports_spread() -> None:
     noisy = policies.measure_coverage(make_policy("lqr", epsilon=0.5), episodes=3, max_steps=50)
     assert greedy["mean_length"] == 50.0
     assert noisy["theta_std"] > greedy["theta_std"] > 0.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_swingup_greedy_swings_up_and_balances(seed: int) -> None:
+    """From hanging (theta = pi + reset noise), epsilon 0: upright within 250 steps, and held
+    near upright for at least 40 steps in a row (the LQR catch; the centring bound drops it
+    later, by design), the cart inside |x| < 1 throughout."""
+    from latentbench.circular import wrap_angle
+
+    policy = make_policy("swingup", epsilon=0.0)
+    env = make_env()
+    env.reset(seed=seed, options={"low": -0.05, "high": 0.05})
+    env.unwrapped.state = env.unwrapped.state + np.array([0.0, 0.0, np.pi, 0.0])
+    rng = np.random.default_rng(seed)
+    thetas, xs = [], []
+    for _ in range(400):
+        s = np.array(env.unwrapped.state, dtype=np.float64)
+        thetas.append(float(wrap_angle(s[2])))
+        xs.append(s[0])
+        env.unwrapped.steps_beyond_terminated = None
+        env.unwrapped.step(policy.act(s, rng))
+    env.close()
+    up = np.abs(np.array(thetas)) < 0.3
+    first = int(np.argmax(up))
+    assert up.any() and first < 250, first
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[0, up.astype(int), 0])))[::2]  # upright runs
+    assert runs.max() >= 40, runs
+    assert np.abs(np.array(xs)).max() < 1.0
+
+
+def test_swingup_pumps_energy_and_centres_the_cart() -> None:
+    policy = make_policy("swingup", epsilon=0.0)
+    bound = policies.SWINGUP["pump_bound"]
+    # hanging, swinging right (theta_dot > 0, cos < 0): push right (1) adds energy
+    assert policy.greedy(np.array([0.0, 0.0, np.pi - 0.3, 1.0])) == 1
+    assert policy.greedy(np.array([0.0, 0.0, np.pi - 0.3, -1.0])) == 0
+    # the cart's braking point past the bound: push back, whatever the pole does
+    assert policy.greedy(np.array([bound, 0.5, np.pi - 0.3, 1.0])) == 0
+    assert policy.greedy(np.array([-bound, -0.5, np.pi - 0.3, -1.0])) == 1
+    # near upright: the LQR's push, on the wrapped angle
+    lqr = make_policy("lqr", epsilon=0.0)
+    for s in (np.array([0.1, 0.0, 0.05, 0.1]), np.array([0.0, 0.2, -0.1, -0.3])):
+        turned = s + np.array([0.0, 0.0, 4 * np.pi, 0.0])
+        assert policy.greedy(turned) == lqr.greedy(s)
+    assert policy.describe()["swingup_catch"] == policies.SWINGUP["catch"]

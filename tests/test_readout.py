@@ -150,3 +150,17 @@ def test_readout_is_an_oracle_in_the_listing() -> None:
     assert res.exit_code == 0
     line = next(x for x in res.output.splitlines() if x.strip("│ ").startswith("readout"))
     assert "(sees true states: oracle)" in line
+
+
+def test_readout_regresses_the_swingup_targets(swingup_quick) -> None:
+    """On the swing-up task the readout is fitted on, and outputs, the 5 probe targets."""
+    checksum = load_dataset(swingup_quick).checksum
+    (spec,) = runner.build_grid(
+        [MethodSpec("readout", {"epochs": 3, "max_steps": 400})], [0], checksum
+    )
+    ctx = runner.CompareContext(str(swingup_quick), checksum, "unused")
+    keep: dict = {}
+    row = runner.run_one(spec, ctx, keep)
+    assert keep["probe"].linear.shape == (5, 5)
+    assert row["r2_x"] > 0.9 and row["r2_cos_theta"] > 0.8 and row["r2_sin_theta"] > 0.8, row
+    assert row["angle_err_deg"] < 20

@@ -214,3 +214,57 @@ def test_bad_views_and_stds_raise_usage_error() -> None:
         R.in_view(STATES, "nope")
     with pytest.raises(UsageError):
         R.motion_pixels_per_std(np.ones(3), image_size=32)
+
+
+# The swing-up view at large angles, every pole corner still on gymnasium's screen (y >= 0 up
+# to |theta| = 2.5), beside whole turns (theta + 2 pi k must draw the same pole). Measured raster
+# vs gymnasium: at most 0.07% of full scale per frame (32x32 and 64x64); flipping theta costs at
+# least 0.38%, turning it by 0.1 rad 0.17%, shifting x by 0.2 m 0.59%.
+LARGE = np.array(
+    [
+        [0.0, 0.0, 0.6, 0.0],
+        [0.8, 0.0, -1.2, 0.0],
+        [-0.8, 0.0, 1.57, 0.0],
+        [0.3, 0.0, -2.0, 0.0],
+        [-0.5, 0.0, 2.5, 0.0],
+        [0.1, 0.0, 2.3 + 2 * np.pi, 0.0],
+        [0.0, 0.0, -2.3 - 4 * np.pi, 0.0],
+        [0.6, 0.0, -2.5, 0.0],
+    ]
+)
+SWINGUP_BOUND = 0.0012
+
+
+@pytest.mark.parametrize(("image_size", "channels"), [(32, 1), (64, 1), (64, 3)])
+def test_swingup_view_matches_gymnasium_at_large_angles(image_size: int, channels: int) -> None:
+    view = R.VIEWS["swingup"]
+    ref = R.render_gymnasium(LARGE, image_size=image_size, channels=channels, view=view)
+    img = R.render(LARGE, image_size=image_size, channels=channels, view="swingup")
+    assert (mad(img, ref) < SWINGUP_BOUND).all(), mad(img, ref)
+    for wrong in (LARGE * np.array([1, 1, -1, 1]), LARGE + np.array([0, 0, 0.1, 0])):
+        bad = R.render(wrong, image_size=image_size, channels=channels, view="swingup")
+        assert (mad(bad, ref) > SWINGUP_BOUND).all(), mad(bad, ref)
+
+
+def test_swingup_view_shows_the_hanging_pole_whole() -> None:
+    view, n = R.VIEWS["swingup"], 64
+    states = np.array([[0.0, 0.0, np.pi, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    img = R.render(states, image_size=n, channels=1, view="swingup")[..., 0].astype(np.float64)
+    lo, hi = screen_rows(view, n)
+    s = view.width / n
+    pole_dark = 255.0 - float(np.array(R._POLE_RGB) @ np.array(R._LUMA))
+    width = 2 * R._POLE_HALF_W
+    below = hi <= 85.0  # under the cart: only the hanging pole (and white)
+    top = R._AXLE_Y - R._POLE_ALONG[1]  # the hanging pole's end, below the screen (y < 0)
+    expected = (85.0 - top) * width / s**2 * pole_dark
+    assert (255.0 - img[0, below]).sum() == pytest.approx(expected, rel=0.03)
+    assert (255.0 - img[1, below]).sum() == 0.0  # upright: nothing under the cart
+    assert R.in_view(states, "swingup").all() and not R.in_view(states[:1], "crop")[0]
+    theta = np.linspace(-np.pi, np.pi, 73)
+    every = np.stack([np.zeros_like(theta), theta * 0, theta, theta * 0], 1)
+    assert R.in_view(every, "swingup").all()
+
+
+def test_gymnasium_renderer_refuses_the_unclipped_view() -> None:
+    with pytest.raises(UsageError, match="raster"):
+        R.render(LARGE[:1], image_size=32, channels=1, view="swingup", renderer="gymnasium")
