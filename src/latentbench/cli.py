@@ -130,7 +130,8 @@ def collect(
         )
     if out is None:
         out = default_data_path(preset, task)
-        _say_defaults("collect", f"--preset {preset} --task {task} --out {out}")
+        named = "" if task == "standard" else f" --task {task}"
+        _say_defaults("collect", f"--preset {preset}{named} --out {out}")
     with Stages() as stages:
         res = collect_or_reuse(cfg, out, force=force, progress=stages.update)
     _say(describe_collect(res))
