@@ -66,9 +66,8 @@ class Task:
     def collect_config(self, preset: str) -> CollectConfig:
         """The CollectConfig of this task at `preset` (quick or standard), before any flag."""
         base = get_preset(preset).collect
-        return replace(
-            base, task=self.name, **dict(self.collect), **dict(self.sizes.get(preset, {}))
-        )
+        changes: dict[str, Any] = {**self.collect, **self.sizes.get(preset, {})}
+        return replace(base, task=self.name, **changes)
 
     def initial_state(self, state: np.ndarray) -> np.ndarray:
         """The episode's first state from gymnasium's reset draw (4,): theta + pi if hanging."""
