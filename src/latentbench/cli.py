@@ -182,12 +182,14 @@ def info(path: Annotated[Path, typer.Argument(help="Dataset file.")]) -> None:
         table.add_row(name, f"{col.min():.4f}", f"{col.max():.4f}", f"{std[i]:.4f}", f"{px[i]:.2f}")
     console.print(table)
     cov = coverage(ds.states, ds.episode, str(view_name))
-    ctable = Table("coverage (theta wrapped)", "value", "swing-up target")
+    swingup = task.name == "swingup"  # the targets are the swing-up task's own
+    ctable = Table("coverage (theta wrapped)", "value", *(["swing-up target"] if swingup else []))
     targets = dict(COVERAGE_TARGETS)
     for key, value in cov.items():
         text = f"{value:.1f}" if key == "mean_episode_length" else f"{value:.3f}"
         goal = targets.get(key)
-        ctable.add_row(key, text, "" if goal is None else f">= {goal:g}")
+        target = ["" if goal is None else f">= {goal:g}"] if swingup else []
+        ctable.add_row(key, text, *target)
     console.print(ctable)
     del np
 
