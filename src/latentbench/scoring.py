@@ -47,8 +47,8 @@ def score(
         test_states: (N_b, T, S) probe targets of the test segments.
         burn_in: steps left out at the start of each trajectory.
         n_pixels: D = C * H * W of a frame, for bits per dimension.
-        names: the S target names (`r2_<name>`, `rmse_<name>` columns); with `cos_theta` and
-            `sin_theta` among them the row also has `angle_err_deg`.
+        names: the S target names (`r2_<name>`, `rmse_<name>` columns); when they are the
+            circular targets (`circular.CIRCULAR_NAMES`) the row also has `angle_err_deg`.
     """
     if train_states.shape[-1] != len(names) or test_states.shape[-1] != len(names):
         raise ValueError(f"targets must have {len(names)} columns ({', '.join(names)})")
