@@ -141,15 +141,18 @@ def test_harness_gives_states_only_as_declared(tiny_dataset, monkeypatch, cls, e
         assert has_states == expect[kind], (kind, has_states)
 
 
-def test_readout_is_an_oracle_in_the_listing() -> None:
+def test_readout_is_a_supervised_method_in_the_listing() -> None:
+    """`latentbench list` says which rows see true states: the readout (train states) is
+    `supervised`, the EKF `oracle`."""
     from typer.testing import CliRunner
 
     from latentbench.cli import app
 
     res = CliRunner().invoke(app, ["list"], env={"COLUMNS": "300"})
     assert res.exit_code == 0
-    line = next(x for x in res.output.splitlines() if x.strip("│ ").startswith("readout"))
-    assert "(sees true states: oracle)" in line
+    rows = {x.split("│")[1].strip(): x.split("│")[2].strip() for x in res.output.splitlines()
+            if x.startswith("│ ")}  # fmt: skip
+    assert rows["readout"] == "supervised" and rows["ekf"] == "oracle"
 
 
 def test_readout_regresses_the_swingup_targets(swingup_quick) -> None:
