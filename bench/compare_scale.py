@@ -31,7 +31,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument(
         "--methods",
-        default="nfpf[epochs=8,flow_warmup=2,beta_epochs=2,particles=300],sindy-ae[epochs=6]",
+        default="nfpf[epochs=8,flow_warmup=2,particles=300],sindy-ae[epochs=6]",
     )
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:

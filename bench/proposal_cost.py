@@ -1,9 +1,9 @@
 """Cost per step of CNFPF's learned proposal against the bootstrap proposal on the same model.
 
 Prints numbers; not a test. Both filters run in the same process on the same test segments,
-interleaved (flow, prior, codes, flow, prior, codes, ...), so a busy machine slows them alike;
-the ratio of the medians is the number to report. Without --checkpoint an untrained CNFPF on an
-untrained staged NFPF model is timed (speed does not depend on the weights).
+interleaved (flow, bootstrap, codes, flow, bootstrap, codes, ...), so a busy machine slows them
+alike; the ratio of the medians is the number to report. Without --checkpoint an untrained
+CNFPF on an untrained staged NFPF model is timed (speed does not depend on the weights).
 
     python bench/proposal_cost.py --checkpoint models/cnfpf-standard.pt --data data/standard.h5 \
         --particles 100 --threads 1
@@ -34,7 +34,7 @@ def _estimator(proposal: str, particles: int, checkpoint: Path | None) -> CNFPFE
         est.load_checkpoint(checkpoint, device="cpu")
         return est
     torch.manual_seed(0)
-    nfpf = NFPFModel(NFPFConfig(laplace_steps=3), (1, 32, 32))
+    nfpf = NFPFModel(NFPFConfig(), (1, 32, 32))
     est.model, est.device = CNFPFModel(CNFPFConfig(), nfpf).eval(), torch.device("cpu")
     return est
 
@@ -53,7 +53,7 @@ def main() -> None:
     obs = test.without_states()
     k = min(args.segments, obs.n_traj)
     obs = type(obs)(obs.images[:k], obs.controls[:k])
-    proposals = ("flow", "prior", "codes")
+    proposals = ("flow", "bootstrap", "codes")
     ests = {p: _estimator(p, args.particles, args.checkpoint) for p in proposals}
     times: dict[str, list[float]] = {p: [] for p in proposals}
     for p in proposals:  # warm-up
@@ -67,7 +67,8 @@ def main() -> None:
     for p in proposals:
         spread = f"{min(times[p]):.2f}-{max(times[p]):.2f}"
         print(f"{p:>6}: {med[p]:.2f} ms per trajectory-step (median of {args.repeats}; {spread})")
-    print(f"learned / bootstrap at {args.particles} particles: {med['flow'] / med['prior']:.2f}x")
+    ratio = med["flow"] / med["bootstrap"]
+    print(f"learned / bootstrap at {args.particles} particles: {ratio:.2f}x")
     print(f"learned / codes at {args.particles} particles: {med['flow'] / med['codes']:.2f}x")
 
 

@@ -132,3 +132,17 @@ def swingup_quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("data") / "swingup-quick.h5"
     collect(get_task("swingup").collect_config("quick"), path)
     return path
+
+
+@pytest.fixture(scope="module")
+def small_validation() -> object:
+    """NFPF's and CNFPF's per-epoch validation on 2 segments of 20 frames (8 bootstrap
+    particles) instead of 16 of 50 (128): the same code, on test-sized data."""
+    from latentbench.methods.cnfpf.train import CNFPFTrainer
+    from latentbench.methods.nfpf.config import Validation
+    from latentbench.methods.nfpf.train import NFPFTrainer
+
+    with pytest.MonkeyPatch.context() as mp:
+        for trainer in (NFPFTrainer, CNFPFTrainer):
+            mp.setattr(trainer, "validation", Validation(length=20, segments=2, particles=8))
+        yield

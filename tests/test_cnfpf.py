@@ -25,12 +25,11 @@ from latentbench.training import load_with, train_with
 torch.set_num_threads(1)
 
 #: NFPF's from-scratch recipe, one epoch on the PF bound, the Glow blocks free from the start
-SCRATCH = {**FROM_SCRATCH, "epochs": 1, "flow_warmup": 0, "beta_epochs": 1}
+SCRATCH = {**FROM_SCRATCH, "epochs": 1, "flow_warmup": 0}
 SCRATCH.update(window=8, batch=8, train_particles=4)
 TINY = CNFPFConfig(  # the PF-bound objective end to end on a from-scratch NFPF
     nfpf=NFPFConfig(**SCRATCH),  # type: ignore[arg-type]
-    freeze_model=False,
-    objective="bound",
+    objective="joint",
     epochs=1,
     window=8,
     batch=8,
@@ -38,10 +37,9 @@ TINY = CNFPFConfig(  # the PF-bound objective end to end on a from-scratch NFPF
     embed_dim=8,
     flow_layers=2,
     flow_hidden=16,
-    val_length=20,
-    val_segments=2,
     defensive=0.0,
 )
+pytestmark = pytest.mark.usefixtures("small_validation")
 
 
 def _split(episodes: int, seed: int, length: int = 24) -> SplitData:
@@ -163,7 +161,7 @@ def test_freeze_model_learns_only_the_proposal(tmp_path: Path) -> None:
     train, val = _split(6, 0), _split(2, 1)
     kw = dict(dataset_checksum="abc", resume=False, device="cpu", progress=False)
     train_with(CNFPFTrainer, train, val, TINY, out=tmp_path / "c.pt", **kw)  # type: ignore[arg-type]
-    cfg = dataclasses.replace(TINY, freeze_model=True, epochs=2)
+    cfg = dataclasses.replace(TINY, objective="bound", epochs=2)
     cfg = dataclasses.replace(cfg, init_checkpoint=str(tmp_path / "c.nfpf.pt"))
     tuned = train_with(CNFPFTrainer, train, val, cfg, out=None, **kw).model  # type: ignore[arg-type]
     nfpf_before = load_with(NFPFTrainer, tmp_path / "c.nfpf.pt")[0].state_dict()
@@ -205,17 +203,19 @@ def test_nan_step_is_skipped_and_repeated_nans_stop_the_run(
     assert skipped >= 2 and trainer.history[0]["loss"] == trainer.history[0]["loss"]  # not NaN
     assert all(torch.isfinite(p).all() for p in trainer.model.parameters())
     _nan_after(monkeypatch, 0)
-    cfg = dataclasses.replace(TINY, max_bad_steps=3, epochs=5, init_checkpoint=str(init))
+    monkeypatch.setattr(CNFPFTrainer, "max_bad_steps", 3)
+    cfg = dataclasses.replace(TINY, epochs=5, init_checkpoint=str(init))
     with pytest.warns(RuntimeWarning), pytest.raises(WorkError, match="3 consecutive"):
         train_with(CNFPFTrainer, train, val, cfg, **kw)  # type: ignore[arg-type]
 
 
 def test_estimator_params_map_to_the_config() -> None:
-    est = CNFPFEstimator(train_particles=7, freeze_model=True, transition="flow", epochs=2)
+    est = CNFPFEstimator(train_particles=7, objective="bound", transition="flow", epochs=2)
     cfg = est.config(seed=5)
     assert (cfg.train_particles, cfg.freeze_model, cfg.transition, cfg.epochs, cfg.seed) == (
         7, True, "flow", 2, 5,
     )  # fmt: skip
+    assert not CNFPFEstimator(objective="joint").config(seed=0).freeze_model
 
 
 _DEVICES = [
@@ -226,7 +226,7 @@ _DEVICES = [
 ]
 
 
-@pytest.mark.parametrize("objective", ["bound", "inclusive"])
+@pytest.mark.parametrize("objective", ["joint", "inclusive"])
 @pytest.mark.parametrize("device", _DEVICES)
 def test_every_tensor_of_a_training_step_is_on_the_configured_device(
     device: str, objective: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
@@ -261,8 +261,7 @@ def test_every_tensor_of_a_training_step_is_on_the_configured_device(
 
     monkeypatch.setattr(training, "_step", watched)
     cfg = dataclasses.replace(
-        TINY, init_checkpoint=str(init), freeze_model=objective == "inclusive",
-        objective=objective, defensive=0.1,
+        TINY, init_checkpoint=str(init), objective=objective, defensive=0.1,
     )  # fmt: skip
     trainer = train_with(CNFPFTrainer, train, val, cfg, device=device)
     assert trainer.history[-1]["skipped"] < trainer.steps_per_epoch()  # steps were taken

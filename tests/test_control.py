@@ -108,7 +108,7 @@ def _nfpf_model() -> NFPFModel:
     torch.manual_seed(0)
     cfg = dataclasses.replace(
         NFPFConfig(**FROM_SCRATCH),  # type: ignore[arg-type]
-        levels=1, blocks=1, hidden_channels=8, flow_warmup=0, proposal_frames=2,
+        levels=1, blocks=1, hidden_channels=8, flow_warmup=0,
     )  # fmt: skip
     model = NFPFModel(cfg, (1, 8, 8))
     model.flow.initialize(_split(2, 5).images.float().div(255) + 0.002)
@@ -126,7 +126,7 @@ def test_nfpf_online_equals_filter(proposal: str) -> None:
         _check_online(est, _split(2, 6).segments(30).without_states(), atol=atol)
 
 
-@pytest.mark.parametrize("proposal", ["flow", "prior"])
+@pytest.mark.parametrize("proposal", ["flow", "bootstrap"])
 def test_cnfpf_online_equals_filter(proposal: str) -> None:
     cfg = dataclasses.replace(
         CNFPFConfig(), embed_dim=8, flow_layers=2, flow_hidden=16, defensive=0.1

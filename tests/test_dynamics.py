@@ -1,10 +1,7 @@
-"""Tests of the linear latent dynamics: densities, constraints, controllability, rollout."""
+"""Tests of the linear latent dynamics: densities, controllability, rollout, drift."""
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
 import pytest
 import torch
 
@@ -50,22 +47,6 @@ def test_sampling_is_reparameterized_and_seeded() -> None:
     assert torch.all(dyn.q_raw.grad != 0)
 
 
-def test_frobenius_constraint_bounds_the_spectral_radius() -> None:
-    dyn = _dyn(constraint="frobenius")
-    A, _ = dyn.matrices()
-    assert torch.linalg.matrix_norm(A).item() == pytest.approx(1.0, abs=1e-12)
-    assert dyn.diagnostics()["spectral_radius"] <= 1.0
-
-
-def test_spectral_constraint_keeps_the_margin() -> None:
-    dyn = _dyn(constraint="spectral", spectral_margin=0.1)
-    with torch.no_grad():
-        dyn.A_raw.mul_(5.0)
-    A, _ = dyn.matrices()
-    assert torch.linalg.matrix_norm(A, ord=2).item() == pytest.approx(0.9, abs=1e-9)
-    assert dyn.diagnostics()["spectral_radius"] <= 0.9 + 1e-9
-
-
 def test_unconstrained_default_allows_unstable_a() -> None:
     dyn = _dyn()
     with torch.no_grad():
@@ -85,20 +66,15 @@ def test_state_mode_starts_at_the_global_model() -> None:
     assert A.shape == (2, 3, 4, 4) and B.shape == (2, 3, 4, 1)
 
 
-def test_controllability_rank_and_penalty() -> None:
+def test_controllability_rank() -> None:
     dyn = _dyn()
     with torch.no_grad():  # a chain of integrators driven at the end: controllable
         dyn.A_raw.copy_(torch.eye(4, dtype=torch.float64) + torch.diag(torch.ones(3), 1))
         dyn.B_raw.copy_(torch.tensor([[0.0], [0.0], [0.0], [1.0]]))
     assert dyn.diagnostics()["ctrb_rank"] == 4
-    good = dyn.controllability_penalty().item()
-    C = dyn.controllability_matrix().detach().numpy()
-    sv = np.linalg.svd(C / np.linalg.norm(C), compute_uv=False)
-    assert good == pytest.approx(-math.log(sv[-1] + 1e-8), rel=1e-9)
     with torch.no_grad():  # A = I, only one direction reachable
         dyn.A_raw.copy_(torch.eye(4, dtype=torch.float64))
     assert dyn.diagnostics()["ctrb_rank"] == 1
-    assert dyn.controllability_penalty().item() > good + 5
 
 
 def test_rollout_applies_controls_in_order() -> None:
@@ -112,14 +88,9 @@ def test_rollout_applies_controls_in_order() -> None:
     torch.testing.assert_close(dyn.rollout(x, u).detach(), expected)
 
 
-def test_integrator_init_couples_positions_to_velocities() -> None:
-    dyn = LinearDynamics(4, 1, a_init="integrator", a_coupling=0.2)
-    A, _ = dyn.matrices()
-    expected = torch.eye(4)
-    expected[0, 2] = expected[1, 3] = 0.2
-    torch.testing.assert_close(A.detach(), expected)
-    with pytest.raises(ValueError, match="a_init"):
-        LinearDynamics(4, 1, a_init="bogus")
+def test_unknown_mode_is_refused() -> None:
+    with pytest.raises(ValueError, match="mode must be"):
+        LinearDynamics(4, 1, mode="bogus")
 
 
 def test_drift_adds_a_constant_to_the_mean_and_the_rollout() -> None:

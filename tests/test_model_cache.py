@@ -74,8 +74,7 @@ def test_cnfpf_reuses_the_nfpf_row_without_changing_a_number(
         "nfpf": {"particles": 16, "flow_steps": 10},
         "cnfpf": {
             "particles": 64, "nfpf.flow_steps": 10, "epochs": 1, "train_particles": 8,
-            "window": 8, "batch": 8, "val_segments": 2, "val_length": 20,
-            "filter_proposal": "codes",
+            "window": 8, "batch": 8, "filter_proposal": "codes",
         },
     }  # fmt: skip
     preset = replace(quick, compare=replace(quick.compare, method_params=params))

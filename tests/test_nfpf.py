@@ -29,15 +29,11 @@ TINY = dataclasses.replace(
     levels=1,
     blocks=1,
     hidden_channels=8,
-    decoder_width=32,
-    encoder_width=32,
-    val_length=20,
-    val_segments=2,
-    val_particles=8,
+    width=32,
     flow_warmup=1,
-    beta_epochs=1,
     lr=1e-2,
 )
+pytestmark = pytest.mark.usefixtures("small_validation")
 
 
 def _split(episodes: int, seed: int, length: int = 40) -> SplitData:
@@ -171,7 +167,8 @@ def test_nan_loss_step_is_skipped_with_a_warning(monkeypatch: pytest.MonkeyPatch
 
 def test_repeated_nan_loss_stops_the_run(monkeypatch: pytest.MonkeyPatch) -> None:
     _nan_after(monkeypatch, 10**6)
-    cfg = dataclasses.replace(TINY, epochs=1, max_bad_steps=3)
+    monkeypatch.setattr(NFPFTrainer, "max_bad_steps", 3)
+    cfg = dataclasses.replace(TINY, epochs=1)
     with pytest.warns(RuntimeWarning), pytest.raises(WorkError, match="3 consecutive"):
         train_with(NFPFTrainer, _split(8, 0), _split(2, 1), cfg)
 
@@ -234,6 +231,6 @@ def test_estimator_params_map_to_the_config() -> None:
     cfg = est.config(seed=5)
     assert (cfg.train_particles, cfg.epochs, cfg.dynamics, cfg.seed) == (8, 2, "state", 5)
     with pytest.raises(UsageError):
-        NFPFEstimator(constraint="bogus")
+        NFPFEstimator(recipe="bogus")
     with pytest.raises(UsageError, match="fit or load_checkpoint"):
         NFPFEstimator().filter(_split(1, 0, 10).segments(10), seed=0)

@@ -1,4 +1,4 @@
-"""NFPF's staged start (`pretrain=ae-kf`) and its "codes" proposal (methods/nfpf/pretrain.py)."""
+"""NFPF's staged start (`recipe=staged`) and its "codes" proposal (methods/nfpf/pretrain.py)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,9 @@ from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.model import encode_split
 from latentbench.methods.ae_kf.train import AEKFTrainer
-from latentbench.methods.nfpf.config import FROM_SCRATCH, NFPFConfig
+from latentbench.methods.nfpf import config as nfpf_config
+from latentbench.methods.nfpf import pretrain
+from latentbench.methods.nfpf.config import FROM_SCRATCH, Q_MIN, NFPFConfig
 from latentbench.methods.nfpf.model import NFPFModel
 from latentbench.methods.nfpf.train import NFPFTrainer
 from latentbench.training import load_with, train_with
@@ -26,25 +28,30 @@ AE_CFG = AEKFConfig(
     enc_width=8, dec_channels=16, dec_layers=2, batch=32, epochs=6, lr=3e-3, em_iters=20
 )
 CFG = NFPFConfig(
-    pretrain="ae-kf",
-    proposal="codes",
-    base_input="position",
+    recipe="staged",
     epochs=0,
     flow_warmup=1,
     levels=1,
     blocks=1,
     hidden_channels=8,
-    decoder_width=64,
+    width=64,
     base_steps=300,
-    fourier=0,  # the plain staged start; the default's settings are tested one by one below
-    laplace_steps=0,
-    position_noise="none",
-    q_min=0.0,
+    code_noise="learned",  # the plain staged start; the default's settings are tested below
     flow_steps=0,
-    val_particles=32,
-    val_segments=2,
-    val_length=20,
 )
+pytestmark = pytest.mark.usefixtures("small_validation", "plain_mu_phi")
+RB_Q_MIN = 1e-3  # the process-noise floor of the staged model below (the default: Q_MIN)
+
+
+@pytest.fixture(scope="module")
+def plain_mu_phi():
+    """mu_phi without Fourier features in this module, as the staged start was first built:
+    with the default's (FOURIER, tested in test_flow.py) the per-frame Laplace modes of
+    `online` differ from the batched ones by about 1e-4, and a particle filter's resampling
+    can then part the online and batched means further than the 1e-3 checked below."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(nfpf_config, "FOURIER", 0)
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +97,7 @@ def test_dynamics_are_the_code_model_in_rotated_coordinates(pretrained, dots, ae
     np.testing.assert_allclose(code.double().numpy(), res.means @ params.C.T + params.c, atol=2e-4)
     np.testing.assert_allclose(
         model.dynamics.q_var().detach().double().numpy(),
-        np.maximum(q, 2 * model.dynamics.q_floor),
+        np.maximum(q, max(2 * model.dynamics.q_floor, Q_MIN)),
         rtol=1e-3,
     )
 
@@ -133,17 +140,18 @@ def test_code_proposal_is_the_exact_conditional() -> None:
     np.testing.assert_allclose(log_w.mean(1).numpy(), pred.double().numpy(), atol=2e-3)
 
 
-def test_laplace_refinement_finds_the_likelihood_mode() -> None:
+def test_laplace_refinement_finds_the_likelihood_mode(monkeypatch: pytest.MonkeyPatch) -> None:
     """Gauss-Newton from a perturbed position reaches the p whose mu_phi(p) made the frame's
     flow output, and the curvature is that of the Gaussian in p (J^T J / sigma^2)."""
+    monkeypatch.setattr(nfpf_config, "FOURIER", 2)  # a curved mu_phi
     torch.manual_seed(0)
-    cfg = replace(CFG, laplace_steps=8, fourier=2)
+    cfg = replace(CFG, code_noise="laplace")
     model = NFPFModel(cfg, (1, 16, 16), replace(AE_CFG, code_dim=2))
     mu = model.flow.base.decoder[1:]
     with torch.no_grad():
         p_true = torch.randn(5, 2)
         z = mu(p_true)  # a noise-free flow output at p_true
-        mode, cov = model.laplace(z, p_true + 0.05 * torch.randn(5, 2))
+        mode, cov = model.laplace(z, p_true + 0.05 * torch.randn(5, 2), steps=8)
     torch.testing.assert_close(mode, p_true, atol=1e-3, rtol=0)
     jac = torch.func.vmap(torch.func.jacrev(lambda q: mu(q[None])[0]))(p_true)  # (5, D, 2)
     sigma = model.flow.base.sigma().detach()
@@ -180,9 +188,9 @@ def test_checkpoint_round_trip(pretrained, dots) -> None:
 
 
 def test_position_noise_is_the_scatter_of_the_modes(dots, ae_path, tmp_path) -> None:
-    """position_noise=modes: S is positive definite and small against the positions' spread;
+    """code_noise=modes: S is positive definite and small against the positions' spread;
     the codes proposal's R_t is the Laplace covariance plus S; S survives the checkpoint."""
-    cfg = replace(CFG, ae_checkpoint=str(ae_path), laplace_steps=3, position_noise="modes")
+    cfg = replace(CFG, ae_checkpoint=str(ae_path), code_noise="modes")
     trainer = train_with(NFPFTrainer, dots[0].without_states(), dots[1], cfg, out=tmp_path / "m.pt")
     base = trainer.model.flow.base
     s = base.position_cov().detach()
@@ -202,12 +210,14 @@ def test_position_noise_is_the_scatter_of_the_modes(dots, ae_path, tmp_path) -> 
 
 
 def test_bad_settings_are_usage_errors() -> None:
-    with pytest.raises(UsageError, match="position_noise=modes needs"):
-        replace(CFG, position_noise="modes").validate()
-    with pytest.raises(UsageError, match="codes needs pretrain"):
-        NFPFConfig(pretrain="none", epochs=1).validate()
+    with pytest.raises(UsageError, match="epochs must be at least 1"):
+        NFPFConfig(recipe="scratch").validate()
     with pytest.raises(UsageError, match="even latent_dim"):
-        NFPFConfig(pretrain="ae-kf", latent_dim=3).validate()
+        NFPFConfig(latent_dim=3).validate()
+    with pytest.raises(UsageError, match="flow_warmup >= 1"):
+        NFPFConfig(flow_warmup=0).validate()
+    with pytest.raises(UsageError, match="code_noise must be one of"):
+        NFPFConfig(code_noise="fixed").validate()
     with pytest.raises(UsageError, match="code_dim"):
         NFPFModel(CFG, (1, 16, 16), replace(AE_CFG, code_dim=3))
 
@@ -221,13 +231,13 @@ def rb_estimator(dots, ae_path, tmp_path_factory):
     cfg = replace(
         CFG,
         ae_checkpoint=str(ae_path),
-        laplace_steps=3,
-        position_noise="modes",
+        code_noise="modes",
         flow_steps=60,
-        q_min=1e-3,
     )
     out = tmp_path_factory.mktemp("rb") / "m.pt"
-    trainer = train_with(NFPFTrainer, dots[0].without_states(), dots[1], cfg, out=out)
+    with pytest.MonkeyPatch.context() as mp:  # a floor above EM's variances, as tested below
+        mp.setattr(pretrain, "Q_MIN", RB_Q_MIN)
+        trainer = train_with(NFPFTrainer, dots[0].without_states(), dots[1], cfg, out=out)
     est = NFPFEstimator(particles=64)  # auto: the codes proposal, Rao-Blackwellized
     est.load_checkpoint(out, device="cpu")
     est.checkpoint_path = out  # for the CNFPF tests below
@@ -238,7 +248,7 @@ def test_flow_fit_releases_the_glow_blocks_and_raises_the_likelihood(rb_estimato
     trainer, est = rb_estimator
     stats = trainer.pretrain_stats
     q, q_em = trainer.model.dynamics.q_var(), pretrained[0].model.dynamics.q_var()
-    assert bool((q >= 1e-3 * (1 - 1e-5)).all()) and bool((q_em < 1e-3).any()), (q, q_em)
+    assert bool((q >= RB_Q_MIN * (1 - 1e-5)).all()) and bool((q_em < RB_Q_MIN).any()), (q, q_em)
     assert trainer.model.flow.active and est.model.flow.active
     assert stats["flow_bpd"] < stats["flow_bpd_start"], stats
     # mu_phi's input map (the codes' observation map, which the filter's p is) is not trained
@@ -277,7 +287,7 @@ def test_rao_blackwellized_estimator_reports_the_mixture(rb_estimator, dots) -> 
 
 def test_rao_blackwell_needs_the_position_base(dots) -> None:
     model = NFPFModel(NFPFConfig(**FROM_SCRATCH), (1, 16, 16))  # type: ignore[arg-type]
-    with pytest.raises(UsageError, match="base_input=position"):
+    with pytest.raises(UsageError, match="rao_blackwell needs recipe=staged"):
         model.position_kalman()
 
 
@@ -289,13 +299,14 @@ def test_the_default_is_the_staged_recipe_on_every_preset(preset: str) -> None:
     est = NFPFEstimator(**PRESETS[preset].compare.method_params.get("nfpf", {}))
     cfg = est.config(0)
     cfg.validate()
-    assert (cfg.pretrain, cfg.proposal, cfg.base_input, cfg.epochs) == (
-        "ae-kf",
+    assert (cfg.recipe, cfg.proposal, cfg.base_input, cfg.code_noise, cfg.epochs) == (
+        "staged",
         "codes",
         "position",
+        "modes",
         0,
     )
-    assert cfg.flow_steps > 0 and cfg.q_min > 0 and cfg.position_noise == "modes"
+    assert cfg.flow_steps > 0 and cfg.laplace_steps > 0 and cfg.position_noise
     assert est.hparams["rao_blackwell"] == est.hparams["filter_proposal"] == "auto"
 
 
@@ -309,9 +320,8 @@ def rb_cnfpf(rb_estimator, dots, tmp_path_factory):
     _, est = rb_estimator
     init = est.checkpoint_path
     cfg = CNFPFConfig(
-        init_checkpoint=str(init), freeze_model=True, objective="inclusive", epochs=1,
-        window=8, batch=8, train_particles=8, embed_dim=8,
-        flow_layers=2, flow_hidden=16, val_length=20, val_segments=2,
+        init_checkpoint=str(init), objective="inclusive", epochs=1,
+        window=8, batch=8, train_particles=8, embed_dim=8, flow_layers=2, flow_hidden=16,
     )  # fmt: skip
     out = tmp_path_factory.mktemp("cn") / "cnfpf.pt"
     return train_with(CNFPFTrainer, dots[0].without_states(), dots[1], cfg, out=out), out, init
@@ -334,13 +344,13 @@ def test_cnfpf_on_the_staged_model_filters_rao_blackwellized(rb_cnfpf, dots) -> 
         assert torch.equal(value, before[name]), name
     obs = dots[1].segments(20).without_states()
     got = {}
-    for proposal in ("flow", "prior", "codes"):
+    for proposal in ("flow", "bootstrap", "codes"):
         est = CNFPFEstimator(particles=32, filter_proposal=proposal)
         est.load_checkpoint(out, device="cpu")
         got[proposal] = est.filter(obs, seed=4)
         assert got[proposal].covariances is not None and got[proposal].particles is None
         assert torch.isfinite(got[proposal].log_evidence).all()
-    assert not torch.equal(got["flow"].means, got["prior"].means)
+    assert not torch.equal(got["flow"].means, got["bootstrap"].means)
     nfpf = NFPFEstimator(particles=32)
     nfpf.load_checkpoint(init, device="cpu")
     torch.testing.assert_close(nfpf.filter(obs, seed=4).means, got["codes"].means)

@@ -87,7 +87,7 @@ def test_the_particle_sweep_is_published_whole() -> None:
 
     runs = pd.read_csv(PARTICLES / "runs.csv")
     evidence = pd.read_csv(PARTICLES / "log_evidence.csv")
-    assert set(runs["proposal"]) == {"flow", "prior", "codes"}
+    assert set(runs["proposal"]) == {"flow", "bootstrap", "codes"}
     for _, g in runs.groupby("proposal"):
         assert sorted(set(g["particles"])) == [10, 30, 100, 300, 1000]
         assert all(sorted(s) == [0, 1, 2, 3, 4] for s in g.groupby("particles")["seed"].apply(list))

@@ -17,7 +17,7 @@ def _tables(var_flow: float, var_prior: float, r2_flow30: float, ms_ratio: float
     """runs and log-evidence rows for counts 30, 100, 300, three seeds, four segments."""
     rng = np.random.default_rng(0)
     runs, ev = [], []
-    for proposal in ("flow", "prior"):
+    for proposal in ("flow", "bootstrap"):
         for m in (30, 100, 300):
             for seed in range(3):
                 r2 = r2_flow30 if (proposal, m) == ("flow", 30) else 0.9
@@ -43,7 +43,7 @@ def test_summary_averages_the_seeds_and_the_per_segment_variances() -> None:
     runs, ev = _tables(2.0, 10.0, 0.9, 1.5)
     summary = summarize(runs, ev)
     assert len(summary) == 6 and set(summary["n_seeds"]) == {3}  # the error row left out
-    row = summary[(summary["proposal"] == "prior") & (summary["particles"] == 100)].iloc[0]
+    row = summary[(summary["proposal"] == "bootstrap") & (summary["particles"] == 100)].iloc[0]
     assert row["log_evidence_var"] == pytest.approx(10.0)
     assert row["ms_per_step_mean"] == pytest.approx(1.0)
     # the variance is across seeds within a segment, not across segments (which differ by 100s)

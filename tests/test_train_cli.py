@@ -15,7 +15,7 @@ CLI = [sys.executable, "-m", "latentbench", "train"]
 
 TINY = {
     # the staged default with tiny stages (no PF-bound epochs)
-    "nfpf": ["--ae-epochs", "1", "--base-steps", "20", "--flow-steps", "10", "--val-segments", "2"],
+    "nfpf": ["--ae-epochs", "1", "--base-steps", "20", "--flow-steps", "10"],
     "sindy-ae": ["--epochs", "1", "--batch", "32", "--em-iters", "3", "--threshold-start", "1"],
     "cnfpf": [
         "--epochs",
@@ -26,8 +26,6 @@ TINY = {
         "20",
         "--nfpf.flow-steps",
         "10",
-        "--val-segments",
-        "2",
     ],
     "ae-kf": ["--epochs", "1", "--batch", "32", "--em-iters", "3"],
 }
@@ -105,7 +103,7 @@ def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path
         text=True,
     )
     assert missing.returncode == 2 and "no such checkpoint file" in missing.stderr
-    args = ["--out", str(out), "--init-checkpoint", str(init), "--epochs", "1", "--freeze-model"]
+    args = ["--out", str(out), "--init-checkpoint", str(init), "--epochs", "1"]
     res = subprocess.run([*CLI, "cnfpf", *data, *args], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     assert not (tmp_path / "cnfpf.nfpf.pt").exists()  # no NFPF pre-training ran
@@ -150,5 +148,5 @@ def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path
     one = tmp_path / "sweep1"
     run_sweep(out, tiny_dataset, one, settings, jobs=1, progress=False)
     a, b = pd.read_csv(sweep / "runs.csv"), pd.read_csv(one / "runs.csv")
-    assert list(a["proposal"]) == ["flow"] * 4 + ["prior"] * 4 + ["codes"] * 4
+    assert list(a["proposal"]) == ["flow"] * 4 + ["bootstrap"] * 4 + ["codes"] * 4
     pd.testing.assert_frame_equal(a.drop(columns="ms_per_step"), b.drop(columns="ms_per_step"))

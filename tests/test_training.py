@@ -25,8 +25,6 @@ class ToyConfig:
     epochs: int = option(3, "passes")
     seed: int = option(0, "seed")
     lr: float = option(0.05, "learning rate")
-    grad_clip: float = option(1.0, "max gradient norm")
-    max_bad_steps: int = option(3, "consecutive non-finite steps before the run stops")
 
 
 def _split() -> SplitData:
@@ -40,6 +38,8 @@ class ToyTrainer(Trainer):
     """Regress the controls on the mean pixel, with noise from `gens.noise`."""
 
     kind = "toy"
+    grad_clip = 1.0
+    max_bad_steps = 3
 
     def __init__(self, cfg: ToyConfig, *, nan_steps: int = 0) -> None:
         self.config, self.device, self.train = cfg, torch.device("cpu"), _split()

@@ -10,8 +10,9 @@ its per-epoch validation. `fit` owns everything else, the same way for every met
 - device placement: batches are moved to the trainer's device before its loss sees them;
 - non-finite steps, one policy: a step whose loss or gradient norm is not finite, or whose loss
   raises `WorkError` (a particle filter with zero weight everywhere), is skipped with a warning;
-  `max_bad_steps` consecutive skipped steps (across epochs) stop the run with a `WorkError`;
-- gradient clipping at `grad_clip` (0: none; the norm is still checked);
+  the trainer's `max_bad_steps` consecutive skipped steps (across epochs) stop the run with a
+  `WorkError`;
+- gradient clipping at the trainer's `grad_clip` (0: none; the norm is still checked);
 - a learning-rate schedule where the trainer has one (`Trainer.lr_factor`): every parameter
   group's rate is its initial rate times the factor, set before each step (so resuming keeps it);
 - a checkpoint after every epoch (`latentbench.checkpoint`, atomic), `resume` from it (same
@@ -110,7 +111,9 @@ class Trainer:
 
     Attributes:
         kind: checkpoint kind and progress label (e.g. "nfpf").
-        config: the method's config dataclass (fields epochs, seed, max_bad_steps, grad_clip).
+        config: the method's config dataclass (fields epochs and seed at least).
+        grad_clip: max gradient norm (0: none), a constant of the method, not a setting.
+        max_bad_steps: consecutive non-finite steps before the run stops.
         device: torch device of the model.
         model, optimizer: set by `build`. history: set by `fit`, one record per epoch.
         noise_seed, data_seed: seeds of `Generators`; shared_generator: one CPU stream for both
@@ -128,6 +131,8 @@ class Trainer:
     data_seed: int = 0
     shared_generator: bool = False
     flush_denormal: bool = False
+    grad_clip: float = 0.0
+    max_bad_steps: int = 20
     run: RunFiles = RunFiles()
 
     @classmethod
@@ -248,7 +253,7 @@ def _step(
     if not torch.isfinite(loss):
         return None
     loss.backward()
-    clip = float(trainer.config.grad_clip)
+    clip = float(trainer.grad_clip)
     norm = nn.utils.clip_grad_norm_(list(trainer.clip_parameters()), clip if clip > 0 else math.inf)
     if not torch.isfinite(norm):
         opt.zero_grad(set_to_none=True)
@@ -358,7 +363,7 @@ def _fit(
                         RuntimeWarning,
                         stacklevel=2,
                     )
-                    if bad >= cfg.max_bad_steps:
+                    if bad >= trainer.max_bad_steps:
                         raise WorkError(
                             f"{trainer.kind}: training diverged: {bad} consecutive non-finite "
                             f"steps at epoch {epoch + 1}; try a lower lr"

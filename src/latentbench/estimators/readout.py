@@ -128,8 +128,6 @@ class CNNConfig:
     lr: float = option(1e-3, "Adam learning rate")
     batch: int = option(64, "frames per step")
     seed: int = option(0, "seed of initialization and batch order")
-    grad_clip: float = option(0.0, "max gradient norm (0: none)")
-    max_bad_steps: int = option(20, "consecutive non-finite steps before the run stops")
 
 
 def readout_cnn(in_channels: int, size: tuple[int, int], out_dim: int = 4) -> nn.Module:

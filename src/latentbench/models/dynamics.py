@@ -5,14 +5,10 @@ matrices (``mode="global"``) or functions of x_{t-1} (``mode="state"``: a small 
 state-dependent correction to the global matrices; its last layer starts at zero, so training
 starts from the global model). Q and Sigma_0 are learned diagonals; mu_0 is learned.
 
-Constraints on A (``constraint``):
-- ``"none"`` (default): CartPole is open-loop unstable at upright, so no stability bound.
-- ``"frobenius"``: A / ||A||_F, the report's choice; ||A||_2 <= ||A||_F = 1 bounds the spectral
-  radius by 1 (and, for d = 4, keeps the eigenvalues' mean modulus at most 1/2).
-- ``"spectral"``: A scaled so its spectral norm (an upper bound on the spectral radius) is at most
-  ``1 - margin``.
-Controllability is encouraged by `controllability_penalty` (-log of the smallest singular value
-of the normalized controllability matrix [B, AB, ..., A^{d-1}B]), weighted by the trainer.
+A is not constrained: CartPole is open-loop unstable at upright, so no stability bound holds
+(the report's Frobenius normalization A / ||A||_F, which bounds the spectral radius by 1, was an
+option no run used; docs/nfpf.md). `diagnostics` reports the spectral radius and the rank of
+the controllability matrix [B, AB, ..., A^{d-1}B].
 
 `transition()` and `initial()` return objects implementing the `latentbench.filtering`
 Transition and Initial protocols (reparameterized sampling, exact log densities).
@@ -26,9 +22,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["LinearDynamics", "LatentTransition", "LatentInitial", "CONSTRAINTS", "MODES"]
+__all__ = ["LinearDynamics", "LatentTransition", "LatentInitial", "MODES"]
 
-CONSTRAINTS = ("none", "frobenius", "spectral")
 MODES = ("global", "state")
 _LOG2PI = math.log(2.0 * math.pi)
 
@@ -44,12 +39,8 @@ class LinearDynamics(nn.Module):
     Arguments:
         latent_dim: d. control_dim: c.
         mode: "global" matrices or "state"-dependent ones (see module docstring).
-        constraint: "none", "frobenius" or "spectral".
-        spectral_margin: the spectral constraint bounds ||A||_2 by 1 - margin.
         hidden: hidden width of the state-dependent correction network.
         q_init: initial diagonal of Q. q_floor: lower bound added to every variance.
-        a_init: initial A: "identity", or "integrator" (the first d/2 coordinates integrate the
-            last d/2 with gain `a_coupling`: a second-order start; still fully learned).
         drift: add a learned constant b to the mean, x_t = A x + B u + b + q (starts at 0).
     """
 
@@ -59,28 +50,17 @@ class LinearDynamics(nn.Module):
         control_dim: int = 1,
         *,
         mode: str = "global",
-        constraint: str = "none",
-        spectral_margin: float = 0.0,
         hidden: int = 32,
         q_init: float = 0.01,
         q_floor: float = 1e-6,
-        a_init: str = "identity",
-        a_coupling: float = 0.1,
         drift: bool = False,
     ) -> None:
         super().__init__()
-        if mode not in MODES or constraint not in CONSTRAINTS:
-            raise ValueError(f"mode must be in {MODES}, constraint in {CONSTRAINTS}")
+        if mode not in MODES:
+            raise ValueError(f"mode must be in {MODES}, got {mode!r}")
         d, c = latent_dim, control_dim
-        self.d, self.c, self.mode, self.constraint = d, c, mode, constraint
-        self.margin, self.q_floor = float(spectral_margin), float(q_floor)
-        A0 = torch.eye(d)
-        if a_init == "integrator":  # x_i += c * x_{i + d/2}: a chain of second-order blocks
-            half = d // 2
-            A0[torch.arange(half), torch.arange(half) + half] = a_coupling
-        elif a_init != "identity":
-            raise ValueError(f"a_init must be 'identity' or 'integrator', got {a_init!r}")
-        self.A_raw = nn.Parameter(A0 / (math.sqrt(d) if constraint == "frobenius" else 1))
+        self.d, self.c, self.mode, self.q_floor = d, c, mode, float(q_floor)
+        self.A_raw = nn.Parameter(torch.eye(d))
         self.B_raw = nn.Parameter(0.01 * torch.randn(d, c))
         self.q_raw = nn.Parameter(torch.full((d,), math.log(math.expm1(q_init))))
         self.mu0 = nn.Parameter(torch.zeros(d))
@@ -93,16 +73,6 @@ class LinearDynamics(nn.Module):
             nn.init.zeros_(last.bias)
             self.net = nn.Sequential(nn.Linear(d, hidden), nn.Tanh(), last)
 
-    def _constrain(self, A: Tensor) -> Tensor:
-        """Apply the constraint to A (..., d, d)."""
-        if self.constraint == "frobenius":
-            return A / torch.linalg.matrix_norm(A).clamp_min(1e-12)[..., None, None]
-        if self.constraint == "spectral":
-            bound = 1.0 - self.margin
-            norm = torch.linalg.matrix_norm(A, ord=2).clamp_min(1e-12)
-            return A * torch.clamp(bound / norm, max=1.0)[..., None, None]
-        return A
-
     def matrices(self, x_prev: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """(A, B): (d, d), (d, c) for global mode or x_prev None, else (..., d, d), (..., d, c)."""
         A, B = self.A_raw, self.B_raw
@@ -111,7 +81,7 @@ class LinearDynamics(nn.Module):
             dd = self.d * self.d
             A = A + delta[..., :dd].reshape(*x_prev.shape[:-1], self.d, self.d)
             B = B + delta[..., dd:].reshape(*x_prev.shape[:-1], self.d, self.c)
-        return self._constrain(A), B
+        return A, B
 
     def numpy_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """(A (d, d), B (d, c)) as float64 numpy; state-dependent ones evaluated at mu_0."""
@@ -168,12 +138,6 @@ class LinearDynamics(nn.Module):
             blocks.append(block)
             block = A @ block
         return torch.cat(blocks, 1)
-
-    def controllability_penalty(self) -> Tensor:
-        """-log sigma_min of the Frobenius-normalized controllability matrix: scalar >= 0."""
-        C = self.controllability_matrix()
-        C = C / torch.linalg.matrix_norm(C).clamp_min(1e-12)
-        return -torch.log(torch.linalg.svdvals(C)[-1] + 1e-8)
 
     @torch.no_grad()
     def diagnostics(self) -> dict[str, float]:

@@ -2,7 +2,7 @@
 bootstrap proposal on the very same model.
 
 One trained CNFPF checkpoint is filtered with its learned proposal (``flow``) and with the
-transition prior of the same model (``prior``, the bootstrap filter) at several particle counts
+transition prior of the same model (``bootstrap``, the bootstrap filter) at several particle counts
 M, each with several filter seeds. Per (proposal, M, filter seed) it records the probe R^2 of each
 state dimension, coverage90, bits/dim, the mean ESS / M, ms per trajectory-step and the
 log-evidence estimate of every test segment. The probe of each (proposal, M) is fitted once, on
@@ -41,10 +41,10 @@ __all__ = ["PROPOSALS", "SweepSettings", "run_sweep", "summarize", "write_summar
 
 #: the proposals compared on one model: CNFPF's learned one, the bootstrap filter, and (where the
 #: NFPF model has one) NFPF's hand-made codes proposal, a reference
-PROPOSALS: tuple[str, ...] = ("flow", "prior", "codes")
+PROPOSALS: tuple[str, ...] = ("flow", "bootstrap", "codes")
 _PROPOSAL_NAMES = {
     "flow": "CNFPF (learned proposal)",
-    "prior": "bootstrap (same model)",
+    "bootstrap": "bootstrap (same model)",
     "codes": "NFPF codes proposal (same model)",
 }
 #: the filter seed of the train segments that fit each probe (the test seeds are 0, 1, ...)
@@ -204,7 +204,7 @@ def run_sweep(
         raise UsageError(f"{checkpoint}: the CNFPF checkpoint was trained on another dataset")
     test, probe = _segments(data, settings)
     linear = ckpt.config["method"]["transition"] == "linear"
-    has_codes = ckpt.config["nfpf"].get("proposal") == "codes" and linear
+    has_codes = ckpt.config["nfpf"].get("recipe") == "staged" and linear
     proposals = [p for p in PROPOSALS if p != "codes" or has_codes]
     commit, dirty = git_info()
     info = {
@@ -320,16 +320,18 @@ def targets(summary: pd.DataFrame) -> list[tuple[str, str, bool | None]]:
     """
     out: list[tuple[str, str, bool | None]] = []
     gaps = [
-        _value(summary, "flow", 30, f"{c}_mean") - _value(summary, "prior", 300, f"{c}_mean")
+        _value(summary, "flow", 30, f"{c}_mean") - _value(summary, "bootstrap", 300, f"{c}_mean")
         for c in R2_COLUMNS
     ]
     met = None if any(math.isnan(g) for g in gaps) else all(g >= -0.02 for g in gaps)
     text = ", ".join(f"{n} {g:+.3f}" for n, g in zip(STATE_NAMES, gaps, strict=True))
     out.append(("R^2 of CNFPF at 30 minus bootstrap at 300, each >= -0.02", text, met))
     var, med = "log_evidence_var", "log_evidence_var_median"
-    ratios = [_value(summary, "prior", m, var) / _value(summary, "flow", m, var) for m in (30, 100)]
+    ratios = [
+        _value(summary, "bootstrap", m, var) / _value(summary, "flow", m, var) for m in (30, 100)
+    ]
     medians = [
-        _value(summary, "prior", m, med) / _value(summary, "flow", m, med) for m in (30, 100)
+        _value(summary, "bootstrap", m, med) / _value(summary, "flow", m, med) for m in (30, 100)
     ]
     met = None if any(math.isnan(r) for r in ratios) else all(r >= 4.0 for r in ratios)
     text = ", ".join(
@@ -338,7 +340,7 @@ def targets(summary: pd.DataFrame) -> list[tuple[str, str, bool | None]]:
     )
     out.append(("log-evidence variance, bootstrap / CNFPF, >= 4x at 30 and 100", text, met))
     cost = _value(summary, "flow", 100, "ms_per_step_mean") / _value(
-        summary, "prior", 100, "ms_per_step_mean"
+        summary, "bootstrap", 100, "ms_per_step_mean"
     )
     met = None if math.isnan(cost) else cost <= 2.0
     out.append(("ms/step at 100, CNFPF / bootstrap, <= 2x", f"{cost:.2f}x", met))

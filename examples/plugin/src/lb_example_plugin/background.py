@@ -31,8 +31,6 @@ class BackgroundConfig:
     epochs: int = option(1, "passes over the train frames")
     batch: int = option(256, "frames per step")
     lr: float = option(0.01, "Adam learning rate")
-    grad_clip: float = option(0.0, "max gradient norm (0: none)")
-    max_bad_steps: int = option(20, "consecutive non-finite steps before the run stops")
     seed: int = option(0, "seed of the frame order")
 
     def validate(self) -> None:

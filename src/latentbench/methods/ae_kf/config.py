@@ -52,12 +52,6 @@ class AEKFConfig:
         stage="autoencoder training",
     )
     window: int = option(16, "frames per window in joint fine-tuning", stage="autoencoder training")
-    grad_clip: float = option(
-        0.0, "max gradient norm (0: no clipping)", stage="autoencoder training"
-    )
-    max_bad_steps: int = option(
-        20, "consecutive non-finite steps before the run stops", stage="autoencoder training"
-    )
     seed: int = option(0, "seed of the initialization and batch order")
 
     def validate(self) -> None:
@@ -70,7 +64,6 @@ class AEKFConfig:
             "dec_layers",
             "batch",
             "epochs",
-            "max_bad_steps",
         ):
             if getattr(self, name) < 1:
                 flag = name.replace("_", "-")
@@ -92,5 +85,3 @@ class AEKFConfig:
             )
         if self.window < 3:
             raise UsageError(f"{self.method}: --window must be at least 3, got {self.window}")
-        if self.grad_clip < 0:
-            raise UsageError(f"{self.method}: --grad-clip must be >= 0, got {self.grad_clip}")

@@ -34,15 +34,13 @@ class CNFPFConfig:
     lr: float = option(
         2e-3, "Adam learning rate of the proposal and flow dynamics", stage="proposal training"
     )
-    freeze_model: bool = option(
-        True, "learn only the proposal (and flow dynamics), NFPF fixed", stage="proposal training"
-    )
     objective: str = option(
         "inclusive",
-        "proposal objective: bound (maximize the PF bound, reparameterized draws) or inclusive "
-        "(NASMC's inclusive KL: maximize the weighted particles' log q at detached draws; "
-        "needs freeze_model and transition=linear)",
-        ("bound", "inclusive"),
+        "what learns on what: inclusive (the proposal, on NASMC's inclusive KL: the weighted "
+        "particles' log q at detached draws; needs transition=linear), bound (the proposal and "
+        "the flow transition, on the PF bound with reparameterized draws), or joint (bound, "
+        "with NFPF's model trained too, the paper's end-to-end setting)",
+        ("inclusive", "bound", "joint"),
         stage="proposal training",
     )
     transition: str = option(
@@ -64,15 +62,7 @@ class CNFPFConfig:
     defensive: float = option(
         0.1, "probability of drawing a particle from the prior (mixture q)", stage="proposal"
     )
-    grad_clip: float = option(10.0, "max gradient norm", stage="proposal training")
-    max_bad_steps: int = option(
-        20, "consecutive non-finite steps before the run stops", stage="proposal training"
-    )
     seed: int = option(0, "seed of initialization, window order, dequantization and PF noise")
-    val_length: int = option(50, "frames per validation segment", stage="proposal training")
-    val_segments: int = option(
-        16, "validation segments used each epoch (at most)", stage="proposal training"
-    )
 
     def validate(self) -> None:
         """Raise UsageError naming the first impossible setting."""
@@ -87,14 +77,17 @@ class CNFPFConfig:
             raise UsageError(f"cnfpf: lr must be positive, got {self.lr}")
         if not 0.0 <= self.defensive < 1.0:
             raise UsageError(f"cnfpf: defensive must be in [0, 1), got {self.defensive}")
-        frozen_linear = self.freeze_model and self.transition == "linear"
-        if self.objective == "inclusive" and not frozen_linear:
+        if self.objective == "inclusive" and self.transition != "linear":
             raise UsageError(
-                "cnfpf: objective=inclusive trains the proposal only: it needs freeze_model "
-                "and transition=linear"
+                "cnfpf: objective=inclusive trains the proposal only: it needs transition=linear"
             )
         if self.init_checkpoint and not Path(self.init_checkpoint).is_file():
             raise UsageError(f"init_checkpoint {self.init_checkpoint}: no such checkpoint file")
+
+    @property
+    def freeze_model(self) -> bool:
+        """Whether NFPF's model stays fixed (every objective but joint)."""
+        return self.objective != "joint"
 
     def nfpf_config(self) -> NFPFConfig:
         """The NFPF pre-training config: `nfpf` with this run's seed."""

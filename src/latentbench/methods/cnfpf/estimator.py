@@ -1,6 +1,6 @@
 """CNFPF as an estimator: a particle filter on NFPF's flow likelihood
 (`latentbench.estimators.flow_pf`) with CNFPF's learned proposal (or, with
-``filter_proposal=prior``, the bootstrap PF on the same model, or ``codes``, NFPF's own)."""
+``filter_proposal=bootstrap``, the bootstrap PF on the same model, or ``codes``, NFPF's own)."""
 
 from __future__ import annotations
 
@@ -30,9 +30,9 @@ class CNFPFEstimator(FlowPFEstimator):
         "particles": PARTICLES,
         "filter_proposal": ParamSpec(
             "flow",
-            "test-time proposal: flow (the learned one), prior (bootstrap PF, same model) or "
-            "codes (NFPF's codes proposal, same model)",
-            ("flow", "prior", "codes"),
+            "test-time proposal: flow (the learned one), bootstrap (the bootstrap PF, same "
+            "model) or codes (NFPF's codes proposal, same model)",
+            ("flow", "bootstrap", "codes"),
         ),
         **config_params(CNFPFConfig),
     }
@@ -91,5 +91,5 @@ class CNFPFEstimator(FlowPFEstimator):
         return bool(self.require_model().rao_blackwell)
 
     def filter_parts(self, generator: torch.Generator) -> tuple[Any, Any, Any]:
-        """CNFPF's transition, initial and, unless ``filter_proposal=prior``, its proposal."""
+        """CNFPF's transition, initial and, unless ``filter_proposal=bootstrap``, its proposal."""
         return self.require_model().filter_parts(generator, proposal=self._proposal())

@@ -6,9 +6,9 @@ with NFPF's own trainer (the ``nfpf`` settings; checkpointed beside ``out`` as
 `FlowDynamics` over NFPF's linear transition), both starting at the identity, and maximizes the
 differentiable particle-filter estimate of log p(y_k:k+K | u) / (K D) computed with that
 proposal. Samples are reparameterized, so the proposal gets gradients through them; ancestor
-indices are not differentiated (see `latentbench.filtering`). With ``freeze_model`` only the new
-modules learn; otherwise everything learns end to end, the NFPF parameters at ``MODEL_LR`` times
-the rate.
+indices are not differentiated (see `latentbench.filtering`). Only the new modules learn, but
+with ``objective="joint"``: then everything learns end to end, the NFPF parameters at
+``MODEL_LR`` times the rate.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import time
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
@@ -28,6 +28,7 @@ from latentbench.datatypes import Observations, SplitData
 from latentbench.errors import UsageError, WorkError
 from latentbench.methods.cnfpf.config import CNFPFConfig
 from latentbench.methods.cnfpf.model import CNFPFModel
+from latentbench.methods.nfpf.config import GRAD_CLIP, Validation
 from latentbench.methods.nfpf.model import build_nfpf, evidence_bpd
 from latentbench.model_cache import train_shared
 from latentbench.registry import get_class
@@ -48,14 +49,15 @@ def build_cnfpf(ckpt: Checkpoint, source: Path) -> CNFPFModel:
 
 
 @torch.no_grad()
-def validate(model: CNFPFModel, val: SplitData) -> dict[str, float]:
-    """Validation bits/dim and mean ESS of the PF with the proposal and of the bootstrap PF."""
+def validate(model: CNFPFModel, val: SplitData, settings: Validation) -> dict[str, float]:
+    """Validation bits/dim and mean ESS of the PF with the proposal and of the bootstrap PF, on
+    `settings`' val segments, both at the training particle count."""
     cfg = model.cfg
-    length = min(cfg.val_length, int(val.lengths.max()))
+    length = min(settings.length, int(val.lengths.max()))
     segs = val.segments(length)
     dev = next(model.parameters()).device
     obs = Observations(
-        segs.images[: cfg.val_segments].to(dev), segs.controls[: cfg.val_segments].to(dev)
+        segs.images[: settings.segments].to(dev), segs.controls[: settings.segments].to(dev)
     )
     out = {}
     for name, use in (("", True), ("_bootstrap", False)):
@@ -84,6 +86,8 @@ class CNFPFTrainer(Trainer):
 
     kind = KIND
     flush_denormal = True
+    grad_clip = GRAD_CLIP
+    validation: ClassVar[Validation] = Validation()
     shared_generator = True  # one CPU stream for windows and noise (a GPU gets its own noise)
 
     @classmethod
@@ -187,7 +191,7 @@ class CNFPFTrainer(Trainer):
         return [p for g in self.optimizer.param_groups for p in g["params"]]
 
     def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:
-        return validate(self.model, self.val)
+        return validate(self.model, self.val, self.validation)
 
     def checkpoint_config(self) -> dict[str, Any]:
         return {

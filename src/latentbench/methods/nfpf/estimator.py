@@ -1,8 +1,9 @@
 """NFPF as an estimator: `fit` trains `latentbench.methods.nfpf.train.NFPFTrainer`, `filter`
 runs a particle filter with the learned flow likelihood (`latentbench.estimators.flow_pf`): the
-bootstrap PF, the training proposal's (`filter_proposal=encoder`), or the Rao-Blackwellized
-filter over the position (`rao_blackwell`, `rao_blackwell.py`; with the defaults, the staged
-recipe, all three are `auto`matic).
+bootstrap PF or the model's own proposal (`filter_proposal`: codes for the staged recipe,
+encoder from scratch), and the Rao-Blackwellized filter over the position or not
+(`rao_blackwell`, `rao_blackwell.py`); with the defaults, the staged recipe, both are `auto`:
+the codes proposal, Rao-Blackwellized.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import torch
 
 from latentbench.config import ParamSpec, config_params
 from latentbench.datatypes import Observations, SplitData
+from latentbench.errors import UsageError
 from latentbench.estimators.flow_pf import PARTICLES, FlowPFEstimator
 from latentbench.filtering import PFResult
 from latentbench.methods.nfpf.config import NFPFConfig
@@ -33,14 +35,14 @@ class NFPFEstimator(FlowPFEstimator):
         "particles": PARTICLES,
         "filter_proposal": ParamSpec(
             "auto",
-            "test-time proposal: bootstrap, encoder (the training proposal: the codes proposal "
-            "with proposal=codes), or auto (encoder for proposal=codes, else bootstrap)",
-            ("auto", "bootstrap", "encoder"),
+            "test-time proposal: bootstrap, the model's own (codes with recipe=staged, encoder "
+            "with recipe=scratch), or auto (codes for recipe=staged, else bootstrap)",
+            ("auto", "bootstrap", "codes", "encoder"),
         ),
         "rao_blackwell": ParamSpec(
             "auto",
             "test-time filter with particles over the position p only and an exact Kalman "
-            "filter for the rest: on (needs base_input=position, dynamics=global), off, or auto "
+            "filter for the rest: on (needs recipe=staged, dynamics=global), off, or auto "
             "(on where the model allows it)",
             ("auto", "on", "off"),
         ),
@@ -72,10 +74,15 @@ class NFPFEstimator(FlowPFEstimator):
 
     def use_proposal(self) -> bool:
         """Whether the test filter uses the training proposal (`filter_proposal`)."""
-        choice = self.hparams["filter_proposal"]
+        choice, own = self.hparams["filter_proposal"], self.flow_model().cfg.proposal
         if choice == "auto":
-            return bool(self.flow_model().cfg.proposal == "codes")
-        return bool(choice == "encoder")
+            return bool(own == "codes")
+        if choice != "bootstrap" and choice != own:
+            raise UsageError(
+                f"nfpf: filter_proposal={choice}: this model's proposal is {own} "
+                f"(recipe={self.flow_model().cfg.recipe})"
+            )
+        return bool(choice == own)
 
     def use_rao_blackwell(self) -> bool:
         """Whether the test filter is the Rao-Blackwellized one (`rao_blackwell`)."""

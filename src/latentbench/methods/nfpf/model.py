@@ -171,7 +171,7 @@ class NFPFModel(nn.Module):
         super().__init__()
         self.cfg, self.image_shape = cfg, image_shape
         self.ae_config = ae_config or AEKFConfig(code_dim=cfg.latent_dim // 2)
-        w = cfg.decoder_width
+        w = cfg.width
         self.flow = ImageFlow(
             image_shape,
             cfg.latent_dim,
@@ -184,16 +184,15 @@ class NFPFModel(nn.Module):
             sigma_floor=SIGMA_FLOOR,
             position_dim=cfg.latent_dim // 2 if cfg.base_input == "position" else None,
             fourier=cfg.fourier,
-            position_noise=cfg.position_noise != "none",
+            position_noise=cfg.position_noise,
         )
         self.dynamics = LinearDynamics(
             cfg.latent_dim,
             1,
             mode=cfg.dynamics,
-            constraint=cfg.constraint,
-            drift=cfg.pretrain != "none",  # the codes' model has a constant term
+            drift=cfg.staged,  # the codes' model has a constant term
         )
-        d, e, f = cfg.latent_dim, cfg.encoder_width, 64
+        d, e, f = cfg.latent_dim, cfg.width, 64
         c, h, w_px = image_shape
         if cfg.proposal == "codes":  # an autoencoder's encoder and the model of its codes
             p = d // 2
@@ -208,7 +207,7 @@ class NFPFModel(nn.Module):
             self.code_r_raw = nn.Parameter(torch.zeros(p))
         else:  # the amortized encoder proposal (bootstrap too: validation reports its bound)
             self.features = FrameEncoder(
-                (c * cfg.proposal_frames, h, w_px), f, hidden=(e,), activation="silu",
+                (c, h, w_px), f, hidden=(e,), activation="silu",
                 out_activation=True,
             )  # fmt: skip
             self.step_net = nn.Sequential(
@@ -260,18 +259,20 @@ class NFPFModel(nn.Module):
                 a, cov = mode.reshape(n, t, p), cov.reshape(n, t, p, p)
         return torch.cat([a, cov.flatten(-2)], -1)
 
-    def laplace(self, z: Tensor, p0: Tensor) -> tuple[Tensor, Tensor]:
+    def laplace(self, z: Tensor, p0: Tensor, steps: int | None = None) -> tuple[Tensor, Tensor]:
         """Gauss-Newton on log N(z; mu(p), sigma^2) over p from p0, mu = mu_phi after its input
-        map: z (F, D), p0 (F, p) -> mode (F, p), inverse curvature (F, p, p)."""
+        map: z (F, D), p0 (F, p) -> mode (F, p), inverse curvature (F, p, p); `steps` Gauss-Newton
+        steps (None: the config's `laplace_steps`)."""
+        steps = self.cfg.laplace_steps if steps is None else steps
         base = self.flow.base
         sigma = base.sigma()
         eye = torch.eye(p0.shape[1], device=p0.device, dtype=p0.dtype)
         p = p0
-        for step in range(self.cfg.laplace_steps + 1):
+        for step in range(steps + 1):
             mu, jac = base.mean_and_jacobian(p)
             jac = jac / sigma[:, None]  # (F, D, p): the whitened residual's Jacobian
             hess = jac.transpose(1, 2) @ jac  # (F, p, p): its J^T J
-            if step == self.cfg.laplace_steps:
+            if step == steps:
                 break
             grad = (jac.transpose(1, 2) @ ((z - mu) / sigma)[..., None])[..., 0]
             damp = 1e-3 * hess.diagonal(dim1=1, dim2=2).mean(-1)[:, None, None] * eye
@@ -345,7 +346,7 @@ class NFPFModel(nn.Module):
     def position_kalman(self) -> PositionKalman:
         """The Kalman half of the Rao-Blackwellized filter, on mu_phi's input map p = W x + b."""
         if self.cfg.base_input != "position":
-            raise UsageError("nfpf: rao_blackwell needs base_input=position")
+            raise UsageError("nfpf: rao_blackwell needs recipe=staged (mu_phi of the position)")
         position = self.flow.base.decoder[0]
         assert isinstance(position, nn.Linear)
         return PositionKalman(self.dynamics, position.weight, position.bias)
@@ -360,8 +361,8 @@ class NFPFModel(nn.Module):
         def make(feats: Tensor, _transition: Any, _initial: Any) -> tuple[Any, Any]:
             if self.cfg.proposal != "codes" or self.cfg.laplace_steps == 0:
                 raise UsageError(
-                    "nfpf: the Rao-Blackwellized codes proposal needs proposal=codes and "
-                    "laplace_steps > 0 (codes on the likelihood's own position)"
+                    "nfpf: the Rao-Blackwellized codes proposal needs recipe=staged and "
+                    "code_noise=laplace or modes (codes on the likelihood's own position)"
                 )
             codes, cov = feats[..., :k], feats[..., k:].unflatten(-1, (k, k))
             return (
@@ -381,9 +382,6 @@ class NFPFModel(nn.Module):
 
         def embed(y: Tensor) -> Tensor:
             v = self.flow.prescale.inverse(y.flatten(0, 1))[0].reshape(y.shape)
-            if self.cfg.proposal_frames == 2:  # the frame difference carries the velocities
-                diff = torch.cat([torch.zeros_like(v[:, :1]), v[:, 1:] - v[:, :-1]], 1)
-                v = torch.cat([v, diff], 2)
             return self.features(v.flatten(0, 1)).reshape(*y.shape[:2], -1)
 
         def make(feats: Tensor, _transition: Any, _initial: Any) -> tuple[Any, Any]:

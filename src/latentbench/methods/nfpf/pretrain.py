@@ -14,7 +14,7 @@ The Kalman VAE / NF-DPF recipe (issue 14, idea 3), before the particle-filter tr
 5. mu_phi <- least squares of the flow outputs z_t of the train frames (Glow blocks at
    identity: the pre-scaled pixels) on x_hat'_t, `base_steps` steps of Adam, and the base
    sigma <- the per-dimension residual standard deviation (its maximum-likelihood value);
-   with `position_noise=modes`, the position error S from the Laplace modes' scatter;
+   with `code_noise=modes`, the position error S from the Laplace modes' scatter;
 6. with `flow_steps` > 0, the Glow blocks are released and trained with mu_phi (but its input
    map), sigma and S by maximum likelihood of the train frames given their smoothed latents,
    log p(y_t | x_hat'_t): a conditional density fit with the latent held where the codes put
@@ -44,7 +44,7 @@ from latentbench.dequant import dequantize
 from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.model import AEKF, encode_split
-from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.config import GRAD_CLIP, Q_MIN, NFPFConfig
 from latentbench.methods.nfpf.model import NFPFModel
 from latentbench.registry import get_class
 from latentbench.training import (
@@ -129,7 +129,7 @@ def smoothed_codes_state(
 def _set_dynamics(model: Any, params: kalman.LGSSMParams, states: np.ndarray) -> np.ndarray:
     """Copy the codes' model into NFPF's dynamics in coordinates where Q is diagonal.
 
-    The process noise variances are bounded below by `q_min` (and twice the dynamics' floor).
+    The process noise variances are bounded below by `Q_MIN` (and twice the dynamics' floor).
     The x_0 prior is the spread of the smoothed states `states` (F, d) over all train frames,
     not the model's own (mu_0, P_0): training windows and test segments start anywhere in an
     episode, and a particle filter, unlike the Kalman filter, cannot recover from a prior that
@@ -153,7 +153,7 @@ def _set_dynamics(model: Any, params: kalman.LGSSMParams, states: np.ndarray) ->
         dyn.A_raw.copy_(t(v.T @ params.A @ v))
         dyn.B_raw.copy_(t(v.T @ params.B))
         dyn.drift.copy_(t(v.T @ params.drift_or_zero()))
-        q = np.maximum(q, max(2 * floor, model.cfg.q_min))
+        q = np.maximum(q, max(2 * floor, Q_MIN))
         dyn.q_raw.copy_(t(softplus_inv(q - floor)))
         rotated = states @ v
         dyn.mu0.copy_(t(rotated.mean(0)))
@@ -184,7 +184,6 @@ class StageConfig:
     batch: int
     lr: float
     grad_clip: float
-    max_bad_steps: int
     parent: str
     epochs: int = 1
 
@@ -209,6 +208,7 @@ class StageTrainer(Trainer):
     ) -> None:
         self.model, self.train, self.states, self.config = model, train, states, cfg
         self.device = states.device
+        self.grad_clip = cfg.grad_clip
         self.params: list[Tensor] = []
 
     def build(self, checkpoint: Checkpoint | None) -> None:
@@ -347,7 +347,7 @@ def _fit_position_noise(
     data_generator: torch.Generator,
     frames: int = 2048,
 ) -> np.ndarray:
-    """`position_noise=modes`: S <- the scatter of the Laplace modes of log p(y | p) (from the
+    """`code_noise=modes`: S <- the scatter of the Laplace modes of log p(y | p) (from the
     autoencoder's codes) around the smoothed positions, less the modes' own Laplace covariance,
     on `frames` random train frames; returns S (k, k).
 
@@ -415,19 +415,19 @@ def pretrain_from_ae_kf(
     parent = hashlib.sha256(repr(sorted(asdict(cfg).items())).encode()).hexdigest()[:16]
 
     def stage(steps: int, batch: int, clip: float) -> StageConfig:
-        return StageConfig(steps, batch, cfg.pretrain_lr, clip, cfg.max_bad_steps, parent)
+        return StageConfig(steps, batch, cfg.pretrain_lr, clip, parent)
 
-    # the regression is not clipped (a least-squares fit), the flow fit at grad_clip
+    # the regression is not clipped (a least-squares fit), the flow fit as NFPF's PF training
     base = BaseFit(model, train, states, stage(cfg.base_steps, cfg.base_batch, 0.0))
     _run_stage(base, run, gens)
     LOG.info("nfpf: pretrain=ae-kf: mu_phi regression residual %.4f per dimension", base.mse)
     out = {"base_mse": base.mse}
-    if cfg.position_noise == "modes":
+    if cfg.position_noise:
         s = _fit_position_noise(model, train, states, generator, data_generator)
         LOG.info("nfpf: pretrain=ae-kf: position noise std %s", np.sqrt(np.diag(s)))
         out["position_noise_std"] = float(np.sqrt(np.diag(s)).mean())
     if cfg.flow_steps > 0:
-        flow = FlowFit(model, train, states, stage(cfg.flow_steps, cfg.flow_batch, cfg.grad_clip))
+        flow = FlowFit(model, train, states, stage(cfg.flow_steps, cfg.flow_batch, GRAD_CLIP))
         _run_stage(flow, run, gens)
         first, last = float(np.mean(flow.bpd[:50])), float(np.mean(flow.bpd[-50:]))
         LOG.info("nfpf: pretrain=ae-kf: flow %.3f -> %.3f bits/dim given the codes", first, last)

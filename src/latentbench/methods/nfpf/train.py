@@ -6,15 +6,15 @@ by K*D. Only images and controls are
 used; true states are read only by the validation probe, a diagnostic in the history.
 
 What makes it learn (docs/nfpf.md has the experiments):
-- ``proposal="encoder"`` (default): the PF bound is computed with an amortized proposal
-  q(x_t | y_t, x_{t-1}, u_{t-1}) (an MLP on the pre-scaled pixels and the particle). The weights
-  carry p(y|x) p(x|x_prev) / q, so this is still an unbiased estimate of p(y | u) and its log a
-  lower bound (FIVO / variational SMC). ``"bootstrap"`` uses the dynamics as proposal (the
-  naive variant). The estimator filters with the bootstrap PF either way.
+- the PF bound is computed with the model's proposal (`NFPFConfig.proposal`: from scratch an
+  amortized q(x_t | y_t, x_{t-1}, u_{t-1}), an MLP on the pre-scaled pixels and the particle;
+  staged, the transition conditioned on the autoencoder's code). The weights carry
+  p(y|x) p(x|x_prev) / q, so this is still an unbiased estimate of p(y | u) and its log a
+  lower bound (FIVO / variational SMC).
 - curriculum: the first `flow_warmup` epochs hold the Glow blocks at identity (a Gaussian on
   standardized pixels); then the blocks are released, starting from an exact identity.
 - tempering: the Gaussian term of log p(y|x) is scaled by beta, annealed linearly from
-  `BETA_START` to 1 over the first `beta_epochs` epochs; a floor on the base sigma.
+  `BETA_START` to 1 over the first `BETA_EPOCHS` epochs; a floor on the base sigma.
 - resampling gradient: ancestor indices are computed from detached weights and the gradient
   flows through the resampled particle values only (see `latentbench.filtering`).
 - stability: actnorm / pre-scaling initialized on a real batch, gradient clipping; non-finite
@@ -28,7 +28,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
@@ -37,7 +37,7 @@ from latentbench.checkpoint import Checkpoint, config_from_dict
 from latentbench.datatypes import Observations, SplitData
 from latentbench.dequant import dequantize
 from latentbench.methods.ae_kf.config import AEKFConfig
-from latentbench.methods.nfpf.config import NFPFConfig
+from latentbench.methods.nfpf.config import GRAD_CLIP, NFPFConfig, Validation
 from latentbench.methods.nfpf.model import NFPFModel, build_nfpf, evidence_bpd
 from latentbench.methods.nfpf.pretrain import ae_config_of, pretrain_from_ae_kf
 from latentbench.metrics import STATE_NAMES, fit_probe, r2_per_dim
@@ -48,23 +48,26 @@ __all__ = ["KIND", "NFPFTrainer"]
 KIND = "nfpf"
 LOG = logging.getLogger("latentbench.nfpf")
 #: learning-rate factors of the Glow blocks and of the noise scales (sigma, Q, P0), and the
-#: likelihood temperature tempering starts from (PF training)
-FLOW_LR, SCALE_LR, BETA_START = 0.3, 10.0, 0.3
+#: likelihood temperature tempering starts from and the epochs it takes to reach 1 (PF training)
+FLOW_LR, SCALE_LR, BETA_START, BETA_EPOCHS = 0.3, 10.0, 0.3, 8
 _PROBE_BURN_IN = 5  # validation probe: steps left out at the start, as the harness's burn-in
 
 
 @torch.no_grad()
-def validate(model: NFPFModel, val: SplitData, cfg: NFPFConfig, particles: int) -> dict[str, float]:
-    """Validation bits/dim of the bootstrap PF and of the PF with the learned proposal (M =
-    `particles`), and (diagnostic only, never a training signal) an in-sample probe R^2 of the
-    bootstrap means on val states, when the split has them."""
-    length = min(cfg.val_length, int(val.lengths.max()))
+def validate(
+    model: NFPFModel, val: SplitData, cfg: NFPFConfig, particles: int, settings: Validation
+) -> dict[str, float]:
+    """Validation bits/dim of the bootstrap PF (`settings.particles`) and of the PF with the
+    learned proposal (M = `particles`) on `settings`' val segments, and (diagnostic only, never
+    a training signal) an in-sample probe R^2 of the bootstrap means on val states, when the
+    split has them."""
+    length = min(settings.length, int(val.lengths.max()))
     segs = val.segments(length)
-    idx = slice(0, cfg.val_segments)
+    idx = slice(0, settings.segments)
     dev = next(model.parameters()).device
     obs = Observations(images=segs.images[idx].to(dev), controls=segs.controls[idx].to(dev))
     gen = torch.Generator(device=dev).manual_seed(cfg.seed + 7)
-    res = model.evidence(obs, particles=cfg.val_particles, generator=gen, proposal=False)
+    res = model.evidence(obs, particles=settings.particles, generator=gen, proposal=False)
     enc = model.evidence(obs, particles=particles, generator=gen, proposal=True)
     out = {
         "val_bpd": evidence_bpd(res.log_evidence, length, model.flow.n_dims),
@@ -88,6 +91,8 @@ class NFPFTrainer(Trainer):
 
     kind = KIND
     flush_denormal = True
+    grad_clip = GRAD_CLIP
+    validation: ClassVar[Validation] = Validation()
 
     @classmethod
     def model_from_checkpoint(cls, ckpt: Checkpoint, source: Path) -> NFPFModel:
@@ -116,7 +121,7 @@ class NFPFTrainer(Trainer):
         cfg = self.config
         if checkpoint is not None and "ae" in checkpoint.config:
             self.ae_config = config_from_dict(AEKFConfig, checkpoint.config["ae"], source=Path())
-        elif cfg.pretrain == "ae-kf":
+        elif cfg.staged:
             self.ae_config = ae_config_of(cfg)
         with seeded(cfg.seed):
             self.model = NFPFModel(cfg, self.image_shape, self.ae_config).to(self.device)  # type: ignore[arg-type]
@@ -140,7 +145,7 @@ class NFPFTrainer(Trainer):
         )
         images = dequantize(first.images.to(self.device), gens.noise)
         self.model.flow.initialize(images.flatten(0, 1))
-        if self.config.pretrain == "ae-kf":  # staged start: dynamics and mu_phi from codes
+        if self.config.staged:  # staged start: dynamics and mu_phi from codes
             self.pretrain_stats = pretrain_from_ae_kf(
                 self.model, self.train, self.val, self.config, gens=gens, run=self.run
             )
@@ -159,10 +164,7 @@ class NFPFTrainer(Trainer):
 
     def beta(self, epoch: int, frac: float) -> float:
         """Likelihood temperature at (fractional) epoch `epoch + frac`."""
-        cfg = self.config
-        if cfg.beta_epochs <= 0:
-            return 1.0
-        return min(1.0, BETA_START + (1 - BETA_START) * (epoch + frac) / cfg.beta_epochs)
+        return min(1.0, BETA_START + (1 - BETA_START) * (epoch + frac) / BETA_EPOCHS)
 
     def loss(
         self, batch: Observations, *, epoch: int, frac: float, gens: Generators
@@ -175,7 +177,7 @@ class NFPFTrainer(Trainer):
             particles=cfg.train_particles,
             generator=gens.noise,
             beta=beta,
-            proposal=cfg.proposal != "bootstrap",
+            proposal=True,
             differentiable=True,
         )
         k, dims = batch.n_steps, model.flow.n_dims
@@ -184,7 +186,9 @@ class NFPFTrainer(Trainer):
 
     def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:
         return {
-            **validate(self.model, self.val, self.config, self.config.train_particles),
+            **validate(
+                self.model, self.val, self.config, self.config.train_particles, self.validation
+            ),
             **self.model.dynamics.diagnostics(),
         }
 
