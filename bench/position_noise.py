@@ -15,12 +15,15 @@ the same process, alternating, best of `--repeats`.
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import torch
 from torch import Tensor
 
-from latentbench.models.flow import _LOG2PI, StateGaussianBase
+from latentbench.models.flow import StateGaussianBase
+
+LOG2PI = math.log(2.0 * math.pi)
 
 __all__ = ["main", "direct_log_prob"]
 
@@ -28,7 +31,7 @@ __all__ = ["main", "direct_log_prob"]
 def direct_log_prob(base: StateGaussianBase, z: Tensor, x: Tensor) -> Tensor:
     """The direct form: mu and J (D, k) per particle, Woodbury on D-sized residuals."""
     sigma = base.sigma()
-    const = base.n_dims * _LOG2PI + 2.0 * torch.log(sigma).expand(base.n_dims).sum()
+    const = base.n_dims * LOG2PI + 2.0 * torch.log(sigma).expand(base.n_dims).sum()
     mu, jac = base.mean_and_jacobian(base.decoder[0](x))
     r = (z[:, None, :] - mu) / sigma
     u = (jac / sigma[:, None]) @ torch.tril(base.position_chol)
