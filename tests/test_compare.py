@@ -358,3 +358,17 @@ def test_the_bracket_figure_needs_a_reference_row(tmp_path: Path) -> None:
     assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
     assert not plot_brackets(pd.DataFrame([row("nfpf", 0.5)]), tmp_path / "none.png")
     assert not (tmp_path / "none.png").exists()
+
+
+def test_calibration_columns_and_reliability_plot(tmp_path: Path, tiny_dataset: Path) -> None:
+    """A method with a posterior (the EKF's covariances) gets the calibration columns, the
+    summary's calibration table and plots/reliability.png; one without (pca) gets NaN there."""
+    res = _compare(tiny_dataset, tmp_path / "r", "ekf,pca", seeds=(0,))
+    df = res.runs.set_index("method")
+    cols = ["anees", "nees_in95", "cov50", "cov90_x", "crps_theta", "rel10", "rel90"]
+    assert df.loc["ekf", cols].notna().all() and df.loc["pca", cols].isna().all()
+    assert df.loc["ekf", "rel90"] == pytest.approx(df.loc["ekf", "coverage90"], abs=1e-9)
+    summary_md = (tmp_path / "r" / "summary.md").read_text()
+    assert "Calibration of the probed posterior" in summary_md and "| ekf |" in summary_md
+    png = tmp_path / "r" / "plots" / "reliability.png"
+    assert png.read_bytes()[:4] == b"\x89PNG"

@@ -342,7 +342,7 @@ def test_particle_coverage_chunking_matches_unchunked(monkeypatch: pytest.Monkey
     log_w = rng.normal(size=(37, 50))
     true = rng.normal(size=(37, 3))
     whole = M.coverage_particles(particles, log_w, true)
-    monkeypatch.setattr(M, "_CHUNK_ELEMENTS", 150 * 4)  # chunks of 4 samples
+    monkeypatch.setattr(M, "CHUNK_ELEMENTS", 150 * 4)  # chunks of 4 samples
     assert M.coverage_particles(particles, log_w, true) == whole
 
 

@@ -37,6 +37,10 @@ __all__ = [
     "state_nll_particles",
     "coverage_gaussian",
     "coverage_particles",
+    "gaussian_inputs",
+    "normalized_weights",
+    "weighted_quantiles",
+    "CHUNK_ELEMENTS",
     "bits_per_dim",
     "kstep_rmse",
     "burn_in_mask",
@@ -45,7 +49,7 @@ __all__ = [
 _LOG_2PI = math.log(2.0 * math.pi)
 _LOG_256 = math.log(256.0)
 # Elements of one (chunk, S, M) block in coverage_particles: bounds its temporary memory (~32 MB).
-_CHUNK_ELEMENTS = 1 << 22
+CHUNK_ELEMENTS = 1 << 22
 
 
 # ----------------------------------------------------------------------------- validation helpers
@@ -78,7 +82,7 @@ def _level(level: float) -> float:
     return float(level)
 
 
-def _gaussian_inputs(
+def gaussian_inputs(
     mean: object, cov: object, true: object
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Validate mean (n, S), cov (n, S, S) and true (n, S); return them symmetrized, float64."""
@@ -93,7 +97,7 @@ def _gaussian_inputs(
     return m, 0.5 * (c + np.swapaxes(c, 1, 2)), t
 
 
-def _normalized_weights(particles: object, log_weights: object) -> tuple[np.ndarray, np.ndarray]:
+def normalized_weights(particles: object, log_weights: object) -> tuple[np.ndarray, np.ndarray]:
     """Validate particles (n, M, S) and log weights (n, M); return particles and weights (n, M).
 
     Log weights need not be normalized; -inf (zero weight) is allowed, but each sample needs at
@@ -328,7 +332,7 @@ def state_nll_gaussian(
         `mean_n [0.5 (S log 2 pi + log det C_n + r_n^T C_n^-1 r_n)]` with r_n = true_n - mean_n,
         summed over the S dimensions (not divided by S).
     """
-    m, c, t = _gaussian_inputs(mean, cov, true)
+    m, c, t = gaussian_inputs(mean, cov, true)
     if not (math.isfinite(var_floor) and var_floor > 0.0):
         raise UsageError(f"var_floor must be finite and > 0, got {var_floor}")
     eigval, eigvec = np.linalg.eigh(c)
@@ -352,7 +356,7 @@ def particles_moments(
         mean (n, S) `sum_m w_m x_m` and covariance (n, S, S) `sum_m w_m (x_m - mean)(x_m - mean)^T`
         (the weighted maximum-likelihood moments, no small-sample correction).
     """
-    p, w = _normalized_weights(particles, log_weights)
+    p, w = normalized_weights(particles, log_weights)
     mean = np.einsum("nm,nms->ns", w, p)
     centred = p - mean[:, None, :]
     cov = np.einsum("nm,nmi,nmj->nij", w, centred, centred)
@@ -399,7 +403,7 @@ def coverage_gaussian(
     Returns:
         The covered fraction in [0, 1] (a calibrated predictive gives about `level`).
     """
-    m, c, t = _gaussian_inputs(mean, cov, true)
+    m, c, t = gaussian_inputs(mean, cov, true)
     lv = _level(level)
     var = np.diagonal(c, axis1=1, axis2=2)
     scale = np.maximum(1.0, np.max(np.abs(var), axis=1, keepdims=True))
@@ -409,7 +413,7 @@ def coverage_gaussian(
     return float(np.mean(np.abs(t - m) <= half))
 
 
-def _weighted_quantiles(
+def weighted_quantiles(
     values: np.ndarray, weights: np.ndarray, probs: tuple[float, ...]
 ) -> list[np.ndarray]:
     """Inverse weighted empirical CDF, `Q(p) = min{x : F(x) >= p}`, along the last axis.
@@ -451,18 +455,18 @@ def coverage_particles(
     Returns:
         The covered fraction in [0, 1].
     """
-    p, w = _normalized_weights(particles, log_weights)
+    p, w = normalized_weights(particles, log_weights)
     t = check_array("true", true, 2)
     n, m_count, s = p.shape
     if t.shape != (n, s):
         raise UsageError(f"true has shape {t.shape}; expected {(n, s)}")
     lv = _level(level)
     probs = (0.5 - 0.5 * lv, 0.5 + 0.5 * lv)
-    chunk = max(1, _CHUNK_ELEMENTS // (m_count * s))
+    chunk = max(1, CHUNK_ELEMENTS // (m_count * s))
     inside = 0
     for start in range(0, n, chunk):
         sl = slice(start, start + chunk)
-        lo, hi = _weighted_quantiles(np.swapaxes(p[sl], 1, 2), w[sl], probs)
+        lo, hi = weighted_quantiles(np.swapaxes(p[sl], 1, 2), w[sl], probs)
         inside += int(np.sum((t[sl] >= lo) & (t[sl] <= hi)))
     return inside / (n * s)
 

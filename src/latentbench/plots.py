@@ -10,7 +10,14 @@ import pandas as pd
 
 from latentbench.io import atomic_path
 
-__all__ = ["plot_trajectory", "plot_bars", "plot_brackets", "write_plots", "BRACKETS"]
+__all__ = [
+    "plot_trajectory",
+    "plot_bars",
+    "plot_brackets",
+    "plot_reliability",
+    "write_plots",
+    "BRACKETS",
+]
 
 _DIM_LABELS = ("x [m]", "x_dot [m/s]", "theta [rad]", "theta_dot [rad/s]")
 #: the probe targets of a task whose pole rotates (`latentbench.circular`)
@@ -167,11 +174,48 @@ def plot_brackets(summary: pd.DataFrame, path: Path) -> bool:
     return True
 
 
+def plot_reliability(summary: pd.DataFrame, path: Path) -> bool:
+    """Observed against nominal coverage of the central interval, one line per method label
+    with a posterior (mean over seeds, the seeds' std as a band); False (nothing written) when
+    no label has the reliability columns."""
+    levels = np.arange(10, 100, 10)
+    cols = [f"rel{p}_mean" for p in levels]
+    if not set(cols) <= set(summary.columns):
+        return False
+    rows = summary.dropna(subset=cols)
+    if rows.empty:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    nominal = levels / 100
+    fig, ax = plt.subplots(figsize=(5.2, 4.6))
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--", label="calibrated")
+    for _, r in rows.iterrows():
+        mean = r[cols].to_numpy(dtype=float)
+        (line,) = ax.plot(nominal, mean, marker="o", ms=3, label=str(r["method_label"]))
+        std = np.array([r.get(f"rel{p}_std", math.nan) for p in levels], dtype=float)
+        if np.isfinite(std).all():
+            ax.fill_between(nominal, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("nominal coverage of the central interval")
+    ax.set_ylabel("observed coverage (test, all targets)")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_title("reliability of the probed posterior")
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+    return True
+
+
 def write_plots(
     df: pd.DataFrame, summary: pd.DataFrame, out_dir: Path, *, runs_dir: Path
 ) -> list[Path]:
-    """Write out_dir/plots/trajectory_<label>.png, plots/metrics.png and, where a bracketing
-    row ran, plots/r2_brackets.png.
+    """Write out_dir/plots/trajectory_<label>.png, plots/metrics.png, where a bracketing row
+    ran plots/r2_brackets.png, and where a method has a posterior plots/reliability.png.
 
     Trajectories come from `runs_dir`/<run_id>.traj.npz of the first ok run of each label
     (labels without one get no trajectory plot).
@@ -195,4 +239,6 @@ def write_plots(
         written.append(plots / "metrics.png")
         if plot_brackets(summary, plots / "r2_brackets.png"):
             written.append(plots / "r2_brackets.png")
+        if plot_reliability(summary, plots / "reliability.png"):
+            written.append(plots / "reliability.png")
     return written

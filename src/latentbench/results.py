@@ -94,6 +94,20 @@ EXTRA_COLUMNS = [
     "phys_reason",
     "ctrl_reason",
 ]
+#: every probe target of any task (the standard task's state, and cos/sin of the angle where the
+#: pole rotates), for the per-target calibration columns
+_TARGETS = ("x", "x_dot", "theta", "cos_theta", "sin_theta", "theta_dot")
+#: `latentbench.calibration`'s columns, for runs with a posterior, after the extra columns
+RELIABILITY_COLUMNS = [f"rel{p}" for p in range(10, 100, 10)]
+CALIBRATION_COLUMNS = [
+    "anees",
+    "anees_lo95",
+    "anees_hi95",
+    "nees_in95",
+    "cov50",
+    *(f"{kind}_{t}" for kind in ("nees", "cov50", "cov90", "crps") for t in _TARGETS),
+    *RELIABILITY_COLUMNS,
+]
 #: the circular columns that `aggregate` averages where a dataset has them
 CIRCULAR_COLUMNS = [c for c in EXTRA_COLUMNS if c.endswith(("_cos_theta", "_sin_theta"))] + [
     "angle_err_deg"
@@ -127,7 +141,7 @@ def runs_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
         if c not in df.columns:
             df[c] = math.nan
     params = sorted(c for c in df.columns if c.startswith("p_"))
-    fixed = ID_COLUMNS + params + TAIL_ID + METRIC_COLUMNS + EXTRA_COLUMNS
+    fixed = ID_COLUMNS + params + TAIL_ID + METRIC_COLUMNS + EXTRA_COLUMNS + CALIBRATION_COLUMNS
     rest = sorted(c for c in df.columns if c not in fixed)
     cols = [c for c in fixed if c in df.columns] + rest
     df = df[cols]
@@ -167,7 +181,7 @@ def aggregate(df: pd.DataFrame) -> pd.DataFrame:
     extra = ["ess_mean", "particles"] + [
         c for c in EXTRA_COLUMNS if c.startswith("phys_") and c != "phys_reason"
     ]
-    extra += CIRCULAR_COLUMNS
+    extra += CIRCULAR_COLUMNS + CALIBRATION_COLUMNS
     metric_cols = [c for c in METRIC_COLUMNS + extra if c in df.columns]
     params = [c for c in df.columns if c.startswith("p_")]
     out = []
@@ -277,12 +291,46 @@ def terminal_columns(
     return keep, max(method_min, min(widths[0], spare))
 
 
-def markdown_table(summary: pd.DataFrame) -> str:
-    """The headline table as GitHub markdown (mean ± std across seeds; n/a where undefined)."""
-    header, rows = headline_rows(summary)
+def _markdown(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines) + "\n"
+
+
+def calibration_rows(summary: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
+    """Header and cells of the calibration table: the labels with a posterior, ANEES and its
+    band for independent steps, NEES inside the 95% band, coverage at 50% and 90%, and CRPS
+    per target (mean ± std across seeds); no rows when no label has the columns."""
+    if "anees_mean" not in summary.columns:
+        return [], []
+    rows_df = summary[summary["anees_mean"].notna()]
+    targets = [t for t in _TARGETS if f"crps_{t}_mean" in summary.columns]
+    targets = [t for t in targets if rows_df[f"crps_{t}_mean"].notna().any()]
+    cols = [("anees", "ANEES (1)", "{:.2f}"), ("nees_in95", "NEES in 95% (0.95)", "{:.2f}")]
+    cols += [("cov50", "cov50", "{:.2f}"), ("coverage90", "cov90", "{:.2f}")]
+    cols += [(f"crps_{t}", f"CRPS {t}", "{:.3g}") for t in targets]
+    header = ["method", "ANEES band", *(h for _, h, _ in cols)]
+    rows = []
+    for _, r in rows_df.iterrows():
+        band = f"{r['anees_lo95_mean']:.2f}-{r['anees_hi95_mean']:.2f}"
+        cells = [_cell(r[f"{c}_mean"], r[f"{c}_std"], f) for c, _, f in cols]
+        rows.append([str(r["method_label"]), band, *cells])
+    return header, rows
+
+
+def markdown_table(summary: pd.DataFrame) -> str:
+    """The headline table as GitHub markdown (mean ± std across seeds; n/a where undefined),
+    then, where a method has a posterior, the calibration table (`calibration_rows`)."""
+    text = _markdown(*headline_rows(summary))
+    header, rows = calibration_rows(summary)
+    if rows:
+        text += (
+            "\nCalibration of the probed posterior on the test split (a calibrated one has "
+            "ANEES 1, inside its band for independent steps; 95% of steps' NEES in the band; "
+            "coverage 0.5 and 0.9; CRPS lower is better, in the target's units; "
+            "`latentbench.calibration`):\n\n" + _markdown(header, rows)
+        )
+    return text
 
 
 def write_summary(df: pd.DataFrame, out_dir: Path) -> pd.DataFrame:

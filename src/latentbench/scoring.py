@@ -4,7 +4,9 @@ Only this module (through `latentbench.metrics`) turns estimator outputs into nu
 The probe is fitted on the TRAIN split's filtered means and applied unchanged to the test split.
 It regresses the task's probe targets (`Task.targets`): the state itself on the standard task,
 (x, x_dot, cos theta, sin theta, theta_dot) where the pole rotates, which adds `angle_err_deg`
-(`latentbench.circular`). Every score (R^2, RMSE, NLL, coverage, k-step) is on those targets.
+(`latentbench.circular`). Every score (R^2, RMSE, NLL, coverage, k-step) is on those targets;
+a run with a posterior also gets the calibration columns of `latentbench.calibration` (NEES,
+coverage per target, reliability, CRPS), the probe's train residual not added to it.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 import torch
 
 from latentbench import metrics as M
+from latentbench.calibration import calibration_gaussian, calibration_particles
 from latentbench.circular import CIRCULAR_NAMES, angle_error_deg
 from latentbench.datatypes import FilterOutput
 
@@ -77,12 +80,14 @@ def score(
         logw = _np(test_out.log_weights)[mask_b]
         row["state_nll"] = M.state_nll_particles(parts, logw, true_b)
         row["coverage90"] = M.coverage_particles(parts, logw, true_b)
+        row.update(calibration_particles(parts, logw, true_b, names))
     elif test_out.covariances is not None:
         lin = probe.linear
         cov = _np(test_out.covariances)[mask_b]
         cov_s = np.einsum("di,ndk,kj->nij", lin, cov, lin)
         row["state_nll"] = M.state_nll_gaussian(pred_b, cov_s, true_b)
         row["coverage90"] = M.coverage_gaussian(pred_b, cov_s, true_b)
+        row.update(calibration_gaussian(pred_b, cov_s, true_b, names))
 
     row["bpd"] = math.nan
     if test_out.log_evidence is not None:
