@@ -99,3 +99,42 @@ def test_bad_input_is_a_usage_error() -> None:
         calibration_gaussian(np.zeros((3, 2)), np.ones((3, 2, 2)), np.zeros((3, 2)), ("a",))
     with pytest.raises(UsageError):
         calibration_particles(np.zeros((3, 4, 2)), np.zeros((3, 5)), np.zeros((3, 2)), NAMES)
+
+
+def test_the_nonlinear_probe_finds_a_state_behind_a_curve() -> None:
+    """z = (cos theta, sin theta): the affine probe misses theta over +-2.5 rad (R^2 about
+    0.87), the cubic ridge probe, fitted and chosen on train segments only, finds it (> 0.98)."""
+    from latentbench.nonlinear_probe import fit_nonlinear_probe
+
+    rng = np.random.default_rng(0)
+
+    def segments(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        theta = rng.uniform(-2.5, 2.5, size=(n, 40))
+        z = np.stack([np.cos(theta), np.sin(theta)], -1) + 0.01 * rng.normal(size=(n, 40, 2))
+        return z.reshape(-1, 2), theta.reshape(-1, 1), np.repeat(np.arange(n), 40)
+
+    z_a, th_a, groups = segments(40)
+    z_b, th_b, _ = segments(20)
+    affine = M.r2_per_dim(M.fit_probe(z_a, th_a).apply(z_b), th_b)[0]
+    nonlinear = M.r2_per_dim(fit_nonlinear_probe(z_a, th_a, groups).apply(z_b), th_b)[0]
+    assert affine < 0.9 < 0.98 < nonlinear, (affine, nonlinear)
+
+
+def test_valid_prediction_time_is_the_first_step_past_the_threshold() -> None:
+    """A predictor whose error grows by a known amount per step crosses 0.025 at a known k;
+    a perfect one is capped at the steps left in the segment; the median is over starts."""
+    from latentbench.vpt import THRESHOLD, valid_prediction_time
+
+    n, t, s = 3, 60, 2
+    true = np.random.default_rng(3).normal(size=(n, t, s))
+    var = np.ones(s)
+
+    def drifting(k: int) -> np.ndarray:  # squared error k * 0.004 per target: crosses at k = 7
+        return true[:, k:] + np.sqrt(0.004 * k)
+
+    got = valid_prediction_time(drifting, true, var, burn_in=5)
+    assert got["vpt_steps"] == 7 and 0.004 * 7 > THRESHOLD > 0.004 * 6
+    assert got["vpt_s"] == pytest.approx(7 * 0.02)
+    perfect = valid_prediction_time(lambda k: true[:, k:], true, var, burn_in=5)
+    starts = np.arange(5, 31, 10)  # 5, 15, 25: 54, 44, 34 steps left
+    assert perfect["vpt_steps"] == float(np.median(t - 1 - starts))

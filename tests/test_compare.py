@@ -362,9 +362,15 @@ def test_the_bracket_figure_needs_a_reference_row(tmp_path: Path) -> None:
 
 def test_calibration_columns_and_reliability_plot(tmp_path: Path, tiny_dataset: Path) -> None:
     """A method with a posterior (the EKF's covariances) gets the calibration columns, the
-    summary's calibration table and plots/reliability.png; one without (pca) gets NaN there."""
-    res = _compare(tiny_dataset, tmp_path / "r", "ekf,pca", seeds=(0,))
+    summary's calibration table and plots/reliability.png; one without (pca) gets NaN there.
+    Every row gets the nonlinear probe; the oracle's valid prediction time exceeds the learned
+    linear models' (lgssm, pca)."""
+    res = _compare(tiny_dataset, tmp_path / "r", "ekf,pca,lgssm", seeds=(0,))
     df = res.runs.set_index("method")
+    assert df[["r2nl_x", "r2nl_theta", "vpt_steps", "vpt_s"]].notna().all().all()
+    assert df.loc["ekf", "vpt_steps"] > max(
+        df.loc["lgssm", "vpt_steps"], df.loc["pca", "vpt_steps"]
+    )
     cols = ["anees", "nees_in95", "cov50", "cov90_x", "crps_theta", "rel10", "rel90"]
     assert df.loc["ekf", cols].notna().all() and df.loc["pca", cols].isna().all()
     assert df.loc["ekf", "rel90"] == pytest.approx(df.loc["ekf", "coverage90"], abs=1e-9)

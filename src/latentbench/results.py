@@ -93,13 +93,18 @@ EXTRA_COLUMNS = [
     "phys_err",
     "phys_reason",
     "ctrl_reason",
+    "vpt_reason",
 ]
 #: every probe target of any task (the standard task's state, and cos/sin of the angle where the
 #: pole rotates), for the per-target calibration columns
 _TARGETS = ("x", "x_dot", "theta", "cos_theta", "sin_theta", "theta_dot")
-#: `latentbench.calibration`'s columns, for runs with a posterior, after the extra columns
+#: the nonlinear probe's R^2 and `latentbench.calibration`'s columns (runs with a posterior),
+#: after the extra columns
 RELIABILITY_COLUMNS = [f"rel{p}" for p in range(10, 100, 10)]
 CALIBRATION_COLUMNS = [
+    *(f"r2nl_{t}" for t in _TARGETS),  # the nonlinear probe's R^2 (every method)
+    "vpt_steps",  # the valid prediction time (`latentbench.vpt`), methods with dynamics
+    "vpt_s",
     "anees",
     "anees_lo95",
     "anees_hi95",

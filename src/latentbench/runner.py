@@ -386,6 +386,8 @@ def _run_estimator(
             "ess_mean": math.nan if test_out.ess is None else float(test_out.ess.float().mean()),
         }
     )
+    if test_out.predict is None:
+        out["vpt_reason"] = "no learned dynamics (the method has no predict)"
     ab = est.dynamics_matrices()
     if ab is not None:
         from latentbench.physics import controllability_rank, spectral_radius

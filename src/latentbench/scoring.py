@@ -5,8 +5,10 @@ The probe is fitted on the TRAIN split's filtered means and applied unchanged to
 It regresses the task's probe targets (`Task.targets`): the state itself on the standard task,
 (x, x_dot, cos theta, sin theta, theta_dot) where the pole rotates, which adds `angle_err_deg`
 (`latentbench.circular`). Every score (R^2, RMSE, NLL, coverage, k-step) is on those targets;
-a run with a posterior also gets the calibration columns of `latentbench.calibration` (NEES,
-coverage per target, reliability, CRPS), the probe's train residual not added to it.
+the nonlinear probe (`latentbench.nonlinear_probe`, fitted where the affine one is) adds
+`r2nl_<target>`; a run with a posterior also gets the calibration columns of
+`latentbench.calibration` (NEES, coverage per target, reliability, CRPS), the probe's train
+residual not added to it.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from latentbench import metrics as M
 from latentbench.calibration import calibration_gaussian, calibration_particles
 from latentbench.circular import CIRCULAR_NAMES, angle_error_deg
 from latentbench.datatypes import FilterOutput
+from latentbench.nonlinear_probe import fit_nonlinear_probe
+from latentbench.vpt import valid_prediction_time
 
 __all__ = ["PRED_STEPS", "score", "trajectory_for_plot"]
 
@@ -71,6 +75,10 @@ def score(
         row[f"r2_{name}"] = float(r2[i])
         row[f"rmse_{name}"] = float(rmse[i])
     row["nrmse"] = M.nrmse(pred_b, true_b)
+    groups = np.repeat(np.arange(n_a)[:, None], t_a, axis=1)[mask_a]  # the segment of each row
+    nonlinear = fit_nonlinear_probe(z_a, train_states[mask_a], groups)
+    r2nl = M.r2_per_dim(nonlinear.apply(z_b)[mask_b], true_b)
+    row.update({f"r2nl_{name}": float(v) for name, v in zip(names, r2nl, strict=True)})
     if names == CIRCULAR_NAMES:
         row["angle_err_deg"] = angle_error_deg(pred_b, true_b)
 
@@ -105,6 +113,14 @@ def score(
         sel = mask_b[:, : t_b - k]
         pred_s = probe.apply(pred_z)[sel]
         row[key] = M.kstep_rmse(pred_s, test_states[:, k:][sel], var=var_ref)
+    row["vpt_steps"], row["vpt_s"] = math.nan, math.nan
+    predict = test_out.predict
+    if predict is not None:  # else NaN, the runner adds `vpt_reason`
+        row.update(
+            valid_prediction_time(
+                lambda k: probe.apply(_np(predict(k))), test_states, var_ref, burn_in
+            )
+        )
     return row, probe
 
 
