@@ -103,3 +103,18 @@ def test_the_particle_sweep_is_published_whole() -> None:
     body = table.split("\n\n", 2)[2].strip()  # the tables, without the title and the provenance
     assert body in readme, "README's particle-sweep tables differ from results/particles/"
     assert (PARTICLES / "particles.png").stat().st_size > 10_000
+
+
+def test_the_swingup_baseline_is_the_committed_runs() -> None:
+    """results/swingup/: every method ran (status ok) on the standard swing-up dataset, and
+    the README's and docs/tasks.md's swing-up R^2 cells are its runs.csv, rounded."""
+    runs = pd.read_csv(ROOT / "results" / "swingup" / "runs.csv").set_index("method")
+    every = {"ekf", "pca", "lgssm", "readout", "ae-kf", "nfpf", "sindy-ae", "cnfpf"}
+    assert set(runs.index) == every and (runs["status"] == "ok").all()
+    cols = ["r2_x", "r2_x_dot", "r2_cos_theta", "r2_sin_theta", "r2_theta_dot"]
+    for doc in (ROOT / "README.md", ROOT / "docs" / "tasks.md"):
+        text = doc.read_text()
+        for method, r in runs.iterrows():
+            cells = " | ".join(f"{r[c]:.3f}" for c in cols)
+            label = {"readout": "readout (supervised)", "ekf": "ekf (oracle)"}.get(method, method)
+            assert f"| {label} | {cells} |" in text, (doc.name, method, cells)
