@@ -15,6 +15,7 @@ __all__ = [
     "plot_bars",
     "plot_brackets",
     "plot_reliability",
+    "plot_nonlinear_probe",
     "write_plots",
     "BRACKETS",
 ]
@@ -211,11 +212,46 @@ def plot_reliability(summary: pd.DataFrame, path: Path) -> bool:
     return True
 
 
+def plot_nonlinear_probe(summary: pd.DataFrame, path: Path) -> bool:
+    """One panel per probe target: each method's test R^2 through the affine probe (bar) and
+    through the nonlinear one (`r2nl_*`, a marker); False (nothing written) without them.
+    R^2 below `_R2_LEFT` is drawn at the edge."""
+    panels = _R2_CIRCULAR if "r2_cos_theta_mean" in summary.columns else _R2_PANELS
+    panels = tuple(p for p in panels if f"r2nl_{p[0][3:]}_mean" in summary.columns)
+    if not panels or summary.empty:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = summary["method_label"].astype(str).tolist()
+    y = np.arange(len(labels))
+    fig, axes = plt.subplots(1, len(panels), figsize=(2.6 * len(panels), 0.4 * len(labels) + 1.6))
+    for ax, (col, title) in zip(np.atleast_1d(axes), panels, strict=True):
+        affine = pd.to_numeric(summary[f"{col}_mean"], errors="coerce").to_numpy(float)
+        curved = pd.to_numeric(summary[f"r2nl_{col[3:]}_mean"], errors="coerce").to_numpy(float)
+        ax.barh(y, np.clip(affine, _R2_LEFT, 1) - _R2_LEFT, left=_R2_LEFT, color="tab:blue",
+                alpha=0.6, label="affine probe")  # fmt: skip
+        ax.plot(np.clip(curved, _R2_LEFT, 1), y, "k|", ms=12, mew=2, label="nonlinear probe")
+        ax.set_xlim(_R2_LEFT, 1.02)
+        ax.set_title(title, fontsize=9)
+        ax.set_yticks(y, labels if ax is np.atleast_1d(axes)[0] else [], fontsize=7)
+    handles, names = np.atleast_1d(axes)[0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=2, fontsize=8, frameon=False)
+    fig.suptitle("test R^2: affine against nonlinear probe", fontsize=10)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    _savefig(fig, path)
+    plt.close(fig)
+    return True
+
+
 def write_plots(
     df: pd.DataFrame, summary: pd.DataFrame, out_dir: Path, *, runs_dir: Path
 ) -> list[Path]:
     """Write out_dir/plots/trajectory_<label>.png, plots/metrics.png, where a bracketing row
-    ran plots/r2_brackets.png, and where a method has a posterior plots/reliability.png.
+    ran plots/r2_brackets.png, where a method has a posterior plots/reliability.png, and the
+    affine against the nonlinear probe's R^2 in plots/r2_nonlinear.png.
 
     Trajectories come from `runs_dir`/<run_id>.traj.npz of the first ok run of each label
     (labels without one get no trajectory plot).
@@ -241,4 +277,6 @@ def write_plots(
             written.append(plots / "r2_brackets.png")
         if plot_reliability(summary, plots / "reliability.png"):
             written.append(plots / "reliability.png")
+        if plot_nonlinear_probe(summary, plots / "r2_nonlinear.png"):
+            written.append(plots / "r2_nonlinear.png")
     return written
