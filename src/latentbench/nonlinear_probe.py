@@ -4,7 +4,8 @@ An affine probe reads a latent that holds the state along a curve as a failure o
 (Botev et al. 2021 gate their metric on a nonlinear probe; DVBF regresses cos and sin of the
 angle). This probe is the affine probe (`metrics.fit_probe`) plus a ridge regression of its
 residual on every monomial of degree 2 and 3 of the standardized latents (scikit-learn's
-`PolynomialFeatures`, standardized again). It is fitted exactly where the affine probe is (the
+`PolynomialFeatures`, standardized again; the ridge solved through one SVD per fold for every
+strength). It is fitted exactly where the affine probe is (the
 train segments' filtered means after burn-in); the ridge strength is chosen among `ALPHAS` by
 cross-validation over those segments (`FOLDS` folds of whole segments, so that neighbouring
 steps of one segment never sit on both sides; R^2 averaged over the targets), the largest
@@ -23,7 +24,7 @@ from latentbench.arrays import check_array
 from latentbench.errors import UsageError
 from latentbench.metrics import Probe, fit_probe
 
-__all__ = ["ALPHAS", "DEGREE", "FOLDS", "NonlinearProbe", "fit_nonlinear_probe"]
+__all__ = ["ALPHAS", "DEGREE", "FOLDS", "Monomials", "NonlinearProbe", "fit_nonlinear_probe"]
 
 DEGREE = 3
 FOLDS = 5
@@ -34,23 +35,58 @@ class NonlinearProbe:
     """A fitted probe: `apply(z)` maps (..., d) latents to (..., S) targets.
 
     Attributes:
-        affine: the affine probe. model: the ridge on the nonlinear features of the residual.
+        affine: the affine probe. features: the monomials (`Monomials`).
+        mean, scale: (F,) standardization of the monomials. coef: (F, S) ridge weights.
         lo, hi: (d,) the train range of the latents (the nonlinear terms' inputs are clipped
             to it). alpha: the chosen ridge strength.
     """
 
     def __init__(
-        self, affine: Probe, model: object, lo: np.ndarray, hi: np.ndarray, alpha: float
+        self,
+        affine: Probe,
+        features: Monomials,
+        mean: np.ndarray,
+        scale: np.ndarray,
+        coef: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        alpha: float,
     ) -> None:
-        self.affine, self.model, self.lo, self.hi, self.alpha = affine, model, lo, hi, alpha
+        self.affine, self.features, self.mean, self.scale = affine, features, mean, scale
+        self.coef, self.lo, self.hi, self.alpha = coef, lo, hi, alpha
 
     def apply(self, z: np.ndarray) -> np.ndarray:
         """(..., d) -> (..., S)."""
         z = np.asarray(z, dtype=np.float64)
-        flat = np.clip(z.reshape(-1, z.shape[-1]), self.lo, self.hi)
-        resid = np.asarray(self.model.predict(flat)).reshape(len(flat), -1)  # type: ignore[attr-defined]
-        out = self.affine.apply(z.reshape(-1, z.shape[-1])) + resid
+        flat = z.reshape(-1, z.shape[-1])
+        phi = self.features.transform(np.clip(flat, self.lo, self.hi))
+        out = self.affine.apply(flat) + ((phi - self.mean) / self.scale) @ self.coef
         return out.reshape(*z.shape[:-1], out.shape[-1])
+
+
+class Monomials:
+    """Every monomial of degree 2 to `DEGREE` of the latent standardized by (mu, sd): (n, d)
+    -> (n, F) (scikit-learn's `PolynomialFeatures`)."""
+
+    def __init__(self, mu: np.ndarray, sd: np.ndarray) -> None:
+        from sklearn.preprocessing import PolynomialFeatures
+
+        self.mu, self.sd = mu, sd
+        self.poly = PolynomialFeatures((2, DEGREE), include_bias=False).fit(np.zeros((1, len(mu))))
+
+    def transform(self, z: np.ndarray) -> np.ndarray:
+        return np.asarray(self.poly.transform((z - self.mu) / self.sd))
+
+
+def _ridge_paths(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One SVD of a centred design x (n, F) for ridge at every strength: (U^T y, s, V^T)."""
+    u, s, vt = np.linalg.svd(x, full_matrices=False)
+    return u.T @ y, s, vt
+
+
+def _ridge(uty: np.ndarray, s: np.ndarray, vt: np.ndarray, alpha: float) -> np.ndarray:
+    """Ridge weights (F, S) of the centred problem, penalty alpha ||w||^2."""
+    return vt.T @ ((s / (s**2 + alpha))[:, None] * uty)
 
 
 def fit_nonlinear_probe(z: np.ndarray, targets: np.ndarray, groups: np.ndarray) -> NonlinearProbe:
@@ -61,10 +97,7 @@ def fit_nonlinear_probe(z: np.ndarray, targets: np.ndarray, groups: np.ndarray) 
         targets: (n, S) true targets at the same steps.
         groups: (n,) the segment of each row (the cross-validation folds keep segments whole).
     """
-    from sklearn.linear_model import Ridge
-    from sklearn.model_selection import GridSearchCV, GroupKFold
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import PolynomialFeatures, StandardScaler
+    from sklearn.model_selection import GroupKFold
 
     x = check_array("z", z, 2)
     y = check_array("targets", targets, 2)
@@ -73,18 +106,31 @@ def fit_nonlinear_probe(z: np.ndarray, targets: np.ndarray, groups: np.ndarray) 
         raise UsageError(f"z {x.shape}, targets {y.shape} and groups {g.shape} differ in rows")
     affine = fit_probe(x, y)
     resid = y - affine.apply(x)
-    pipe = make_pipeline(
-        StandardScaler(),
-        PolynomialFeatures((2, DEGREE), include_bias=False),
-        StandardScaler(),
-        Ridge(),
-    )
+    mu, sd = x.mean(axis=0), x.std(axis=0)
+    sd = np.where(sd > 0, sd, 1.0)
+    monomials = Monomials(mu, sd)
+    phi = monomials.transform(x)  # then standardized themselves
+    p_mean, p_scale = phi.mean(axis=0), phi.std(axis=0)
+    p_scale = np.where(p_scale > 0, p_scale, 1.0)
+    phi = (phi - p_mean) / p_scale
     lo, hi = x.min(axis=0), x.max(axis=0)
     folds = min(FOLDS, len(np.unique(g)))
-    if folds < 2:  # one segment: nothing to choose on, the affine probe alone
-        pipe.set_params(ridge__alpha=ALPHAS[-1])
-        return NonlinearProbe(affine, pipe.fit(x, resid), lo, hi, ALPHAS[-1])
-    search = GridSearchCV(pipe, {"ridge__alpha": list(ALPHAS)}, cv=GroupKFold(folds))
-    search.fit(x, resid, groups=g)
-    alpha = float(search.best_params_["ridge__alpha"])
-    return NonlinearProbe(affine, search.best_estimator_, lo, hi, alpha)
+    alpha = ALPHAS[-1]  # one segment: nothing to choose on, (nearly) the affine probe alone
+    if folds >= 2:
+        score = np.zeros(len(ALPHAS))
+        for train_idx, test_idx in GroupKFold(folds).split(phi, resid, g):
+            a_mean, r_mean = phi[train_idx].mean(0), resid[train_idx].mean(0)
+            paths = _ridge_paths(phi[train_idx] - a_mean, resid[train_idx] - r_mean)
+            held = phi[test_idx] - a_mean
+            y_held = y[test_idx]
+            base = affine.apply(x[test_idx])
+            sst = np.maximum(((y_held - y_held.mean(0)) ** 2).sum(0), 1e-300)
+            for i, a in enumerate(ALPHAS):
+                pred = base + r_mean + held @ _ridge(*paths, a)
+                score[i] += np.mean(1 - ((y_held - pred) ** 2).sum(0) / sst)  # R^2 over targets
+        alpha = ALPHAS[int(np.argmax(score))]
+    r_mean = resid.mean(0)
+    coef = _ridge(*_ridge_paths(phi, resid - r_mean), alpha)
+    # the intercept of the residual is folded into the affine part's bias
+    affine = Probe(affine.weight + np.vstack([np.zeros((x.shape[1], y.shape[1])), r_mean]))
+    return NonlinearProbe(affine, monomials, p_mean, p_scale, coef, lo, hi, alpha)
