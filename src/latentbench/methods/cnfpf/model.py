@@ -39,7 +39,7 @@ def uses_rao_blackwell(cfg: CNFPFConfig, nfpf: NFPFConfig) -> bool:
     allowed = nfpf.allows_rao_blackwell()
     if cfg.rao_blackwell == "on" and not (allowed and cfg.transition == "linear"):
         raise UsageError(
-            "cnfpf: rao_blackwell=on needs an NFPF model with base_input=position and "
+            "cnfpf: rao_blackwell=on needs an NFPF model with recipe=staged and "
             "dynamics=global, and transition=linear"
         )
     return cfg.rao_blackwell == "on" or (
@@ -130,12 +130,12 @@ class CNFPFModel(nn.Module):
         filter run, on one generator: with `rao_blackwell` NFPF's Rao-Blackwellized transition
         and the learned proposal over the position (`methods/cnfpf/rao_blackwell.py`), sharing
         one `PositionKalman`. ``proposal="codes"``: NFPF's own codes proposal on the same
-        model (a reference; needs an NFPF model with proposal=codes)."""
+        model (a reference; needs an NFPF model of the staged recipe)."""
         if proposal == "codes":
             if self.nfpf.cfg.proposal != "codes" or self.flow_dynamics is not None:
                 raise UsageError(
-                    "cnfpf: filter_proposal=codes needs an NFPF model trained with "
-                    "proposal=codes and transition=linear"
+                    "cnfpf: filter_proposal=codes needs an NFPF model of recipe=staged "
+                    "and transition=linear"
                 )
             return self.nfpf.filter_parts(
                 generator, proposal=True, rao_blackwell=self.rao_blackwell

@@ -64,7 +64,7 @@ STAGE_CHUNK = 500  # steps of a staged fit between two checkpoints
 
 
 def ae_config_of(cfg: NFPFConfig) -> AEKFConfig:
-    """The autoencoder `pretrain=ae-kf` uses: `ae_checkpoint`'s, or ae-kf's defaults with
+    """The autoencoder the staged recipe uses: `ae_checkpoint`'s, or ae-kf's defaults with
     code_dim = latent_dim / 2, `ae_epochs`, `ae_finetune_epochs` and the seed."""
     if cfg.ae_checkpoint:
         path = Path(cfg.ae_checkpoint)
@@ -397,7 +397,7 @@ def pretrain_from_ae_kf(
         noise's mean std and the flow fit's first and last 50 steps' bits/dim, where they ran.
     """
     if model.flow.active:
-        raise UsageError("nfpf: pretrain=ae-kf needs flow_warmup >= 1 (Glow blocks at identity)")
+        raise UsageError("nfpf: recipe=staged needs flow_warmup >= 1 (Glow blocks at identity)")
     device = next(model.parameters()).device
     generator, data_generator = gens.noise, gens.data
     ae = _autoencoder(train, val, cfg, device, run)
@@ -420,16 +420,16 @@ def pretrain_from_ae_kf(
     # the regression is not clipped (a least-squares fit), the flow fit as NFPF's PF training
     base = BaseFit(model, train, states, stage(cfg.base_steps, cfg.base_batch, 0.0))
     _run_stage(base, run, gens)
-    LOG.info("nfpf: pretrain=ae-kf: mu_phi regression residual %.4f per dimension", base.mse)
+    LOG.info("nfpf: staged: mu_phi regression residual %.4f per dimension", base.mse)
     out = {"base_mse": base.mse}
     if cfg.position_noise:
         s = _fit_position_noise(model, train, states, generator, data_generator)
-        LOG.info("nfpf: pretrain=ae-kf: position noise std %s", np.sqrt(np.diag(s)))
+        LOG.info("nfpf: staged: position noise std %s", np.sqrt(np.diag(s)))
         out["position_noise_std"] = float(np.sqrt(np.diag(s)).mean())
     if cfg.flow_steps > 0:
         flow = FlowFit(model, train, states, stage(cfg.flow_steps, cfg.flow_batch, GRAD_CLIP))
         _run_stage(flow, run, gens)
         first, last = float(np.mean(flow.bpd[:50])), float(np.mean(flow.bpd[-50:]))
-        LOG.info("nfpf: pretrain=ae-kf: flow %.3f -> %.3f bits/dim given the codes", first, last)
+        LOG.info("nfpf: staged: flow %.3f -> %.3f bits/dim given the codes", first, last)
         out["flow_bpd_start"], out["flow_bpd"] = first, last
     return out
