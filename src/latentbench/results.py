@@ -98,10 +98,10 @@ EXTRA_COLUMNS = [
 #: every probe target of any task (the standard task's state, and cos/sin of the angle where the
 #: pole rotates), for the per-target calibration columns
 _TARGETS = ("x", "x_dot", "theta", "cos_theta", "sin_theta", "theta_dot")
-#: the nonlinear probe's R^2 and `latentbench.calibration`'s columns (runs with a posterior),
-#: after the extra columns
 RELIABILITY_COLUMNS = [f"rel{p}" for p in range(10, 100, 10)]
-CALIBRATION_COLUMNS = [
+#: the stricter scoring's columns, after the extra ones: the nonlinear probe's R^2, the valid
+#: prediction time and `latentbench.calibration`'s columns (runs with a posterior)
+STRICT_COLUMNS = [
     *(f"r2nl_{t}" for t in _TARGETS),  # the nonlinear probe's R^2 (every method)
     "vpt_steps",  # the valid prediction time (`latentbench.vpt`), methods with dynamics
     "vpt_s",
@@ -146,7 +146,7 @@ def runs_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
         if c not in df.columns:
             df[c] = math.nan
     params = sorted(c for c in df.columns if c.startswith("p_"))
-    fixed = ID_COLUMNS + params + TAIL_ID + METRIC_COLUMNS + EXTRA_COLUMNS + CALIBRATION_COLUMNS
+    fixed = ID_COLUMNS + params + TAIL_ID + METRIC_COLUMNS + EXTRA_COLUMNS + STRICT_COLUMNS
     rest = sorted(c for c in df.columns if c not in fixed)
     cols = [c for c in fixed if c in df.columns] + rest
     df = df[cols]
@@ -186,7 +186,7 @@ def aggregate(df: pd.DataFrame) -> pd.DataFrame:
     extra = ["ess_mean", "particles"] + [
         c for c in EXTRA_COLUMNS if c.startswith("phys_") and c != "phys_reason"
     ]
-    extra += CIRCULAR_COLUMNS + CALIBRATION_COLUMNS
+    extra += CIRCULAR_COLUMNS + STRICT_COLUMNS
     metric_cols = [c for c in METRIC_COLUMNS + extra if c in df.columns]
     params = [c for c in df.columns if c.startswith("p_")]
     out = []

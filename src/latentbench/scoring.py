@@ -87,8 +87,9 @@ def score(
         parts = probe.apply(_np(test_out.particles))[mask_b]
         logw = _np(test_out.log_weights)[mask_b]
         row["state_nll"] = M.state_nll_particles(parts, logw, true_b)
-        row["coverage90"] = M.coverage_particles(parts, logw, true_b)
         row.update(calibration_particles(parts, logw, true_b, names))
+        # its 90% interval is `M.coverage_particles`' (same quantiles): one sort, not two
+        row["coverage90"] = row["rel90"]
     elif test_out.covariances is not None:
         lin = probe.linear
         cov = _np(test_out.covariances)[mask_b]
