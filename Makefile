@@ -27,8 +27,9 @@ demo: install
 	$(VENV)/bin/latentbench info data/quick.h5
 	$(VENV)/bin/latentbench compare --methods all --jobs 2 --force
 
+# two pytest-xdist workers, one torch thread each (tests/conftest.py): the two cores, ~6 min
 test: install
-	$(VENV)/bin/pytest
+	$(VENV)/bin/pytest -n 2
 
 lint: install
 	$(VENV)/bin/ruff check src tests bench

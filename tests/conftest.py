@@ -12,7 +12,9 @@ import torch
 from latentbench.datatypes import SplitData
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-torch.set_num_threads(min(2, torch.get_num_threads()))
+# under pytest-xdist (`make test` runs two workers on the two cores) one thread per worker
+_XDIST = bool(os.environ.get("PYTEST_XDIST_WORKER"))
+torch.set_num_threads(1 if _XDIST else min(2, torch.get_num_threads()))
 
 
 def synthetic_arrays(n_episodes: int = 4, length: int = 12, size: int = 8) -> dict[str, np.ndarray]:

@@ -70,11 +70,12 @@ def test_cnfpf_reuses_the_nfpf_row_without_changing_a_number(
     from latentbench.registry import parse_methods
 
     quick = PRESETS["quick"]
+    tiny = {"ae_epochs": 1, "base_steps": 20, "flow_steps": 10}  # NFPF's stages, tiny
     params = {
-        "nfpf": {"particles": 16, "flow_steps": 10},
+        "nfpf": {"particles": 16, **tiny},
         "cnfpf": {
-            "particles": 64, "nfpf.flow_steps": 10, "epochs": 1, "train_particles": 8,
-            "window": 8, "batch": 8, "filter_proposal": "codes",
+            "particles": 64, **{f"nfpf.{k}": v for k, v in tiny.items()}, "epochs": 1,
+            "train_particles": 8, "window": 8, "batch": 8, "filter_proposal": "codes",
         },
     }  # fmt: skip
     preset = replace(quick, compare=replace(quick.compare, method_params=params))
