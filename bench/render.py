@@ -3,7 +3,9 @@
 Run: `.venv/bin/python bench/render.py [--n-gym 300] [--n-raster 20000] [--threads 2]`.
 Both renderers get the same random states (fixed seed, plausible ranges) in the same process;
 the script prints frames/s for each, the ratio (target >= 50x at 64x64), and how far the two
-pictures differ on the frames both rendered.
+pictures differ on the frames both rendered. Then the distractors task's frames (the same
+states with its discs, `tasks.nuisance.distractor_discs` at the default severity) against the
+clean frames, best of three each in turn (target: at most 2x the clean frames' time).
 """
 
 from __future__ import annotations
@@ -109,6 +111,28 @@ def main() -> None:
             f"{n:>3}x{n:<3} {gym_fps:>13,.0f} {fps:>11,.0f} {fps / gym_fps:>5.0f}x "
             f"{fps / gym_only:>10.0f}x {fps1:>12,.0f} {diff:>6.3f}"
         )
+    distractors(states[: args.n_raster], args.sizes, args.view, args.seed)
+
+
+def distractors(states: np.ndarray, sizes: list[int], view: str, seed: int) -> None:
+    """The distractor discs' cost: best of three renders with and without them, alternated."""
+    from latentbench.tasks import get_task
+    from latentbench.tasks.nuisance import distractor_discs, nuisance_rng
+
+    severity = get_task("distractors").severity
+    lengths = np.full(len(states) // 100, 100)
+    st = states[: int(lengths.sum())]
+    print(f"distractors (severity {severity}): clean f/s, with discs f/s, time ratio (<= 2)")
+    for n in sizes:
+        discs = distractor_discs(lengths, n, severity, nuisance_rng(seed, "distractors"))
+        kw = {"image_size": n, "channels": 1, "view": view}
+        best = {"clean": 0.0, "discs": 0.0}
+        for _ in range(3):
+            best["clean"] = max(best["clean"], timed(lambda s, kw=kw: R.render(s, **kw), st)[0])
+            fps = timed(lambda s, kw=kw, d=discs: R.render(s, discs=d, **kw), st)[0]
+            best["discs"] = max(best["discs"], fps)
+        ratio = best["clean"] / best["discs"]
+        print(f"{n:>3}x{n:<3} {best['clean']:>11,.0f} {best['discs']:>11,.0f} {ratio:>8.2f}x")
 
 
 if __name__ == "__main__":

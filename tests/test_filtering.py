@@ -16,6 +16,7 @@ The mutation tests show that three plausible bugs push the same checks far past 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -126,8 +127,14 @@ def _simulate(mats: dict[str, np.ndarray], n: int, t_len: int, seed: int) -> tup
     return controls, ys
 
 
-def _kalman(mats: dict[str, np.ndarray], controls: np.ndarray, ys: np.ndarray) -> tuple:
-    """filterpy's exact filter: means (N, T, d), stds (N, T, d), log evidence (N,)."""
+def _kalman(
+    mats: dict[str, np.ndarray],
+    controls: np.ndarray,
+    ys: np.ndarray,
+    observed: np.ndarray | None = None,
+) -> tuple:
+    """filterpy's exact filter: means (N, T, d), stds (N, T, d), log evidence (N,); no update
+    where `observed` (N, T) is False."""
     n, t_len, k = ys.shape
     d = mats["A"].shape[0]
     means, stds, log_z = np.zeros((n, t_len, d)), np.zeros((n, t_len, d)), np.zeros(n)
@@ -138,8 +145,9 @@ def _kalman(mats: dict[str, np.ndarray], controls: np.ndarray, ys: np.ndarray) -
         for t in range(t_len):
             if t > 0:
                 kf.predict(u=controls[i, t - 1].reshape(1, 1))
-            kf.update(ys[i, t].reshape(k, 1))
-            log_z[i] += kf.log_likelihood
+            if observed is None or observed[i, t]:
+                kf.update(ys[i, t].reshape(k, 1))
+                log_z[i] += kf.log_likelihood
             means[i, t], stds[i, t] = kf.x[:, 0], np.sqrt(np.diag(kf.P))
     return means, stds, log_z
 
@@ -619,3 +627,37 @@ def test_impossible_observation_raises_work_error() -> None:
 
     with pytest.raises(WorkError, match=r"trajectories \[2\]"):
         run_pf(sys, 50, log_likelihood=impossible_at_3)
+
+
+# ---------------------------------------------------------------- missing frames
+
+
+def _missing_mask(n: int, t_len: int, seed: int) -> np.ndarray:
+    """Half the steps missing at random, step 0 of trajectory 0 and a gap of 8 missing."""
+    obs = np.random.default_rng(seed).random((n, t_len)) >= 0.5
+    obs[0, 0] = False
+    obs[1, 5:13] = False
+    return obs
+
+
+@pytest.mark.parametrize("proposal", ["bootstrap", "optimal"])
+def test_missing_frames_are_predicted_through_as_the_exact_filter_does(proposal: str) -> None:
+    """A missing step is propagated, not weighted: the PF matches filterpy's filter that skips
+    those updates (means and the evidence of the observed frames), with either proposal."""
+    sys = system("d2")
+    observed = _missing_mask(N_TRAJ, N_STEPS, 3)
+    means, stds, log_z = _kalman(
+        {k: getattr(sys, k) for k in ("A", "B", "Q", "H", "R", "mu0", "S0")},
+        sys.controls,
+        sys.ys,
+        observed,
+    )
+    ref = dataclasses.replace(sys, kf_means=means, kf_stds=stds, kf_log_z=log_z)
+    kwargs: dict = {"observed": torch.from_numpy(observed)}
+    if proposal == "optimal":
+        kwargs["make_proposal"] = lambda tr, gen: OptimalProposal(sys, gen)
+    check_matches_kalman(ref, run_pf(sys, M_LARGE, seed=5, **kwargs))
+    # all observed is the filter without a mask, draw for draw
+    every = torch.ones(N_TRAJ, N_STEPS, dtype=torch.bool)
+    a, b = run_pf(sys, 64, seed=6), run_pf(sys, 64, seed=6, observed=every)
+    assert torch.equal(a.means, b.means) and torch.equal(a.log_evidence, b.log_evidence)

@@ -125,8 +125,9 @@ def test_filtered_and_smoothed_posteriors_equal_dense_conditionals(system) -> No
                 np.testing.assert_allclose(sm.cross_covs[i, t], c[blk, prev], atol=1e-9)
 
 
-def naive_kf(params: K.LGSSMParams, y: np.ndarray, u: np.ndarray):
-    """Textbook covariance-form KF with the dense innovation covariance S (p x p)."""
+def naive_kf(params: K.LGSSMParams, y: np.ndarray, u: np.ndarray, observed=None):
+    """Textbook covariance-form KF with the dense innovation covariance S (p x p); no update
+    where `observed` (T,) is False."""
     t_total = y.shape[0]
     mu, cov = params.mu0, params.P0
     r = np.diag(params.R_diag)
@@ -135,6 +136,10 @@ def naive_kf(params: K.LGSSMParams, y: np.ndarray, u: np.ndarray):
         if t > 0:
             mu = params.A @ mu + params.B @ u[t - 1] + params.drift
             cov = params.A @ cov @ params.A.T + params.Q
+        if observed is not None and not observed[t]:
+            means.append(mu)
+            covs.append(cov)
+            continue
         s = params.C @ cov @ params.C.T + r
         ll += multivariate_normal(params.C @ mu + params.c, s).logpdf(y[t])
         gain = cov @ params.C.T @ np.linalg.inv(s)
@@ -157,6 +162,29 @@ def test_low_dimensional_observation_equals_naive_kf() -> None:
         np.testing.assert_allclose(res.means[i], m, atol=1e-8)
         np.testing.assert_allclose(res.covs[i], c, atol=1e-8)
         assert res.log_lik[i] == pytest.approx(ll, abs=1e-8, rel=1e-11)
+
+
+@pytest.mark.parametrize("p", [2, 5])
+def test_missing_observations_equal_the_naive_kf_that_skips_them(p: int) -> None:
+    """observed=False steps get no update and no likelihood; all True is the unmasked filter."""
+    rng = np.random.default_rng(11)
+    params = random_params(rng, d=4, p=p)
+    u = rng.choice([-1.0, 1.0], size=(4, 25, 1))
+    _, y = simulate(params, u, rng)
+    observed = rng.random((4, 25)) > 0.4
+    observed[0, :] = True
+    observed[1, 0] = False  # a missing first frame: the prior is the posterior
+    observed[2, 8:20] = False
+    res = K.kalman_filter(params, y, u, observed=observed)
+    for i in range(4):
+        m, c, ll = naive_kf(params, y[i], u[i], observed[i])
+        np.testing.assert_allclose(res.means[i], m, atol=1e-8)
+        np.testing.assert_allclose(res.covs[i], c, atol=1e-8)
+        assert res.log_lik[i] == pytest.approx(ll, abs=1e-8, rel=1e-11)
+    full = K.kalman_filter(params, y, u)
+    every = K.kalman_filter(params, y, u, observed=np.ones((4, 25), bool))
+    np.testing.assert_array_equal(every.means, full.means)
+    np.testing.assert_allclose(res.means[0], full.means[0], atol=1e-10)
 
 
 def test_lengths_ignore_trailing_padding(system) -> None:

@@ -29,9 +29,10 @@ QUICK_CHECKSUM = "2fc89ca196f45708513b5e87e8df7ee03926f7a6d15a9845060a83c1d85b6f
 
 
 def test_registry_names_and_lookup() -> None:
-    assert list(TASKS) == ["standard", "swingup"]
+    assert list(TASKS) == ["standard", "swingup", "dropout", "noise", "distractors"]
     assert get_task("swingup").circular and not get_task("standard").circular
-    with pytest.raises(UsageError, match="unknown task 'balance'; known tasks: standard, swingup"):
+    known = "known tasks: standard, swingup, dropout, noise, distractors"
+    with pytest.raises(UsageError, match=f"unknown task 'balance'; {known}"):
         get_task("balance")
 
 
@@ -153,7 +154,9 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
 def test_cli_unknown_task_is_one_line_status_2(tmp_path: Path) -> None:
     res = _cli("collect", "--task", "swing", "--out", str(tmp_path / "d.h5"))
     assert res.returncode == 2
-    assert res.stderr.strip() == "error: unknown task 'swing'; known tasks: standard, swingup"
+    assert res.stderr.strip() == (
+        "error: unknown task 'swing'; known tasks: standard, swingup, dropout, noise, distractors"
+    )
     assert list(tmp_path.iterdir()) == []
 
 

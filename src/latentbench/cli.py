@@ -71,8 +71,19 @@ def collect(
     preset: Annotated[str, typer.Option(help="quick or standard; flags override it.")] = "quick",
     task: Annotated[
         str,
-        typer.Option(help="standard (balance from gymnasium's reset) or swingup (docs/tasks.md)."),
+        typer.Option(
+            help="standard (balance from gymnasium's reset), swingup, or a nuisance task: "
+            "dropout, noise, distractors (docs/tasks.md)."
+        ),
     ] = "standard",
+    severity: Annotated[
+        float | None,
+        typer.Option(
+            help="A nuisance task's strength: dropout the missing-frame probability (0.5), "
+            "noise the largest pixel-noise std of full scale (0.25), distractors the largest "
+            "disc radius of the image side (0.1)."
+        ),
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="Base seed.")] = None,
     episodes: Annotated[int | None, typer.Option(help="Number of episodes.")] = None,
     max_steps: Annotated[int | None, typer.Option(help="Truncate episodes after this.")] = None,
@@ -94,7 +105,7 @@ def collect(
     """Roll out CartPole-v1 under a policy, render frames and write a dataset file.
 
     Bare `latentbench collect` writes the quick preset of the standard task to data/quick.h5;
-    `--task swingup` writes data/swingup-<preset>.h5.
+    `--task swingup` (or dropout, noise, distractors) writes data/<task>-<preset>.h5.
     """
     from latentbench.collect import collect_or_reuse
     from latentbench.defaults import default_data_path, describe_collect
@@ -120,8 +131,10 @@ def collect(
         val_frac=val_frac,
         test_frac=test_frac,
         dqn_timesteps=dqn_timesteps,
+        severity=severity,
     )
     cfg.validate()
+    get_task(task).check_severity(cfg.severity)
     if cfg.policy not in POLICIES:
         raise UsageError(f"unknown policy {cfg.policy!r}; known policies: {', '.join(POLICIES)}")
     if cfg.renderer not in RENDERERS:
@@ -174,6 +187,11 @@ def info(path: Annotated[Path, typer.Argument(help="Dataset file.")]) -> None:
         highlight=False,
         soft_wrap=True,
     )
+    if ds.nuisance:
+        from latentbench.tasks.nuisance import describe_nuisance
+
+        severity = a.get("collect_config", {}).get("severity", "?")
+        _say(f"nuisance: severity {severity}; {describe_nuisance(ds.nuisance)}")
     std = ds.states.std(axis=0)
     px = motion_pixels_per_std(std, image_size=int(a["image_size"]), view=str(view_name))
     table = Table("state", "min", "max", "std", "image px per std")

@@ -24,6 +24,7 @@ from latentbench.data import SPLITS, checksum, write_dataset
 from latentbench.envs.cartpole import ENV_ID, PARAMS, make_env
 from latentbench.presets import CollectConfig
 from latentbench.tasks import get_task
+from latentbench.tasks.nuisance import shake_and_noise
 
 __all__ = ["CollectResult", "rollout", "assign_splits", "build", "collect", "collect_or_reuse"]
 
@@ -155,9 +156,15 @@ def build(
             f"the {cfg.view} view leaves gymnasium's screen, which cuts the hanging pole off; "
             "use --renderer raster"
         )
+    task.check_severity(cfg.severity)
+    if task.nuisance == "distractors" and cfg.renderer != "raster":
+        raise UsageError("distractors are drawn by the raster renderer; use --renderer raster")
     cache_dir = out.parent / ".latentbench-agents"
     arrays, policy = rollout(cfg, cache_dir=cache_dir, progress=progress)
     n = len(arrays["states"])
+    arrays["episode_split"] = assign_splits(int(arrays["episode"][-1]) + 1, cfg)
+    nuisance, rng = _nuisance(task.nuisance, cfg, arrays)
+    arrays.update(nuisance)
     done = 0
 
     def _tick(k: int) -> None:
@@ -173,8 +180,12 @@ def build(
         view=cfg.view,
         renderer=cfg.renderer,
         progress=_tick,
+        discs=nuisance.get("distractors"),
     )
-    arrays["episode_split"] = assign_splits(int(arrays["episode"][-1]) + 1, cfg)
+    if task.nuisance == "noise":
+        arrays["images"] = shake_and_noise(
+            arrays["images"], nuisance["jitter"], nuisance["noise_level"], rng
+        )
     attrs = {
         "env_id": ENV_ID,
         "gymnasium_version": gymnasium.__version__,
@@ -192,6 +203,26 @@ def build(
         "task": task.describe(),
     }
     return arrays, attrs
+
+
+def _nuisance(
+    kind: str, cfg: CollectConfig, arrays: dict[str, np.ndarray]
+) -> tuple[dict[str, np.ndarray], np.random.Generator]:
+    """The nuisance arrays of a task (`tasks.nuisance`; none for a clean task) and the stream
+    they were drawn from, which then draws the pixel noise."""
+    from latentbench.tasks import nuisance as nz
+
+    rng = nz.nuisance_rng(cfg.seed, cfg.task)
+    lengths = np.bincount(arrays["episode"])
+    if kind == "dropout":
+        test = arrays["episode_split"] == SPLITS.index("test")
+        return {"observed": nz.dropout_mask(lengths, test, cfg.severity, rng)}, rng
+    if kind == "noise":
+        levels = nz.noise_levels(lengths, cfg.severity, rng)
+        return {"noise_level": levels, "jitter": nz.jitter_offsets(len(levels), rng)}, rng
+    if kind == "distractors":
+        return {"distractors": nz.distractor_discs(lengths, cfg.image_size, cfg.severity, rng)}, rng
+    return {}, rng
 
 
 def _result(
@@ -244,6 +275,8 @@ def collect_or_reuse(
     stored = old.attrs.get("collect_config")
     if isinstance(stored, dict) and "task" not in stored:  # written before tasks: standard
         stored = {"task": "standard", **stored}
+    if isinstance(stored, dict) and "severity" not in stored:  # ... or before nuisance tasks
+        stored = {**stored, "severity": 0.0}
     if not isinstance(stored, dict) or stored != asdict(cfg):
         diff = _first_difference(stored, asdict(cfg))
         raise UsageError(f"{out} exists and holds another dataset ({diff}); {hint}")

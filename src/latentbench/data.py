@@ -2,7 +2,15 @@
 
 One HDF5 file per dataset. Frames of an episode are contiguous and in order; splits are by
 episode. The content checksum (sha256) covers images, states, actions, episode, step and
-episode_split, so a flipped byte anywhere in the data or a changed split is caught on load.
+episode_split, and the nuisance arrays a task stores (`NUISANCE_ARRAYS`: which frames are
+observed, each frame's pixel-noise level and camera jitter, the distractors' discs) where the
+file has them, so a flipped byte anywhere in the data or a changed split is caught on load; a
+file without nuisance arrays keeps the checksum it had before they existed.
+
+Nuisance arrays are for the harness (scoring per noise level, the distractor probe), never for
+an estimator, with one exception that is the point of the dropout task: `observed` reaches
+every estimator as `SplitData.observed`, and the image of a frame that is not observed is
+blanked (all zeros) here, whatever the file holds there, before anything else reads it.
 
 Everything an estimator reads comes through `SplitData`: frames as uint8 tensors (moved to the
 model's device by the estimator), controls u_t in {-1, +1} (0 after an episode's last frame),
@@ -13,7 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +35,7 @@ from latentbench.io import atomic_path
 __all__ = [
     "FORMAT_VERSION",
     "SPLITS",
+    "NUISANCE_ARRAYS",
     "Dataset",
     "SplitData",
     "checksum",
@@ -45,16 +54,27 @@ _ARRAYS = {
     "step": np.int64,
     "episode_split": np.int8,
 }
+#: optional per-frame arrays of the nuisance tasks (`latentbench.tasks.nuisance`): name ->
+#: (dtype, shape after the frame axis)
+NUISANCE_ARRAYS: dict[str, tuple[type, tuple[int | None, ...]]] = {
+    "observed": (np.uint8, ()),  # 1 where the frame was seen, 0 where it is missing
+    "noise_level": (np.float32, ()),  # the pixel noise's standard deviation, of full scale
+    "jitter": (np.int8, (2,)),  # the camera's shift (rows, columns) in image pixels
+    "distractors": (np.float32, (None, 5)),  # (K, [x, y, radius, shade, front]), image px
+}
 
 
 def checksum(arrays: dict[str, np.ndarray]) -> str:
     """sha256 (hex) over the content arrays in a fixed order, dtype and byte order.
 
     Arguments:
-        arrays: images, states, actions, episode, step, episode_split (any extra keys ignored).
+        arrays: images, states, actions, episode, step, episode_split, and the nuisance arrays
+            present (other keys ignored).
     """
     h = hashlib.sha256()
-    for name, dtype in _ARRAYS.items():
+    names = [*_ARRAYS, *(k for k in NUISANCE_ARRAYS if k in arrays)]
+    for name in names:
+        dtype = _ARRAYS.get(name) or NUISANCE_ARRAYS[name][0]
         a = np.ascontiguousarray(arrays[name], dtype=np.dtype(dtype).newbyteorder("<"))
         h.update(name.encode())
         h.update(np.asarray(a.shape, dtype="<i8").tobytes())
@@ -73,10 +93,14 @@ def write_dataset(path: str | Path, arrays: dict[str, np.ndarray], attrs: dict[s
 
     Arguments:
         arrays: images (F, H, W, C) uint8, states (F, 4) float64, actions (F,) int64,
-            episode (F,) int64, step (F,) int64, episode_split (E,) int8 codes into SPLITS.
+            episode (F,) int64, step (F,) int64, episode_split (E,) int8 codes into SPLITS;
+            optionally the nuisance arrays (`NUISANCE_ARRAYS`), (F, ...) each.
         attrs: JSON-serializable metadata; dict values are stored as JSON strings.
     """
-    arrays = {k: np.asarray(arrays[k], dtype=v) for k, v in _ARRAYS.items()}
+    extra: dict[str, np.ndarray] = {
+        k: np.asarray(arrays[k], dtype=v[0]) for k, v in NUISANCE_ARRAYS.items() if k in arrays
+    }
+    arrays = {k: np.asarray(arrays[k], dtype=v) for k, v in _ARRAYS.items()} | extra
     _check_arrays(arrays, Path(path))
     digest = checksum(arrays)
     import h5py
@@ -138,6 +162,20 @@ def _check_arrays(a: dict[str, np.ndarray], path: Path) -> None:
         raise DatasetError(where + f"episode_split must have one code per episode ({n_ep})")
     if np.any((sp < 0) | (sp >= len(SPLITS))):
         raise DatasetError(where + "episode_split codes must be 0 (train), 1 (val) or 2 (test)")
+    for name, (_, tail) in NUISANCE_ARRAYS.items():
+        if name not in a:
+            continue
+        shape = a[name].shape
+        if (
+            shape[:1] != (n,)
+            or len(shape) != 1 + len(tail)
+            or any(
+                want is not None and got != want for got, want in zip(shape[1:], tail, strict=True)
+            )
+        ):
+            raise DatasetError(where + f"{name} must have one entry per frame, got {shape}")
+        if name == "observed" and np.any(a[name] > 1):
+            raise DatasetError(where + "observed must be 0 (missing) or 1 (seen)")
 
 
 @dataclass
@@ -152,6 +190,8 @@ class Dataset:
     step: np.ndarray  # (F,) int64
     episode_split: np.ndarray  # (E,) int8
     attrs: dict[str, Any]
+    #: the nuisance arrays the file holds (`NUISANCE_ARRAYS`), (F, ...) each
+    nuisance: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def checksum(self) -> str:
@@ -165,21 +205,34 @@ class Dataset:
         """(E,) frames per episode."""
         return np.bincount(self.episode, minlength=self.n_episodes)
 
-    def split(self, name: str) -> SplitData:
-        """Frames of the episodes in split `name` (train, val or test), with true states."""
+    def split_frames(self, name: str) -> np.ndarray:
+        """(F_split,) indices into the file's frames of the episodes in split `name`."""
         if name not in SPLITS:
             raise ValueError(f"unknown split {name!r}")
-        code = SPLITS.index(name)
-        eps = np.flatnonzero(self.episode_split == code)
-        mask = np.isin(self.episode, eps)
+        eps = np.flatnonzero(self.episode_split == SPLITS.index(name))
+        return np.flatnonzero(np.isin(self.episode, eps))
+
+    def split(self, name: str) -> SplitData:
+        """Frames of the episodes in split `name` (train, val or test), with true states.
+
+        Where the file has an `observed` array, the split carries it and the images of the
+        frames that are not observed are all zeros, whatever the file holds there.
+        """
+        frames = self.split_frames(name)
+        eps = np.flatnonzero(self.episode_split == SPLITS.index(name))
         lengths = self.episode_lengths()[eps]
-        images = torch.from_numpy(np.ascontiguousarray(self.images[mask].transpose(0, 3, 1, 2)))
+        images = torch.from_numpy(np.ascontiguousarray(self.images[frames].transpose(0, 3, 1, 2)))
+        observed = None
+        if "observed" in self.nuisance:
+            observed = torch.from_numpy(self.nuisance["observed"][frames].astype(bool))
+            images[~observed] = 0
         return SplitData(
             images=images,
-            controls=torch.from_numpy(actions_to_controls(self.actions[mask])),
+            controls=torch.from_numpy(actions_to_controls(self.actions[frames])),
             lengths=torch.from_numpy(lengths.astype(np.int64)),
-            states=torch.from_numpy(self.states[mask]),
+            states=torch.from_numpy(self.states[frames]),
             name=name,
+            observed=observed,
         )
 
 
@@ -217,6 +270,13 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
                         f"{p}: {name} has dtype {ds.dtype}, expected {np.dtype(dtype)}"
                     )
                 arrays[name] = ds[()]
+            for name, (kind, _) in NUISANCE_ARRAYS.items():
+                if name in f:
+                    if f[name].dtype != np.dtype(kind):
+                        raise DatasetError(
+                            f"{p}: {name} has dtype {f[name].dtype}, expected {np.dtype(kind)}"
+                        )
+                    arrays[name] = f[name][()]
             attrs = {k: _attr(v) for k, v in f.attrs.items()}
     except DatasetError:
         raise
@@ -242,7 +302,8 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
             f"{p}: images are {h}x{w}x{c} but attributes say {attrs['image_size']} px, "
             f"{attrs['channels']} channel(s)"
         )
-    return Dataset(path=p, attrs=attrs, **arrays)
+    nuisance = {k: arrays.pop(k) for k in NUISANCE_ARRAYS if k in arrays}
+    return Dataset(path=p, attrs=attrs, nuisance=nuisance, **arrays)
 
 
 def _attr(v: Any) -> Any:

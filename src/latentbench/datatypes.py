@@ -32,11 +32,14 @@ class Observations:
             (the push direction, -1 or +1; 0 after an episode's last frame).
         states: (N, T, 4) float64 true states, or None. Only an estimator with
             `needs_states = True` ever receives them.
+        observed: (N, T) bool, False where the frame is missing (the dropout task: its image
+            is all zeros and carries nothing), or None where every frame is observed.
     """
 
     images: Tensor
     controls: Tensor
     states: Tensor | None = None
+    observed: Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.images.ndim != 5:
@@ -50,6 +53,10 @@ class Observations:
             )
         if self.states is not None and tuple(self.states.shape) != (n, t, 4):
             raise UsageError(f"states must be ({n}, {t}, 4), got {tuple(self.states.shape)}")
+        if self.observed is not None and (
+            tuple(self.observed.shape) != (n, t) or self.observed.dtype != torch.bool
+        ):
+            raise UsageError(f"observed must be ({n}, {t}) bool, got {tuple(self.observed.shape)}")
 
     @property
     def n_traj(self) -> int:
@@ -61,7 +68,32 @@ class Observations:
 
     def without_states(self) -> Observations:
         """The same observations with the true states removed."""
-        return Observations(images=self.images, controls=self.controls, states=None)
+        return Observations(self.images, self.controls, None, self.observed)
+
+    def last_seen(self) -> Tensor:
+        """(N, T) int64: the last observed step at or before each step (the step itself where
+        it is observed, or where no earlier step is): what a per-frame method reads instead of
+        a missing frame."""
+        n, t = self.images.shape[:2]
+        steps = torch.arange(t).expand(n, t)
+        if self.observed is None:
+            return steps.clone()
+        last = torch.cummax(torch.where(self.observed.cpu(), steps, -1), dim=1).values
+        return torch.where(last < 0, steps, last)
+
+    def predecessors(self) -> Tensor:
+        """(N * T,) flat frame indices of each step's predecessor for a two-frame feature:
+        the last observed step before it (the first step stands in for its own)."""
+        n, t = self.images.shape[:2]
+        last = self.last_seen()
+        prev = torch.cat((last[:, :1].clamp(max=0), last[:, :-1]), 1)
+        return (torch.arange(n)[:, None] * t + prev).flatten()
+
+    def subset(self, idx: Tensor) -> Observations:
+        """Trajectories `idx` (n,) of these observations."""
+        states = None if self.states is None else self.states[idx]
+        observed = None if self.observed is None else self.observed[idx]
+        return Observations(self.images[idx], self.controls[idx], states, observed)
 
     def float_images(self, device: torch.device | str | None = None) -> Tensor:
         """Images as float32 in [0, 1] on `device`: (N, T, C, H, W)."""
@@ -129,6 +161,8 @@ class SplitData:
         lengths: (E,) int64 episode lengths (frames), in file order.
         states: (F, 4) float64 true states, or None when the harness withholds them; for a
             supervised readout on a task with other probe targets, (F, S) those targets.
+        observed: (F,) bool, False where the frame is missing (its image all zeros), or None
+            where every frame is observed.
     """
 
     images: Tensor
@@ -136,6 +170,7 @@ class SplitData:
     lengths: Tensor
     states: Tensor | None = None
     name: str = ""
+    observed: Tensor | None = None
     _starts: Tensor = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -156,7 +191,23 @@ class SplitData:
 
     def without_states(self) -> SplitData:
         """The same split with true states removed."""
-        return SplitData(self.images, self.controls, self.lengths, None, self.name)
+        return self.with_states(None)
+
+    def with_states(self, states: Tensor | None) -> SplitData:
+        """The same split with `states` (F, S) (or None) in place of its states."""
+        return SplitData(self.images, self.controls, self.lengths, states, self.name, self.observed)
+
+    def predecessors(self) -> Tensor:
+        """(F,) each frame's predecessor for a two-frame feature: the last observed frame
+        before it in its episode (an episode's first frame stands in for its own)."""
+        idx = torch.arange(self.n_frames)
+        start = torch.zeros(self.n_frames, dtype=torch.bool)
+        start[self._starts[self.lengths > 0]] = True
+        if self.observed is None:
+            return torch.where(start, idx, idx - 1)
+        seen = start | self.observed
+        last = torch.cummax(torch.where(seen, idx, -1), dim=0).values  # >= the episode start
+        return torch.where(start, idx, torch.cat((last[:1], last[:-1])))
 
     def episode(self, i: int) -> Observations:
         """Episode i as one trajectory: Observations with N = 1, T = its length."""
@@ -166,7 +217,8 @@ class SplitData:
     def _gather(self, idx: Tensor) -> Observations:
         """Observations for frame indices idx (N, T)."""
         states = None if self.states is None else self.states[idx]
-        return Observations(images=self.images[idx], controls=self.controls[idx], states=states)
+        observed = None if self.observed is None else self.observed[idx]
+        return Observations(self.images[idx], self.controls[idx], states, observed)
 
     def window_starts(self, length: int, *, generator: torch.Generator | None = None) -> Tensor:
         """First frames of non-overlapping windows of `length` frames inside episodes.
@@ -212,12 +264,16 @@ class SplitData:
                 break
             yield self._gather(chunk[:, None] + offsets[None])
 
+    def segment_frames(self, length: int) -> Tensor:
+        """(N, length) frame indices (into this split) of the segments `segments` returns."""
+        starts = self.window_starts(length)
+        if len(starts) == 0:
+            raise DatasetError(f"{self.name or 'split'} has no episode of at least {length} frames")
+        return starts[:, None] + torch.arange(length)[None]
+
     def segments(self, length: int) -> Observations:
         """All non-overlapping windows of `length` frames from each episode's start.
 
         This is the fixed-length test set: (N, length, ...) with N the number of segments.
         """
-        starts = self.window_starts(length)
-        if len(starts) == 0:
-            raise DatasetError(f"{self.name or 'split'} has no episode of at least {length} frames")
-        return self._gather(starts[:, None] + torch.arange(length)[None])
+        return self._gather(self.segment_frames(length))

@@ -253,13 +253,24 @@ def _first_step(
     n: int,
     m: int,
     device: torch.device,
+    observed: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Draw x_0 and its incremental log weight: returns (N, M, d) and (N, M)."""
-    if initial_proposal is None:
+    """Draw x_0 and its incremental log weight: returns (N, M, d) and (N, M).
+
+    A trajectory whose frame is missing (`observed` (N,) False) draws from `initial` and
+    gets no weight (0): there is no frame to propose from or to weigh with.
+    """
+    some_missing = observed is not None and not bool(observed.all())
+    if initial_proposal is None or some_missing:
         x = initial.sample(n, m)
         log_q = None
-    else:
-        x, log_q = initial_proposal.sample(n, m)
+    if initial_proposal is not None:
+        x_prop, log_q = initial_proposal.sample(n, m)
+        if some_missing:
+            assert observed is not None
+            x = torch.where(observed[:, None, None], x_prop, x)
+        else:
+            x = x_prop
     if not isinstance(x, Tensor) or x.ndim != 3 or x.shape[:2] != (n, m):
         got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
         raise UsageError(f"the initial sample must have shape ({n}, {m}, d), got {got}")
@@ -272,7 +283,14 @@ def _first_step(
         log_p = initial.log_prob(x)
         _check(log_p, (n, m), "initial.log_prob", 0)
         log_incr = log_incr + (log_p - log_q)
-    return x, log_incr
+    return x, _unobserved_zero(log_incr, observed)
+
+
+def _unobserved_zero(log_incr: Tensor, observed: Tensor | None) -> Tensor:
+    """The incremental log weights (N, M) with 0 where the step's frame is missing."""
+    if observed is None or bool(observed.all()):
+        return log_incr
+    return torch.where(observed[:, None], log_incr, torch.zeros_like(log_incr))
 
 
 def _next_step(
@@ -282,20 +300,27 @@ def _next_step(
     x_prev: Tensor,
     u_prev: Tensor,
     t: int,
+    observed: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Propagate the particles to step t and weight them: returns (N, M, d) and (N, M).
 
     Bootstrap: log w_t = log p(y_t | x_t). With a proposal:
     log w_t = log p(y_t | x_t) + (log p(x_t | x_{t-1}, u_{t-1}) - log q), the bracket computed
     first, so a proposal whose log q equals the transition's log density adds exactly zero.
+    A trajectory whose frame is missing (`observed` (N,) False) is propagated by the
+    transition and gets no weight (0): the filter predicts through the gap.
     """
     shape = tuple(x_prev.shape)
-    if proposal is None:
-        x = transition.sample(x_prev, u_prev, t)
-        _check(x, shape, "transition.sample", t)
-        log_incr = log_likelihood(x, t)
-        _check(log_incr, shape[:2], "log_likelihood", t)
-        return x, log_incr
+    some_missing = observed is not None and not bool(observed.all())
+    if proposal is None or some_missing:
+        x_prior = transition.sample(x_prev, u_prev, t)
+        _check(x_prior, shape, "transition.sample", t)
+        if observed is not None and not bool(observed.any()):  # no frame at all: predict
+            return x_prior, torch.zeros(shape[:2], dtype=x_prior.dtype, device=x_prior.device)
+        if proposal is None:
+            log_incr = log_likelihood(x_prior, t)
+            _check(log_incr, shape[:2], "log_likelihood", t)
+            return x_prior, _unobserved_zero(log_incr, observed)
     x, log_q = proposal.sample(x_prev, u_prev, t)
     _check(x, shape, "proposal.sample", t)
     _check(log_q, shape[:2], "proposal log_q", t)
@@ -303,7 +328,12 @@ def _next_step(
     _check(log_incr, shape[:2], "log_likelihood", t)
     log_p = transition.log_prob(x, x_prev, u_prev, t)
     _check(log_p, shape[:2], "transition.log_prob", t)
-    return x, log_incr + (log_p - log_q)
+    log_incr = log_incr + (log_p - log_q)
+    if not some_missing:
+        return x, log_incr
+    assert observed is not None
+    x = torch.where(observed[:, None, None], x, x_prior)
+    return x, _unobserved_zero(log_incr, observed)
 
 
 def particle_filter(
@@ -320,6 +350,7 @@ def particle_filter(
     generator: torch.Generator | None = None,
     differentiable: bool = False,
     keep_particles: bool = True,
+    observed: Tensor | None = None,
 ) -> PFResult:
     """Run a batched sequential importance resampling filter over N trajectories.
 
@@ -353,6 +384,9 @@ def particle_filter(
         generator: source of the resampling uniforms (the model objects hold their own).
         differentiable: keep the autograd graph (see above).
         keep_particles: store particles and log weights of every step.
+        observed: (N, T) bool, False where a frame is missing: that step is predicted by the
+            transition (and `initial` at t = 0), not proposed from the frame, and not weighted;
+            the evidence is then that of the observed frames. None: every frame observed.
 
     Returns:
         a `PFResult` with means (N, T, d), particles (N, T, M, d) or None, log_weights
@@ -376,6 +410,7 @@ def particle_filter(
             ess_threshold,
             generator,
             keep_particles,
+            observed,
         )
 
 
@@ -391,6 +426,7 @@ def _run(
     ess_threshold: float,
     generator: torch.Generator | None,
     keep_particles: bool,
+    observed: Tensor | None = None,
 ) -> PFResult:
     """The loop over time of `particle_filter` (arguments as there; N from ``controls``)."""
     n = controls.shape[0]
@@ -408,7 +444,8 @@ def _run(
     )
     means, parts, weights, esss, flags = [], [], [], [], []
     for t in range(n_steps):
-        step = pf.step(_control_before(controls, t) if t > 0 else None)
+        seen = None if observed is None else observed[:, t]
+        step = pf.step(_control_before(controls, t) if t > 0 else None, seen)
         if t > 0:
             flags.append(step.resampled_before)
         means.append(step.mean)
@@ -489,17 +526,25 @@ class ParticleFilterStep:
         self._ess: Tensor | None = None
         self.log_evidence: Tensor = torch.zeros(0)
 
-    def step(self, u_prev: Tensor | None) -> PFStep:
+    def step(self, u_prev: Tensor | None, observed: Tensor | None = None) -> PFStep:
         """Produce the posterior at the next step t (0 on the first call).
 
         Arguments:
             u_prev: the control applied after step t-1, (N, c); ignored (may be None) at t = 0.
+            observed: (N,) bool, False for a trajectory whose frame t is missing (predicted
+                through, not weighted), or None for every frame seen.
         """
         t, n = self.t, self.n
         resampled = torch.zeros(n, dtype=torch.bool, device=self.device)
         if t == 0:
             x, log_incr = _first_step(
-                self.log_likelihood, self.initial, self.initial_proposal, n, self.m, self.device
+                self.log_likelihood,
+                self.initial,
+                self.initial_proposal,
+                n,
+                self.m,
+                self.device,
+                observed,
             )
             log_w = torch.full(
                 (n, self.m), -math.log(self.m), dtype=log_incr.dtype, device=x.device
@@ -515,7 +560,7 @@ class ParticleFilterStep:
                     x, log_w, self._ess, self.ess_threshold, self.generator
                 )
             x, log_incr = _next_step(
-                self.log_likelihood, self.transition, self.proposal, x, u_prev, t
+                self.log_likelihood, self.transition, self.proposal, x, u_prev, t, observed
             )
         log_w, log_z = _combine_weights(log_w, log_incr)
         self.log_evidence = self.log_evidence + log_z
@@ -683,6 +728,7 @@ def chunked_filter(
         sub = Observations(
             images=obs.images[a : a + chunk].to(device),
             controls=obs.controls[a : a + chunk].to(device),
+            observed=None if obs.observed is None else obs.observed[a : a + chunk].to(device),
         )
         parts.append(run(sub, gen, dequant))
     cat = {

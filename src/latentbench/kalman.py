@@ -177,7 +177,11 @@ def _project(params: LGSSMParams, y: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 def kalman_filter(
-    params: LGSSMParams, y: np.ndarray, u: np.ndarray, lengths: np.ndarray | None = None
+    params: LGSSMParams,
+    y: np.ndarray,
+    u: np.ndarray,
+    lengths: np.ndarray | None = None,
+    observed: np.ndarray | None = None,
 ) -> FilterResult:
     """Exact Kalman filter with the exact log-likelihood.
 
@@ -186,6 +190,8 @@ def kalman_filter(
         y: (N, T, p) observations.
         u: (N, T, m) controls; u[:, t] drives the step from t to t + 1.
         lengths: (N,) valid steps per trajectory (trailing padding), or None for all T.
+        observed: (N, T) bool, False where y_t is missing (no update, no likelihood: the
+            posterior is the prediction), or None for every step observed.
 
     Returns:
         FilterResult (means, covs, log_lik (N,), pred_means, pred_covs), float64.
@@ -194,7 +200,7 @@ def kalman_filter(
     if y.ndim != 3 or y.shape[2] != params.obs_dim:
         raise ValueError(f"y must be (N, T, {params.obs_dim}), got {y.shape}")
     h, s = _project(params, y)
-    return filter_projected(params, h, s, u, lengths)
+    return filter_projected(params, h, s, u, lengths, observed)
 
 
 def filter_projected(
@@ -203,16 +209,19 @@ def filter_projected(
     s: np.ndarray,
     u: np.ndarray,
     lengths: np.ndarray | None = None,
+    observed: np.ndarray | None = None,
 ) -> FilterResult:
     """`kalman_filter` from projected observations (to stream large p without holding y).
 
     The model is time-invariant and every trajectory starts from (mu0, P0), so the covariance
     sequence is the same for all of them: it is computed once, (T, d, d), and the returned
-    covariances are read-only broadcast views of it. Only the means are per trajectory.
+    covariances are read-only broadcast views of it. Only the means are per trajectory. With
+    missing observations (`observed` not all True) each trajectory has its own covariances
+    (`_filter_missing`).
 
     Arguments:
-        h: (N, T, d) C^T R^-1 (y_t - c); s: (N, T) (y_t - c)^T R^-1 (y_t - c); u, lengths as in
-        `kalman_filter`.
+        h: (N, T, d) C^T R^-1 (y_t - c); s: (N, T) (y_t - c)^T R^-1 (y_t - c); u, lengths,
+        observed as in `kalman_filter`.
     """
     params.validate()
     n, t_total, d = h.shape
@@ -220,6 +229,12 @@ def filter_projected(
     if u.shape[:2] != (n, t_total) or u.ndim != 3 or u.shape[2] != params.B.shape[1]:
         raise ValueError(f"u must be ({n}, {t_total}, {params.B.shape[1]}), got {u.shape}")
     mask = _mask(n, t_total, lengths)
+    if observed is not None:
+        observed = np.asarray(observed, dtype=bool)
+        if observed.shape != (n, t_total):
+            raise ValueError(f"observed must be ({n}, {t_total}), got {observed.shape}")
+        if not observed.all():
+            return _filter_missing(params, h, s, u, mask, observed)
     a, b, q = params.A, params.B, params.Q
     drift = params.drift_or_zero()
     jmat = _sym(params.C.T @ (params.C / params.R_diag[:, None]))  # (d, d)
@@ -262,6 +277,52 @@ def filter_projected(
         pmeans,
         np.broadcast_to(pcovs, (n, t_total, d, d)),
     )
+
+
+def _filter_missing(
+    params: LGSSMParams,
+    h: np.ndarray,
+    s: np.ndarray,
+    u: np.ndarray,
+    mask: np.ndarray,
+    observed: np.ndarray,
+) -> FilterResult:
+    """`filter_projected` with missing observations: per-trajectory covariances (N, T, d, d).
+
+    A step that is not observed (or is padding) gets no update and no likelihood: its
+    posterior is its prediction (padding keeps the last valid posterior instead).
+    """
+    n, t_total, d = h.shape
+    a, q = params.A, params.Q
+    jmat = _sym(params.C.T @ (params.C / params.R_diag[:, None]))
+    const = params.obs_dim * _LOG2PI + float(np.log(params.R_diag).sum())
+    eye = np.eye(d)
+    drive = u @ params.B.T + params.drift_or_zero()
+    means, pmeans = np.zeros((n, t_total, d)), np.zeros((n, t_total, d))
+    covs, pcovs = np.zeros((n, t_total, d, d)), np.zeros((n, t_total, d, d))
+    log_lik = np.zeros(n)
+    mu = np.broadcast_to(params.mu0, (n, d)).copy()
+    cov = np.broadcast_to(params.P0, (n, d, d)).copy()
+    for t in range(t_total):
+        if t > 0:
+            mu = means[:, t - 1] @ a.T + drive[:, t - 1]
+            cov = _sym(a @ covs[:, t - 1] @ a.T + q)
+        pmeans[:, t], pcovs[:, t] = mu, cov
+        big = eye + cov @ jmat  # (N, d, d)
+        post_cov = _sym(np.linalg.solve(big, cov))
+        ht = h[:, t]
+        g = ht - mu @ jmat
+        gp = np.einsum("nd,nde->ne", g, post_cov)
+        quad = s[:, t] - 2.0 * (mu * ht).sum(1) + ((mu @ jmat) * mu).sum(1) - (g * gp).sum(1)
+        upd = mask[:, t] & observed[:, t]
+        log_lik += np.where(upd, -0.5 * (const + np.linalg.slogdet(big)[1] + quad), 0.0)
+        mu_t = np.where(upd[:, None], mu + gp, mu)
+        cov_t = np.where(upd[:, None, None], post_cov, cov)
+        if t > 0:  # padding keeps the last valid posterior
+            mu_t = np.where(mask[:, t, None], mu_t, means[:, t - 1])
+            cov_t = np.where(mask[:, t, None, None], cov_t, covs[:, t - 1])
+        means[:, t], covs[:, t] = mu_t, cov_t
+    return FilterResult(means, covs, log_lik, pmeans, pcovs)
 
 
 def _gains(params: LGSSMParams, filtered: FilterResult) -> np.ndarray:

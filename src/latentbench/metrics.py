@@ -474,7 +474,13 @@ def coverage_particles(
 # ---------------------------------------------------------------------------------------- images
 
 
-def bits_per_dim(log_evidence: np.ndarray | None, *, n_steps: int, n_dims: int) -> float:
+def bits_per_dim(
+    log_evidence: np.ndarray | None,
+    *,
+    n_steps: int,
+    n_dims: int,
+    frames_seen: np.ndarray | None = None,
+) -> float:
     """Bits per image dimension of 8-bit images from a dequantized density (docs/design.md 5).
 
     `log_evidence` is log p(y_1:T) in nats of the density on [0, 1]^(T*D) of uniformly
@@ -489,6 +495,9 @@ def bits_per_dim(log_evidence: np.ndarray | None, *, n_steps: int, n_dims: int) 
             density (returns NaN).
         n_steps: T, the number of frames each evidence covers.
         n_dims: D = C * H * W, dimensions per frame.
+        frames_seen: (N,) the frames each evidence covers where some are missing (the
+            evidence of the observed frames alone), or None for n_steps each; the bits are
+            then per observed dimension, sum_N log_evidence over sum_N frames_seen * D.
 
     Returns:
         Bits per dimension as a float; NaN when `log_evidence` is None.
@@ -500,6 +509,12 @@ def bits_per_dim(log_evidence: np.ndarray | None, *, n_steps: int, n_dims: int) 
     le = check_array("log_evidence", log_evidence, 1)
     if le.shape[0] < 1:
         raise UsageError("log_evidence is empty")
+    if frames_seen is not None:
+        seen = np.asarray(frames_seen, dtype=np.float64)
+        if seen.shape != le.shape or seen.sum() < 1:
+            raise UsageError(f"frames_seen must be ({le.shape[0]},) with some frame seen")
+        total = float(seen.sum()) * dims
+        return float(-(np.sum(le) - total * _LOG_256) / (total * math.log(2.0)))
     total = t_steps * dims
     return float(-(np.mean(le) - total * _LOG_256) / (total * math.log(2.0)))
 

@@ -216,8 +216,10 @@ def plot_nonlinear_probe(summary: pd.DataFrame, path: Path) -> bool:
     """One panel per probe target: each method's test R^2 through the affine probe (bar) and
     through the nonlinear one (`r2nl_*`, a marker); False (nothing written) without them.
     R^2 below `_R2_LEFT` is drawn at the edge."""
-    panels = _R2_CIRCULAR if "r2_cos_theta_mean" in summary.columns else _R2_PANELS
-    panels = tuple(p for p in panels if f"r2nl_{p[0][3:]}_mean" in summary.columns)
+    every: tuple[tuple[str, str], ...] = (
+        _R2_CIRCULAR if "r2_cos_theta_mean" in summary.columns else _R2_PANELS
+    )
+    panels = tuple(p for p in every if f"r2nl_{p[0][3:]}_mean" in summary.columns)
     if not panels or summary.empty:
         return False
     import matplotlib
@@ -246,12 +248,55 @@ def plot_nonlinear_probe(summary: pd.DataFrame, path: Path) -> bool:
     return True
 
 
+def plot_by_noise(summary: pd.DataFrame, path: Path) -> bool:
+    """The noise task: each method's test R^2 of theta and theta_dot, and its coverage90,
+    against the noise level (the four bins of `tasks.nuisance.step_groups`), one line per
+    method label; False (nothing written) on a dataset without noise levels."""
+    from latentbench.tasks.nuisance import NOISE_BINS
+
+    bins = [f"noise{k}" for k in range(1, NOISE_BINS + 1)]
+    panels = [("r2_theta_{}", "R^2 theta"), ("r2_theta_dot_{}", "R^2 theta_dot"),
+              ("cov90_{}", "coverage90 (nominal 0.9)")]  # fmt: skip
+    if f"r2_theta_{bins[0]}_mean" not in summary.columns:
+        return False
+    rows = summary.dropna(subset=[f"r2_theta_{b}_mean" for b in bins], how="all")
+    if rows.empty:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = (np.arange(NOISE_BINS) + 0.5) / NOISE_BINS  # bin centres, fractions of sigma_max
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.6))
+    for ax, (pattern, title) in zip(axes, panels, strict=True):
+        for _, r in rows.iterrows():
+            y = np.array([r.get(f"{pattern.format(b)}_mean", math.nan) for b in bins], float)
+            if np.isfinite(y).any():
+                ax.plot(x, y, marker="o", ms=3, label=str(r["method_label"]))
+        if title.startswith("coverage"):
+            ax.axhline(0.9, color="0.6", lw=1, ls="--")
+            ax.set_ylim(0, 1.02)
+        else:
+            ax.set_ylim(max(_R2_LEFT, ax.get_ylim()[0]), 1.02)
+        ax.set_xlim(0, 1)
+        ax.set_xlabel("noise std, fraction of sigma_max (bin centre)")
+        ax.set_title(title, fontsize=9)
+    axes[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle("test scores by the frame's pixel-noise level", fontsize=10)
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+    return True
+
+
 def write_plots(
     df: pd.DataFrame, summary: pd.DataFrame, out_dir: Path, *, runs_dir: Path
 ) -> list[Path]:
     """Write out_dir/plots/trajectory_<label>.png, plots/metrics.png, where a bracketing row
-    ran plots/r2_brackets.png, where a method has a posterior plots/reliability.png, and the
-    affine against the nonlinear probe's R^2 in plots/r2_nonlinear.png.
+    ran plots/r2_brackets.png, where a method has a posterior plots/reliability.png, the
+    affine against the nonlinear probe's R^2 in plots/r2_nonlinear.png, and on the noise task
+    the scores by noise level in plots/by_noise.png.
 
     Trajectories come from `runs_dir`/<run_id>.traj.npz of the first ok run of each label
     (labels without one get no trajectory plot).
@@ -279,4 +324,6 @@ def write_plots(
             written.append(plots / "reliability.png")
         if plot_nonlinear_probe(summary, plots / "r2_nonlinear.png"):
             written.append(plots / "r2_nonlinear.png")
+        if plot_by_noise(summary, plots / "by_noise.png"):
+            written.append(plots / "by_noise.png")
     return written

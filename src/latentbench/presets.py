@@ -37,6 +37,9 @@ class CollectConfig:
     val_frac: float = 0.15  #: fraction of episodes in the validation split
     test_frac: float = 0.15  #: fraction of episodes in the test split
     dqn_timesteps: int = 50_000  #: training budget of the dqn policy (cached per seed)
+    #: a nuisance task's strength (its `Task.severity_means`; the task sets its default); 0 on
+    #: the clean tasks
+    severity: float = 0.0
 
     def validate(self) -> None:
         """Raise UsageError naming the first impossible setting."""

@@ -16,6 +16,7 @@ import pandas as pd
 
 from latentbench.errors import UsageError
 from latentbench.io import atomic_path, atomic_write_text
+from latentbench.tasks.nuisance import GROUPS
 
 __all__ = [
     "ID_COLUMNS",
@@ -113,6 +114,21 @@ STRICT_COLUMNS = [
     *(f"{kind}_{t}" for kind in ("nees", "cov50", "cov90", "crps") for t in _TARGETS),
     *RELIABILITY_COLUMNS,
 ]
+#: the nuisance tasks' columns (`scoring`, `tasks.nuisance.step_groups`): per group of test
+#: steps (the dropout task's missing frames, the noise task's four noise levels) R^2 per state
+#: target, coverage90 and state NLL; and how much of the distractors a latent holds
+TASK_COLUMNS = [
+    *(
+        col
+        for g in GROUPS
+        for col in (
+            *(f"r2_{t}_{g}" for t in ("x", "x_dot", "theta", "theta_dot")),
+            f"cov90_{g}",
+            f"nll_{g}",
+        )  # fmt: skip
+    ),
+    "r2_distractor",
+]
 #: the circular columns that `aggregate` averages where a dataset has them
 CIRCULAR_COLUMNS = [c for c in EXTRA_COLUMNS if c.endswith(("_cos_theta", "_sin_theta"))] + [
     "angle_err_deg"
@@ -147,6 +163,7 @@ def runs_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
             df[c] = math.nan
     params = sorted(c for c in df.columns if c.startswith("p_"))
     fixed = ID_COLUMNS + params + TAIL_ID + METRIC_COLUMNS + EXTRA_COLUMNS + STRICT_COLUMNS
+    fixed += TASK_COLUMNS
     rest = sorted(c for c in df.columns if c not in fixed)
     cols = [c for c in fixed if c in df.columns] + rest
     df = df[cols]
@@ -186,7 +203,7 @@ def aggregate(df: pd.DataFrame) -> pd.DataFrame:
     extra = ["ess_mean", "particles"] + [
         c for c in EXTRA_COLUMNS if c.startswith("phys_") and c != "phys_reason"
     ]
-    extra += CIRCULAR_COLUMNS + STRICT_COLUMNS
+    extra += CIRCULAR_COLUMNS + STRICT_COLUMNS + TASK_COLUMNS
     metric_cols = [c for c in METRIC_COLUMNS + extra if c in df.columns]
     params = [c for c in df.columns if c.startswith("p_")]
     out = []
@@ -323,10 +340,49 @@ def calibration_rows(summary: pd.DataFrame) -> tuple[list[str], list[list[str]]]
     return header, rows
 
 
+def task_rows(summary: pd.DataFrame) -> tuple[str, list[str], list[list[str]]]:
+    """The nuisance task's table, if the summary has its columns: (a one-line caption, header,
+    cells). Dropout: R^2 and coverage90 on the missing steps beside all steps; noise: R^2 of
+    theta and coverage90 per noise level; distractors: r2_distractor (low is good)."""
+    cols: list[tuple[str, str, str]] = []
+    caption = ""
+    if "r2_x_missing_mean" in summary.columns:
+        caption = "Missing frames: the test steps no estimator saw beside all test steps."
+        for t, h in (("x", "x"), ("theta", "th"), ("theta_dot", "thdot")):
+            cols += [
+                (f"r2_{t}", f"R2 {h}", "{:.3f}"),
+                (f"r2_{t}_missing", f"R2 {h} miss", "{:.3f}"),
+            ]
+        cols += [("coverage90", "cov90", "{:.2f}"), ("cov90_missing", "cov90 miss", "{:.2f}")]
+    elif "r2_theta_noise1_mean" in summary.columns:
+        caption = "By the frame's pixel-noise level (quarters of sigma_max, 1 the lowest)."
+        bins = [c[len("cov90_") :] for c in TASK_COLUMNS if c.startswith("cov90_noise")]
+        cols += [(f"r2_theta_{b}", f"R2 th {b[5:]}", "{:.3f}") for b in bins]
+        cols += [(f"cov90_{b}", f"cov90 {b[5:]}", "{:.2f}") for b in bins]
+    elif "r2_distractor_mean" in summary.columns:
+        caption = (
+            "How much of the distractors the latent holds (R^2 of their positions; low is good)."
+        )
+        cols = [("r2_theta", "R2 th", "{:.3f}"), ("r2_theta_dot", "R2 thdot", "{:.3f}"),
+                ("r2_distractor", "R2 distractor", "{:.3f}")]  # fmt: skip
+    if not cols:
+        return "", [], []
+    header = ["method", *(h for _, h, _ in cols)]
+    rows = [
+        [str(r["method_label"]), *(_cell(r[f"{c}_mean"], r[f"{c}_std"], f) for c, _, f in cols)]
+        for _, r in summary.iterrows()
+    ]
+    return caption, header, rows
+
+
 def markdown_table(summary: pd.DataFrame) -> str:
     """The headline table as GitHub markdown (mean ± std across seeds; n/a where undefined),
-    then, where a method has a posterior, the calibration table (`calibration_rows`)."""
+    then, where a method has a posterior, the calibration table (`calibration_rows`), and on
+    a nuisance task its own table (`task_rows`)."""
     text = _markdown(*headline_rows(summary))
+    caption, header, rows = task_rows(summary)
+    if rows:
+        text += f"\n{caption}\n\n" + _markdown(header, rows)
     header, rows = calibration_rows(summary)
     if rows:
         text += (

@@ -46,6 +46,7 @@ __all__ = [
     "git_info",
     "base_row",
     "probe_subset",
+    "probe_indices",
 ]
 
 
@@ -199,15 +200,17 @@ def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def probe_indices(n: int, k: int, seed: int) -> torch.Tensor:
+    """(min(n, k),) sorted indices of the trajectories `probe_subset` keeps."""
+    if n <= k:
+        return torch.arange(n)
+    g = torch.Generator().manual_seed(seed)
+    return torch.randperm(n, generator=g)[:k].sort().values
+
+
 def probe_subset(obs: Observations, k: int, seed: int) -> Observations:
     """At most k trajectories of `obs`, chosen with a seeded generator."""
-    n = obs.n_traj
-    if n <= k:
-        return obs
-    g = torch.Generator().manual_seed(seed)
-    idx = torch.randperm(n, generator=g)[:k].sort().values
-    states = None if obs.states is None else obs.states[idx]
-    return Observations(obs.images[idx], obs.controls[idx], states)
+    return obs if obs.n_traj <= k else obs.subset(probe_indices(obs.n_traj, k, seed))
 
 
 def _check_output(out: FilterOutput, obs: Observations, what: str) -> None:
@@ -315,8 +318,9 @@ def _run_estimator(
     traj: dict[str, Any],
     keep: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    from latentbench.scoring import score, trajectory_for_plot
+    from latentbench.scoring import distractor_r2, score, trajectory_for_plot
     from latentbench.tasks import task_of
+    from latentbench.tasks.nuisance import distractor_targets, step_groups
 
     task = task_of(ds.attrs)
     est: Estimator = cls(**spec.params)
@@ -326,7 +330,13 @@ def _run_estimator(
     train, val, test = ds.split("train"), ds.split("val"), ds.split("test")
     row["n_train_episodes"], row["n_test_episodes"] = train.n_episodes, test.n_episodes
     test_obs = test.segments(ctx.eval_length)
-    probe_obs = probe_subset(train.segments(ctx.eval_length), ctx.probe_segments, spec.seed)
+    train_segments = train.segments(ctx.eval_length)
+    probe_idx = probe_indices(train_segments.n_traj, ctx.probe_segments, spec.seed)
+    probe_obs = probe_subset(train_segments, ctx.probe_segments, spec.seed)
+    # the file frames of every scored step: the nuisance arrays, for the harness alone
+    test_frames = ds.split_frames("test")[test.segment_frames(ctx.eval_length).numpy()]
+    probe_frames = ds.split_frames("train")[train.segment_frames(ctx.eval_length).numpy()]
+    probe_frames = probe_frames[probe_idx.numpy()]
     assert test_obs.states is not None and probe_obs.states is not None  # from the file
     # the scores are on the task's probe targets (the states themselves on the standard task)
     test_states = task.targets(test_obs.states.numpy())
@@ -362,6 +372,7 @@ def _run_estimator(
     finally:
         peak_mb = mem.stop()
     n_pixels = int(np.prod(test_obs.images.shape[2:]))
+    severity = float(ds.attrs.get("collect_config", {}).get("severity", 0.0))
     metrics, probe = score(
         probe_out,
         probe_states,
@@ -370,7 +381,17 @@ def _run_estimator(
         burn_in=ctx.burn_in,
         n_pixels=n_pixels,
         names=task.target_names,
+        step_groups=step_groups(task.nuisance, ds.nuisance, test_frames, severity),
+        observed=None if test_obs.observed is None else test_obs.observed.numpy(),
     )
+    if "distractors" in ds.nuisance:
+        metrics["r2_distractor"] = distractor_r2(
+            probe_out,
+            distractor_targets(ds.nuisance, probe_frames),
+            test_out,
+            distractor_targets(ds.nuisance, test_frames),
+            burn_in=ctx.burn_in,
+        )
     traj.update(trajectory_for_plot(test_out, test_states, probe))
     bad = [k for k in ("r2_x", "nrmse") if not math.isfinite(metrics[k])]
     if bad:
@@ -428,10 +449,7 @@ def _run_estimator(
 
 def _with_targets(split: Any, task: Any) -> Any:
     """`split` (SplitData with states) with its states replaced by the task's probe targets."""
-    from latentbench.datatypes import SplitData
-
-    targets = torch.from_numpy(task.targets(split.states.numpy()))
-    return SplitData(split.images, split.controls, split.lengths, targets, split.name)
+    return split.with_states(torch.from_numpy(task.targets(split.states.numpy())))
 
 
 def _physics(a: np.ndarray, b: np.ndarray, probe: Any) -> dict[str, float]:

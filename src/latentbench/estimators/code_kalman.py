@@ -2,7 +2,8 @@
 
 `fit` trains the method's trainer (the autoencoder, then the model of its codes); `filter`
 encodes every frame and returns the exact Kalman filter's means and covariances of the latent
-state x_t = [a_t, velocity] (so state NLL and coverage are scored), and `predict(k)` rolls the
+state x_t = [a_t, velocity] (so state NLL and coverage are scored; a missing frame's code gets
+no update: the filter predicts through it), and `predict(k)` rolls the
 learned (A, B, drift) open loop from the filtered means with the recorded controls. The
 density is over codes, not pixels: log_evidence is None (bits/dim NaN).
 """
@@ -83,7 +84,8 @@ class CodeKalmanEstimator(Estimator):
         predict(k) -> (N, T - k, d). No pixel density."""
         params = self._model().lgssm()
         u = obs.controls.double().numpy()
-        res = kalman.kalman_filter(params, self.encode(obs), u)
+        seen = None if obs.observed is None else obs.observed.numpy()
+        res = kalman.kalman_filter(params, self.encode(obs), u, observed=seen)
         means = torch.from_numpy(res.means)
         a, b = torch.from_numpy(params.A), torch.from_numpy(params.B)
         drift = torch.from_numpy(params.drift_or_zero())

@@ -212,18 +212,21 @@ class LGSSMEstimator(Estimator):
         y = dequantize(obs.images.flatten(2), gen).double().numpy()  # (N, T, D)
         u = obs.controls.detach().cpu().double().numpy()
         mu0, p0 = self._prior
+        # a missing frame: no update and no density (the evidence is the observed frames')
+        seen = np.ones(y.shape[:2], bool) if obs.observed is None else obs.observed.numpy()
         if model is not None:
             start_mu, start_p = model.mu0.copy(), model.P0.copy()  # the dynamic block
             start_mu[: dyn.latent_dim], start_p[: dyn.latent_dim, : dyn.latent_dim] = mu0, p0
-            res = kalman.kalman_filter(replace(model, mu0=start_mu, P0=start_p), y, u)
+            start = replace(model, mu0=start_mu, P0=start_p)
+            res = kalman.kalman_filter(start, y, u, observed=seen)
             log_lik = res.log_lik
         else:  # codes + isotropic complement: the pixel density factorizes exactly
             basis, mean = self._pca
             yc = y - mean
             z = yc @ basis
-            res = kalman.kalman_filter(replace(dyn, mu0=mu0, P0=p0), z, u)
-            sq = (yc**2).sum((1, 2)) - (z**2).sum((1, 2))
-            log_lik = res.log_lik + self._complement_ll(sq, obs.n_steps)
+            res = kalman.kalman_filter(replace(dyn, mu0=mu0, P0=p0), z, u, observed=seen)
+            sq = (((yc**2).sum(2) - (z**2).sum(2)) * seen).sum(1)
+            log_lik = res.log_lik + self._complement_ll(sq, seen.sum(1))
         d = dyn.latent_dim
         means = torch.from_numpy(np.ascontiguousarray(res.means[..., :d]))
         a, b = (torch.from_numpy(m) for m in (dyn.A, dyn.B))

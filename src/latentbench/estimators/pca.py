@@ -62,7 +62,7 @@ def stacked_features(images: Tensor, idx: Tensor, prev: Tensor | None) -> Tensor
 
 
 def fit_linear_dynamics(
-    z: Tensor, u: Tensor, lengths: Tensor, ridge: float
+    z: Tensor, u: Tensor, lengths: Tensor, ridge: float, observed: Tensor | None = None
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Ridge least squares for z_{t+1} = A z_t + B u_t + c over pairs inside episodes.
 
@@ -78,11 +78,14 @@ def fit_linear_dynamics(
         u: (F, 1) controls u_t applied after frame t.
         lengths: (E,) episode lengths, summing to F.
         ridge: relative penalty weight, >= 0.
+        observed: (F,) bool, or None: a pair with a missing frame in it is left out.
 
     Returns:
         A (d, d), B (d, 1), c (d,), float64.
     """
     valid = _pair_mask(lengths, z.shape[0])[:-1]
+    if observed is not None:
+        valid = valid & observed[:-1] & observed[1:]
     if int(valid.sum()) == 0:
         raise WorkError("no consecutive frame pairs inside an episode to fit the dynamics")
     z64, u64 = z.detach().cpu().double(), u.detach().cpu().double()
@@ -151,7 +154,7 @@ class PCAEstimator(Estimator):
         self.device = torch.device(device)
         k = int(self.hparams["components"])
         images = train.images.to(self.device)
-        prev = self._split_prev(train) if int(self.hparams["stack"]) == 2 else None
+        prev = train.predecessors() if int(self.hparams["stack"]) == 2 else None
         dim = images[0].numel() * int(self.hparams["stack"])
         n_fit = min(train.n_frames, MAX_FIT_FRAMES)
         if k > min(n_fit, dim):
@@ -160,8 +163,10 @@ class PCAEstimator(Estimator):
             )
         gen = torch.Generator().manual_seed(int(seed))
         idx = torch.arange(train.n_frames)
-        if train.n_frames > MAX_FIT_FRAMES:
-            idx = torch.randperm(train.n_frames, generator=gen)[:MAX_FIT_FRAMES].sort().values
+        if train.observed is not None:  # the principal directions of the frames seen
+            idx = idx[train.observed]
+        if len(idx) > MAX_FIT_FRAMES:
+            idx = idx[torch.randperm(len(idx), generator=gen)[:MAX_FIT_FRAMES].sort().values]
         feats = images[idx].flatten(1)  # (n, D) uint8, gathered once
         if prev is not None:
             feats = torch.cat((feats, images[prev[idx]].flatten(1)), 1)
@@ -181,15 +186,8 @@ class PCAEstimator(Estimator):
         self._explained = min(1.0, float(var.sum()) / total) if total > 0 else 1.0
         z = self._project(images, prev)
         self._dyn = fit_linear_dynamics(
-            z.cpu(), train.controls, train.lengths, float(self.hparams["ridge"])
+            z.cpu(), train.controls, train.lengths, float(self.hparams["ridge"]), train.observed
         )
-
-    @staticmethod
-    def _split_prev(split: SplitData) -> Tensor:
-        """(F,) predecessor index of each frame; an episode's first frame is its own."""
-        prev = torch.arange(split.n_frames) - 1
-        prev[split.starts] = split.starts
-        return prev
 
     def _project(self, images: Tensor, prev: Tensor | None) -> Tensor:
         """PCA scores (F, k) float32 of frames images (F, C, H, W) with predecessors prev."""
@@ -205,18 +203,23 @@ class PCAEstimator(Estimator):
     def filter(self, obs: Observations, *, seed: int) -> FilterOutput:
         """Project every frame: means (N, T, components) float32; predict(k) (N, T - k, d).
 
-        With stack = 2 the first frame of each trajectory stands in for its predecessor.
-        No particles, covariances or log-evidence (no density).
+        With stack = 2 the first frame of each trajectory stands in for its predecessor. A
+        missing frame is not projected: its latent is one step of the fitted dynamics from the
+        step before (and a missing predecessor is the last observed frame). No particles,
+        covariances or log-evidence (no density).
         """
         n, t_total = obs.n_traj, obs.n_steps
         images = obs.images.to(self.device).flatten(0, 1)
-        prev = None
-        if int(self.hparams["stack"]) == 2:
-            grid = torch.arange(n * t_total).view(n, t_total)
-            prev = torch.cat((grid[:, :1], grid[:, :-1]), 1).flatten()
+        prev = obs.predecessors() if int(self.hparams["stack"]) == 2 else None
         means = self._project(images, prev).cpu().view(n, t_total, -1)
         dyn = self._dynamics()
         controls = obs.controls.detach().cpu().double()
+        if obs.observed is not None:  # a missing frame: one step of the fitted dynamics
+            a, b, c = (m.float() for m in dyn)
+            for t in range(1, t_total):
+                gap = ~obs.observed[:, t].cpu()
+                step = means[:, t - 1] @ a.T + controls[:, t - 1].float() @ b.T + c
+                means[:, t] = torch.where(gap[:, None], step, means[:, t])
 
         def predict(k: int) -> Tensor:
             """(N, T - k, d) open-loop mean prediction with the fitted linear dynamics."""

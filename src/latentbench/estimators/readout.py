@@ -76,17 +76,6 @@ def frame_features(images: Tensor, prev: Tensor, frames: int) -> Tensor:
     return torch.stack(groups, 1)
 
 
-def _prev_in_split(split: SplitData) -> Tensor:
-    prev = torch.arange(split.n_frames) - 1
-    prev[split.starts] = split.starts
-    return prev
-
-
-def _prev_in_grid(n: int, t: int) -> Tensor:
-    grid = torch.arange(n * t).view(n, t)
-    return torch.cat((grid[:, :1], grid[:, :-1]), 1).flatten()
-
-
 def fit_ridge(x: Tensor, y: Tensor, ridge: float) -> tuple[Tensor, Tensor]:
     """Ridge least squares y ~ x W + b in float64 via the normal equations.
 
@@ -237,12 +226,14 @@ class ReadoutEstimator(Estimator):
         if train.states is None:
             raise UsageError("method 'readout' needs the train split's true states")
         self.device = torch.device(device)
-        feats = frame_features(train.images, _prev_in_split(train), self._frames)
+        feats = frame_features(train.images, train.predecessors(), self._frames)
+        states = train.states.double()
+        if train.observed is not None:  # fitted on the frames seen
+            feats, states = feats[train.observed], states[train.observed]
         # (frames,) each group's pixel std (root of the mean per-pixel variance)
         scale = feats.var(0).mean((1, 2, 3)).sqrt().clamp_min(1e-8)
         self._scale, self._fit_shape = scale, feats.shape[1:]
         feats = feats / scale.view(1, -1, 1, 1, 1)
-        states = train.states.double()
         if self.hparams["model"] == "ridge":
             self._ridge = fit_ridge(feats.flatten(1), states, float(self.hparams["ridge"]))
         else:
@@ -273,13 +264,15 @@ class ReadoutEstimator(Estimator):
     def filter(self, obs: Observations, *, seed: int) -> FilterOutput:
         """Predicted states (or targets) as the latent: means (N, T, S) float64; nothing else.
 
-        The first frame of each trajectory stands in for its missing predecessors.
+        The first frame of each trajectory stands in for its missing predecessors, the last
+        observed frame for a missing one; a missing frame's reading is the last observed one's
+        (the readout has no dynamics to predict with).
         """
         if self._scale is None:
             raise WorkError("method 'readout' used before fit")
         n, t_total = obs.n_traj, obs.n_steps
         images = obs.images.flatten(0, 1)
-        feats = frame_features(images, _prev_in_grid(n, t_total), self._frames)
+        feats = frame_features(images, obs.predecessors(), self._frames)
         if feats.shape[1:] != self._fit_shape:
             raise UsageError(
                 f"readout was fitted on frames {tuple(self._fit_shape[1:])}, got "
@@ -291,7 +284,10 @@ class ReadoutEstimator(Estimator):
             out = torch.cat([feats[s].flatten(1).double() @ w + b for s in _slices(feats.shape[0])])
         else:
             out = self._predict_cnn(feats)
-        return FilterOutput(means=out.view(n, t_total, -1))
+        out = out.view(n, t_total, -1)
+        if obs.observed is not None:  # a missing frame: the last observed frame's reading
+            out = torch.gather(out, 1, obs.last_seen()[..., None].expand_as(out))
+        return FilterOutput(means=out)
 
     @torch.no_grad()
     def _predict_cnn(self, feats: Tensor) -> Tensor:

@@ -104,16 +104,15 @@ def _filter_timed(est: Any, obs: Any, seed: int) -> tuple[Any, float]:
 
 def _segments(data: Path, settings: SweepSettings) -> tuple[Any, Any]:
     """(test segments, probe segments) as `compare` cuts them, with their states."""
+    import torch
+
     from latentbench.data import load_dataset
-    from latentbench.datatypes import Observations
     from latentbench.runner import probe_subset
 
     ds = load_dataset(data)
     test = ds.split("test").segments(settings.eval_length)
     if settings.test_segments:
-        k = settings.test_segments
-        assert test.states is not None
-        test = Observations(test.images[:k], test.controls[:k], test.states[:k])
+        test = test.subset(torch.arange(min(settings.test_segments, test.n_traj)))
     probe = probe_subset(
         ds.split("train").segments(settings.eval_length), settings.probe_segments, 0
     )

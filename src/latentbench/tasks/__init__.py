@@ -16,12 +16,17 @@ from typing import Any
 from latentbench.errors import UsageError
 from latentbench.presets import PRESETS
 from latentbench.tasks.base import Task
+from latentbench.tasks.distractors import DISTRACTORS
+from latentbench.tasks.dropout import DROPOUT
+from latentbench.tasks.noise import NOISE
 from latentbench.tasks.standard import STANDARD
 from latentbench.tasks.swingup import SWINGUP
 
 __all__ = ["Task", "TASKS", "DEFAULT_TASK", "get_task", "task_of", "preset_of_dataset"]
 
-TASKS: Mapping[str, Task] = MappingProxyType({t.name: t for t in (STANDARD, SWINGUP)})
+TASKS: Mapping[str, Task] = MappingProxyType(
+    {t.name: t for t in (STANDARD, SWINGUP, DROPOUT, NOISE, DISTRACTORS)}
+)
 DEFAULT_TASK = STANDARD.name
 
 

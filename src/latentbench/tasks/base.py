@@ -8,6 +8,7 @@ CartPole-v1 step) nor what an estimator sees (images and controls).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
@@ -20,7 +21,9 @@ from latentbench.envs.cartpole import STATE_NAMES
 from latentbench.errors import UsageError
 from latentbench.presets import CollectConfig, get_preset
 
-__all__ = ["Task"]
+__all__ = ["Task", "NUISANCES"]
+
+NUISANCES = ("", "dropout", "noise", "distractors")
 
 
 def _frozen(d: Mapping[str, Any] | None = None) -> Mapping[str, Any]:
@@ -45,6 +48,12 @@ class Task:
         control_reason: why the upright LQR control experiment does not apply ("" where it
             does); its columns are then NaN with this reason.
         physics_reason: why the physics columns (the upright linearization) do not apply.
+        nuisance: "" (clean frames, every one observed) or the nuisance the frames carry
+            (`NUISANCES`: dropout, noise, distractors; `tasks.nuisance`).
+        severity: the default `--severity` of a nuisance task (0 for a clean task, which takes
+            none).
+        severity_range: (low, high) the values a nuisance task's severity may take (closed).
+        severity_means: what the severity is, for `--help`, `info` and the docs.
     """
 
     name: str
@@ -56,10 +65,16 @@ class Task:
     sizes: Mapping[str, Mapping[str, int]] = field(default_factory=_frozen)
     control_reason: str = ""
     physics_reason: str = ""
+    nuisance: str = ""
+    severity: float = 0.0
+    severity_range: tuple[float, float] = (0.0, 0.0)
+    severity_means: str = ""
 
     def __post_init__(self) -> None:
         if self.start not in ("gymnasium", "hanging"):
             raise ValueError(f"task {self.name}: unknown start {self.start!r}")
+        if self.nuisance not in NUISANCES:
+            raise ValueError(f"task {self.name}: unknown nuisance {self.nuisance!r}")
         object.__setattr__(self, "collect", _frozen(self.collect))
         object.__setattr__(self, "sizes", _frozen({k: _frozen(v) for k, v in self.sizes.items()}))
 
@@ -67,7 +82,22 @@ class Task:
         """The CollectConfig of this task at `preset` (quick or standard), before any flag."""
         base = get_preset(preset).collect
         changes: dict[str, Any] = {**self.collect, **self.sizes.get(preset, {})}
+        if self.nuisance:
+            changes["severity"] = self.severity
         return replace(base, task=self.name, **changes)
+
+    def check_severity(self, severity: float) -> None:
+        """UsageError unless `severity` is one this task takes."""
+        if not self.nuisance:
+            if severity != 0.0:
+                raise UsageError(f"the {self.name} task takes no --severity (its frames are clean)")
+            return
+        lo, hi = self.severity_range
+        if not (math.isfinite(severity) and lo <= severity <= hi):
+            raise UsageError(
+                f"--severity of the {self.name} task ({self.severity_means}) must be in "
+                f"[{lo:g}, {hi:g}], got {severity:g}"
+            )
 
     def initial_state(self, state: np.ndarray) -> np.ndarray:
         """The episode's first state from gymnasium's reset draw (4,): theta + pi if hanging."""
@@ -93,9 +123,12 @@ class Task:
 
     def describe(self) -> dict[str, Any]:
         """The task's name and parameters (the dataset's `task` attribute, `info`)."""
-        return {
+        out: dict[str, Any] = {
             "name": self.name,
             "start": self.start,
             "terminate": self.terminate,
             "probe_targets": ",".join(self.target_names),
         }
+        if self.nuisance:
+            out["nuisance"] = self.nuisance
+        return out

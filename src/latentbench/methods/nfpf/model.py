@@ -461,6 +461,7 @@ class NFPFModel(nn.Module):
             generator=generator,
             differentiable=differentiable,
             keep_particles=keep,
+            observed=obs.observed,
         )
 
 
