@@ -237,3 +237,18 @@ def test_bad_shapes_are_named() -> None:
         K.kalman_filter(params, np.zeros((2, 3, 5)), np.zeros((2, 4, 1)))
     with pytest.raises(ValueError, match="lengths"):
         K.kalman_filter(params, np.zeros((2, 3, 5)), np.zeros((2, 3, 1)), np.array([0, 3]))
+
+
+def test_the_step_filter_is_the_batch_filter_one_step_at_a_time(system) -> None:
+    """`StepFilter` (the online Kalman rows' constant-cost step) against `kalman_filter`."""
+    params, u, y = system
+    res = K.kalman_filter(params, y, u)
+    kf = K.StepFilter(params)
+    for i in range(y.shape[0]):
+        kf.reset()
+        for t in range(y.shape[1]):
+            mean, cov = kf.step(y[i, t], None if t == 0 else u[i, t - 1])
+            np.testing.assert_allclose(mean, res.means[i, t], atol=1e-12, rtol=0)
+            np.testing.assert_allclose(cov, res.covs[i, t], atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="needs the previous control"):
+        kf.step(y[0, 0], None)

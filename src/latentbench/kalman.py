@@ -52,6 +52,7 @@ __all__ = [
     "FilterResult",
     "SmootherResult",
     "kalman_filter",
+    "StepFilter",
     "rts_smoother",
     "EMStats",
     "em_statistics",
@@ -323,6 +324,48 @@ def _filter_missing(
             cov_t = np.where(mask[:, t, None, None], cov_t, covs[:, t - 1])
         means[:, t], covs[:, t] = mu_t, cov_t
     return FilterResult(means, covs, log_lik, pmeans, pcovs)
+
+
+class StepFilter:
+    """The exact Kalman filter one observation at a time, at a constant cost per step.
+
+    The arithmetic of `filter_projected` for a single trajectory (predict, then the
+    information-form update), so stepping it through y_0, y_1, ... gives `kalman_filter`'s
+    means and covariances up to float64 rounding of the batched products.
+    """
+
+    def __init__(self, params: LGSSMParams) -> None:
+        params.validate()
+        self.params = params
+        self._jmat = _sym(params.C.T @ (params.C / params.R_diag[:, None]))
+        self._eye = np.eye(params.latent_dim)
+        self._drift = params.drift_or_zero()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the trajectory: the next step is step 0, from (mu0, P0)."""
+        self.t = 0
+        self.mean: np.ndarray = self.params.mu0.copy()
+        self.cov: np.ndarray = self.params.P0.copy()
+
+    def step(self, y: np.ndarray, u_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Filter observation y_t (p,) after the control u_{t-1} (m,) (ignored at t = 0).
+
+        Returns:
+            the posterior mean (d,) and covariance (d, d) of x_t.
+        """
+        p = self.params
+        mu, cov = self.mean, self.cov
+        if self.t > 0:
+            if u_prev is None:
+                raise ValueError(f"step {self.t} needs the previous control")
+            mu = mu @ p.A.T + (np.asarray(u_prev, dtype=np.float64) @ p.B.T + self._drift)
+            cov = _sym(p.A @ cov @ p.A.T + p.Q)
+        h, _ = _project(p, np.asarray(y, dtype=np.float64)[None])
+        post_cov = _sym(np.linalg.solve(self._eye + cov @ self._jmat, cov))
+        self.mean = mu + (h[0] - mu @ self._jmat) @ post_cov
+        self.cov, self.t = post_cov, self.t + 1
+        return self.mean, self.cov
 
 
 def _gains(params: LGSSMParams, filtered: FilterResult) -> np.ndarray:

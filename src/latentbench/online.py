@@ -20,6 +20,7 @@ latent is a per-frame encoding:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -29,7 +30,7 @@ from torch import Tensor
 from latentbench.datatypes import Observations
 from latentbench.errors import UsageError
 
-__all__ = ["OnlineFilter", "PrefixOnline", "step_through"]
+__all__ = ["OnlineFilter", "KalmanOnline", "PrefixOnline", "step_through"]
 
 
 @runtime_checkable
@@ -77,22 +78,23 @@ def step_through(online: OnlineFilter, obs: Observations, i: int = 0) -> Tensor:
 
 
 class PrefixOnline:
-    """An exact online filter for a method whose batch `filter` is causal and cheap: step t
-    filters frames 0..t as one trajectory and returns the last mean.
+    """An exact online filter for a method whose batch `filter` reads a short window: step t
+    filters the last `window` frames (frames 0..t while t < window) as one trajectory and
+    returns the last mean.
 
-    Exact by construction for causal filters (the Kalman filters of lgssm and ae-kf, the
-    per-window readout): the mean at t depends only on frames 0..t and controls 0..t-1, and the
-    dequantization noise of one trajectory is drawn frame after frame, so the prefix draws what
-    the full trajectory draws. The cost is O(t) filter steps at step t (O(T^2) per episode), so
-    use it only where a filter step costs well under a millisecond; particle filters step
-    `filtering.ParticleFilterStep` instead.
+    Exact where the mean at t depends only on the last `window` frames and nothing random (the
+    per-frame readout, whose feature holds at most its last `frames` frames): a constant cost
+    per step. Without a window it filters the whole prefix, O(t) at step t (O(T^2) per episode),
+    exact for any causal filter; the Kalman rows step `KalmanOnline` instead, and particle
+    filters `filtering.ParticleFilterStep`.
 
     Arguments:
         est: the fitted estimator. seed: the seed `filter` is called with.
+        window: the frames the mean at t reads (None: the whole prefix).
     """
 
-    def __init__(self, est: object, seed: int) -> None:
-        self.est, self.seed = est, seed
+    def __init__(self, est: object, seed: int, window: int | None = None) -> None:
+        self.est, self.seed, self.window = est, seed, window
         self.reset()
 
     def reset(self) -> None:
@@ -108,8 +110,52 @@ class PrefixOnline:
             self.controls[-1] = float(u_prev)
         self.images.append(torch.as_tensor(image))
         self.controls.append(0.0)  # u_t is not known yet; filter's mean at t does not use it
+        if self.window is not None:
+            self.images, self.controls = self.images[-self.window :], self.controls[-self.window :]
         obs = Observations(
             images=torch.stack(self.images)[None],
             controls=torch.tensor(self.controls, dtype=torch.float32)[None, :, None],
         )
         return self.est.filter(obs, seed=self.seed).means[0, -1]  # type: ignore[attr-defined]
+
+
+class KalmanOnline:
+    """The exact Kalman filter of a linear-Gaussian method, one frame at a time at a constant
+    cost (`kalman.StepFilter`): ae-kf and SINDy-AE on their codes, lgssm on its frames.
+
+    Arguments:
+        params: the `kalman.LGSSMParams` the method's `filter` runs.
+        observe: frame t (C, H, W) uint8 -> y_t (p,) float64, what that filter reads of it (the
+            code; the dequantized pixels), called once per step in order.
+        on_reset: called by `reset` before anything else (e.g. to re-seed the dequantization
+            stream, so a reset filter draws what `filter(seed)` draws).
+        dims: how many leading latent dimensions the method's means hold (None: all).
+    """
+
+    def __init__(
+        self,
+        params: object,
+        observe: Callable[[Tensor], np.ndarray],
+        *,
+        on_reset: Callable[[], None] | None = None,
+        dims: int | None = None,
+    ) -> None:
+        from latentbench.kalman import StepFilter
+
+        self.kf = StepFilter(params)  # type: ignore[arg-type]
+        self.observe, self.on_reset, self.dims = observe, on_reset, dims
+        self.reset()
+
+    def reset(self) -> None:
+        if self.on_reset is not None:
+            self.on_reset()
+        self.kf.reset()
+
+    def step(
+        self, image: Tensor, u_prev: float | None, *, state: np.ndarray | None = None
+    ) -> Tensor:
+        if self.kf.t > 0 and u_prev is None:
+            raise UsageError("the previous control is needed after the first step")
+        u = None if u_prev is None else np.array([float(u_prev)])
+        mean, _ = self.kf.step(self.observe(torch.as_tensor(image)), u)
+        return torch.from_numpy(mean[: self.dims].copy())

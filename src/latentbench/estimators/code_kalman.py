@@ -23,7 +23,7 @@ from latentbench.errors import WorkError
 from latentbench.estimators.base import Estimator
 from latentbench.filtering import roll_each_start
 from latentbench.methods.ae_kf.model import AEKF
-from latentbench.online import PrefixOnline
+from latentbench.online import KalmanOnline
 from latentbench.training import load_with, train_with
 
 __all__ = ["CodeKalmanEstimator"]
@@ -105,9 +105,14 @@ class CodeKalmanEstimator(Estimator):
             predict=predict,
         )
 
-    def online(self, seed: int) -> PrefixOnline:
-        """The exact Kalman filter on the codes, one frame at a time."""
-        return PrefixOnline(self, seed)
+    def online(self, seed: int) -> KalmanOnline:
+        """The exact Kalman filter on the codes, one frame at a time at a constant cost."""
+        zero = torch.zeros(1, 1, 1)
+
+        def observe(image: Tensor) -> np.ndarray:
+            return self.encode(Observations(image[None, None], zero))[0, 0]
+
+        return KalmanOnline(self._model().lgssm(), observe)
 
     def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(A (d, d), B (d, 1)) of the state-space model of the codes; None before fit."""

@@ -56,7 +56,7 @@ from latentbench.estimators.base import (
     ParamValue,
 )
 from latentbench.linalg import column_mean, randomized_pca, roll_linear
-from latentbench.online import PrefixOnline
+from latentbench.online import KalmanOnline
 
 if TYPE_CHECKING:
     from latentbench.data import SplitData
@@ -211,20 +211,17 @@ class LGSSMEstimator(Estimator):
         gen = torch.Generator().manual_seed(int(seed))
         y = dequantize(obs.images.flatten(2), gen).double().numpy()  # (N, T, D)
         u = obs.controls.detach().cpu().double().numpy()
-        mu0, p0 = self._prior
         # a missing frame: no update and no density (the evidence is the observed frames')
         seen = np.ones(y.shape[:2], bool) if obs.observed is None else obs.observed.numpy()
+        params = self._filter_params()
         if model is not None:
-            start_mu, start_p = model.mu0.copy(), model.P0.copy()  # the dynamic block
-            start_mu[: dyn.latent_dim], start_p[: dyn.latent_dim, : dyn.latent_dim] = mu0, p0
-            start = replace(model, mu0=start_mu, P0=start_p)
-            res = kalman.kalman_filter(start, y, u, observed=seen)
+            res = kalman.kalman_filter(params, y, u, observed=seen)
             log_lik = res.log_lik
         else:  # codes + isotropic complement: the pixel density factorizes exactly
             basis, mean = self._pca
             yc = y - mean
             z = yc @ basis
-            res = kalman.kalman_filter(replace(dyn, mu0=mu0, P0=p0), z, u, observed=seen)
+            res = kalman.kalman_filter(params, z, u, observed=seen)
             sq = (((yc**2).sum(2) - (z**2).sum(2)) * seen).sum(1)
             log_lik = res.log_lik + self._complement_ll(sq, seen.sum(1))
         d = dyn.latent_dim
@@ -251,9 +248,36 @@ class LGSSMEstimator(Estimator):
             raise WorkError("method 'lgssm' used before fit")
         return self.model, self.dynamics
 
-    def online(self, seed: int) -> PrefixOnline:
-        """The exact Kalman filter, one frame at a time (each step filters the prefix)."""
-        return PrefixOnline(self, seed)
+    def _filter_params(self) -> kalman.LGSSMParams:
+        """The model `filter` runs: the pixel model with the test prior on its dynamic block,
+        or the dynamic model of the PCA codes (the factorized model) with it."""
+        model, dyn = self._model_parts()
+        mu0, p0 = self._prior
+        if model is None:
+            return replace(dyn, mu0=mu0, P0=p0)
+        start_mu, start_p = model.mu0.copy(), model.P0.copy()  # the dynamic block
+        start_mu[: dyn.latent_dim], start_p[: dyn.latent_dim, : dyn.latent_dim] = mu0, p0
+        return replace(model, mu0=start_mu, P0=start_p)
+
+    def online(self, seed: int) -> KalmanOnline:
+        """The exact Kalman filter, one frame at a time at a constant cost; the dequantization
+        noise from the stream `filter(seed)` draws it from, frame after frame."""
+        model, dyn = self._model_parts()
+        gen = torch.Generator()
+
+        def observe(image: Tensor) -> np.ndarray:
+            y = dequantize(image.flatten()[None], gen).double().numpy()[0]  # (D,)
+            if model is not None:
+                return y
+            basis, mean = self._pca
+            return (y - mean) @ basis
+
+        return KalmanOnline(
+            self._filter_params(),
+            observe,
+            on_reset=lambda: gen.manual_seed(int(seed)),  # type: ignore[arg-type, return-value]
+            dims=dyn.latent_dim,
+        )
 
     def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """A (d, d) and B (d, 1) of the fitted dynamics, float64."""

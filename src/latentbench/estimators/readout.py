@@ -301,8 +301,9 @@ class ReadoutEstimator(Estimator):
         return (torch.cat(outs) if outs else empty) * std + mean
 
     def online(self, seed: int) -> PrefixOnline:
-        """The readout of each frame window as it comes (exact; the window is at most 3 frames)."""
-        return PrefixOnline(self, seed)
+        """The readout of each frame window as it comes (exact; the window is at most 3 frames,
+        so each step reads only those)."""
+        return PrefixOnline(self, seed, window=self._frames)
 
     def extra_columns(self) -> dict[str, ParamValue]:
         """readout_train_loss: the CNN's last-epoch train MSE (standardized states)."""
