@@ -378,3 +378,27 @@ def test_calibration_columns_and_reliability_plot(tmp_path: Path, tiny_dataset: 
     assert "Calibration of the probed posterior" in summary_md and "| ekf |" in summary_md
     for name in ("reliability.png", "r2_nonlinear.png"):
         assert (tmp_path / "r" / "plots" / name).read_bytes()[:4] == b"\x89PNG", name
+
+
+def test_the_grid_starts_the_longest_runs_first(test_estimators) -> None:
+    """Longest first (the published standard costs), a run that reuses another method's model
+    of its replicate after that run, an unknown cost (a plug-in) first of all."""
+    from latentbench.registry import MethodSpec, get_class
+    from latentbench.runner import build_grid, longest_first
+
+    names = ["ekf", "pca", "cnfpf", "lgssm", "ae-kf", "nfpf", "readout", "sindy-ae"]
+    runs = build_grid([MethodSpec(n) for n in names], [0, 1], "abc")
+    order = longest_first(runs)
+    assert sorted(r.run_id for r in order) == sorted(r.run_id for r in runs)
+    methods = [r.method for r in order]
+    assert methods[:4] == ["nfpf", "nfpf", "sindy-ae", "sindy-ae"]
+    assert methods[-2:] == ["ekf", "ekf"]
+    for rep in (0, 1):
+        at = {r.method: k for k, r in enumerate(order) if r.replicate == rep}
+        assert at["nfpf"] < at["cnfpf"]
+    costs = [get_class(m).standard_cost_s for m in methods]
+    assert costs == sorted(costs, reverse=True)
+    # a cnfpf grid without its nfpf row, and a plug-in (its cost unknown: first of all)
+    specs = [MethodSpec("pca"), MethodSpec("cnfpf"), MethodSpec("slowcentroid")]
+    alone = longest_first(build_grid(specs, [0], "abc"))
+    assert [r.method for r in alone] == ["slowcentroid", "cnfpf", "pca"]

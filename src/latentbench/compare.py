@@ -25,7 +25,14 @@ from latentbench.presets import Preset
 from latentbench.progress import Bar
 from latentbench.registry import MethodSpec
 from latentbench.results import runs_frame, write_runs_csv, write_summary
-from latentbench.runner import CompareContext, RunSpec, build_grid, load_run, store_run
+from latentbench.runner import (
+    CompareContext,
+    RunSpec,
+    build_grid,
+    load_run,
+    longest_first,
+    store_run,
+)
 from latentbench.tasks import preset_of_dataset
 
 __all__ = ["CompareOutcome", "run_compare", "report"]
@@ -172,7 +179,7 @@ def run_compare(
         row = load_run(out / "runs" / f"{r.run_id}.json")
         if row is not None and row.get("status") in ("ok", "skipped"):
             stored[r.run_id] = row
-    todo = [r for r in runs if r.run_id not in stored]
+    todo = longest_first([r for r in runs if r.run_id not in stored])
     remote = backend in ("dask", "ray")
     ctx = CompareContext(
         dataset_path=str(Path(data).resolve()),

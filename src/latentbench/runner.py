@@ -47,6 +47,7 @@ __all__ = [
     "base_row",
     "probe_subset",
     "probe_indices",
+    "longest_first",
 ]
 
 
@@ -198,6 +199,37 @@ def _seed_all(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+def longest_first(runs: list[RunSpec]) -> list[RunSpec]:
+    """The runs in the order that keeps every core busy to the end: the longest first
+    (`Estimator.standard_cost_s`, an unknown cost first of all), a run that reuses another
+    method's model of its replicate (`Estimator.seed_as`) after that method's run, ties in
+    grid order. Results do not depend on the order (each run's seed is hashed from its
+    identity)."""
+
+    def cost(spec: RunSpec) -> float:
+        c = get_class(spec.method).standard_cost_s
+        return math.inf if c is None else float(c)
+
+    order = sorted(range(len(runs)), key=lambda i: -cost(runs[i]))
+    out: list[RunSpec] = []
+    placed: set[int] = set()
+    for i in order:
+        needs = get_class(runs[i].method).seed_as
+        for j in order:  # the run it reuses, if the grid has it, goes first
+            if (
+                needs
+                and j not in placed
+                and runs[j].method == needs
+                and (runs[j].replicate == runs[i].replicate)
+            ):
+                out.append(runs[j])
+                placed.add(j)
+        if i not in placed:
+            out.append(runs[i])
+            placed.add(i)
+    return out
 
 
 def probe_indices(n: int, k: int, seed: int) -> torch.Tensor:

@@ -64,6 +64,10 @@ class Estimator(abc.ABC):
     #: draw the run seed as the run of this method would (a method that trains another's model
     #: as its first stage then trains the very model that method's row trains, and may reuse it)
     seed_as: ClassVar[str | None] = None
+    #: seconds of fit and scoring one run of this method takes on the standard preset, on one
+    #: core, beyond any model it reuses from `seed_as`'s run (the published standard results):
+    #: `compare` starts the longest runs first; None (unknown, a plug-in) starts first of all
+    standard_cost_s: ClassVar[float | None] = None
     #: a learned method's settings dataclass and trainer (None: nothing to train)
     config_class: ClassVar[type | None] = None
     trainer_class: ClassVar[type[Trainer] | None] = None

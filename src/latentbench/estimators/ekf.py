@@ -142,6 +142,8 @@ class CartPoleEKF(ExtendedKalmanFilter):
 class EKFEstimator(Estimator):
     """Oracle EKF on noisy true states with the exact CartPole-v1 physics (no learning)."""
 
+    standard_cost_s: ClassVar[float | None] = 0.0  # published standard fit_s
+
     name: ClassVar[str] = "ekf"
     description: ClassVar[str] = "EKF on noisy true states, exact CartPole physics"
     needs_states: ClassVar[bool] = True

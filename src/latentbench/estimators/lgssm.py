@@ -71,6 +71,8 @@ _CHUNK = 4096
 class LGSSMEstimator(Estimator):
     """Linear-Gaussian state-space model of the pixels, fitted by EM; exact Kalman filter."""
 
+    standard_cost_s: ClassVar[float | None] = 38.0  # published standard fit_s
+
     name: ClassVar[str] = "lgssm"
     description: ClassVar[str] = "linear-Gaussian model of the pixels, Kalman filter"
     params: ClassVar[dict[str, ParamSpec]] = {

@@ -116,6 +116,8 @@ def _pair_mask(lengths: Tensor, n_frames: int) -> Tensor:
 class PCAEstimator(Estimator):
     """Per-frame PCA latent with a ridge-fitted linear dynamics model (the floor)."""
 
+    standard_cost_s: ClassVar[float | None] = 1.0  # published standard fit_s
+
     name: ClassVar[str] = "pca"
     description: ClassVar[str] = "the floor: PCA of the frames, linear dynamics"
     params: ClassVar[dict[str, ParamSpec]] = {

@@ -176,6 +176,8 @@ class _CNNTrainer(Trainer):
 class ReadoutEstimator(Estimator):
     """Supervised regression of the true state from frames (fitted on train states only)."""
 
+    standard_cost_s: ClassVar[float | None] = 77.0  # published standard fit_s
+
     name: ClassVar[str] = "readout"
     description: ClassVar[str] = "the ceiling: the state regressed on 1-3 frames"
     needs_train_states: ClassVar[bool] = True

@@ -17,6 +17,8 @@ __all__ = ["AEKFEstimator"]
 class AEKFEstimator(CodeKalmanEstimator):
     """Autoencoder (broadcast decoder) codes with an exact Kalman filter on them."""
 
+    standard_cost_s: ClassVar[float | None] = 660.0  # published standard fit_s
+
     name: ClassVar[str] = "ae-kf"
     description: ClassVar[str] = "autoencoder, linear-Gaussian code model, KF"
     params: ClassVar[dict[str, ParamSpec]] = config_params(AEKFConfig)

@@ -24,6 +24,9 @@ __all__ = ["CNFPFEstimator"]
 class CNFPFEstimator(FlowPFEstimator):
     """Particle filter with a conditional normalizing-flow proposal (Chen, Wen & Li 2021)."""
 
+    #: published standard fit_s less the NFPF model it reuses (1696 - 926 s)
+    standard_cost_s: ClassVar[float | None] = 770.0
+
     name: ClassVar[str] = "cnfpf"
     description: ClassVar[str] = "NFPF's model, a learned flow proposal in its PF"
     params: ClassVar[dict[str, ParamSpec]] = {

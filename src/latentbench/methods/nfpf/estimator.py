@@ -29,6 +29,8 @@ __all__ = ["NFPFEstimator"]
 class NFPFEstimator(FlowPFEstimator):
     """Normalizing-flow particle filter (the NFPF report's method)."""
 
+    standard_cost_s: ClassVar[float | None] = 926.0  # published standard fit_s
+
     name: ClassVar[str] = "nfpf"
     description: ClassVar[str] = "flow likelihood, linear dynamics, particle filter"
     params: ClassVar[dict[str, ParamSpec]] = {

@@ -23,6 +23,8 @@ __all__ = ["SindyAEEstimator", "physics_report"]
 class SindyAEEstimator(CodeKalmanEstimator):
     """Autoencoder codes with a sparse second-order (SINDy) model and its Kalman filter."""
 
+    standard_cost_s: ClassVar[float | None] = 923.0  # published standard fit_s
+
     name: ClassVar[str] = "sindy-ae"
     description: ClassVar[str] = "autoencoder, sparse SINDy model of its codes, KF"
     params: ClassVar[dict[str, ParamSpec]] = config_params(SindyAEConfig)
