@@ -301,7 +301,7 @@ def _axle_cover(cx: torch.Tensor, view: View, n: int) -> tuple[int, torch.Tensor
     return r0, j0, area
 
 
-_Disc = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+_Disc = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 def _disc_windows(discs: torch.Tensor, n: int) -> list[_Disc]:
@@ -311,8 +311,8 @@ def _disc_windows(discs: torch.Tensor, n: int) -> list[_Disc]:
         discs: (N, K, 5) [column, row, radius, shade, front] in image pixels (radius 0: none).
 
     Returns:
-        per slot with a disc in some frame: first rows (N,), first columns (N,), coverage
-        (N, k, k), shade (N,) in [0, 255] and front (N,) bool.
+        per slot with a disc in some frame: the flat pixel indices of its window (N, k * k),
+        its coverage there (N, k * k), shade (N,) in [0, 255] and front (N,) bool.
     """
     out = []
     for d in discs.unbind(1):
@@ -329,7 +329,9 @@ def _disc_windows(discs: torch.Tensor, n: int) -> list[_Disc]:
         # a few hundredths of the exact area per edge pixel, and 6x cheaper than it
         dist = (dv[:, :, None] + du[:, None, :]).sqrt_()
         cover = (r[:, None, None] + 0.5 - dist).clamp_(0.0, 1.0).mul_((r > 0)[:, None, None])
-        out.append((i0.long(), j0.long(), cover, 255.0 * d[:, 3], d[:, 4] > 0.5))
+        offsets = (torch.arange(kw, device=d.device)[:, None] * n + torch.arange(kw)).flatten()
+        flat = (i0.long() * n + j0.long())[:, None] + offsets  # (N, k * k)
+        out.append((flat, cover.flatten(1), 255.0 * d[:, 3], d[:, 4] > 0.5))
     return out
 
 
@@ -337,20 +339,22 @@ def _paint_discs(img: torch.Tensor, windows: list[_Disc], front: bool) -> None:
     """Composite the distractor discs of one layer (behind or in front) into img in place.
 
     Arguments:
-        img: (N, n, n, C) float frames.
+        img: (N, n, n, C) float frames, contiguous.
         windows: `_disc_windows` of the frames' discs.
     """
-    b = torch.arange(img.shape[0], device=img.device)[:, None, None]
-    for i0, j0, cover, shade, is_front in windows:
+    n_frames, channels = img.shape[0], img.shape[-1]
+    flat = img.view(n_frames, -1)  # a 2-d gather: several times faster than a 3-d one
+    chan = torch.arange(channels, device=img.device)
+    for idx, cover, shade, is_front in windows:
         sel = is_front if front else ~is_front
         if not bool(sel.any()):
             continue
-        kw = cover.shape[-1]
-        rows = (i0[:, None] + torch.arange(kw, device=img.device))[:, :, None]
-        cols = (j0[:, None] + torch.arange(kw, device=img.device))[:, None, :]
-        local = img[b, rows, cols]  # (N, k, k, C), a copy
-        alpha = (cover * sel[:, None, None])[..., None]
-        img[b, rows, cols] = local.lerp_(shade[:, None, None, None].expand_as(local), alpha)
+        index = idx if channels == 1 else (idx[..., None] * channels + chan).flatten(1)
+        local = torch.gather(flat, 1, index)  # (N, k * k * C)
+        alpha = cover if bool(sel.all()) else cover * sel[:, None]
+        alpha = alpha if channels == 1 else alpha.repeat_interleave(channels, dim=1)
+        local.lerp_(shade[:, None].expand_as(local), alpha)
+        flat.scatter_(1, index, local)
 
 
 def _static_cover(

@@ -14,9 +14,10 @@ stream (`nuisance_rng`), never from the rollout's.
   into [0, sigma_max] (the severity, of full scale), plus a camera shake of up to
   `JITTER_PX` image pixels on each axis (the frame shifted, its border replicated).
 - distractors (Kloss et al.'s occluding discs): 3 to 5 discs per episode, of random radius
-  and grey shade, moving at constant velocity and bouncing off the image's borders; about
-  half of them are drawn in front of the cart and pole, the rest behind. The severity is the
-  largest radius as a fraction of the image side.
+  and grey shade, moving at constant velocity and bouncing off the image's borders; the
+  first, third and fifth are drawn in front of the cart and pole, the second and fourth
+  behind (so every episode has both, and the renderer paints each disc once). The severity is
+  the largest radius as a fraction of the image side.
 """
 
 from __future__ import annotations
@@ -154,7 +155,8 @@ def distractor_discs(
 
     Per disc [x, y, radius, shade, front]: centre in image pixels (x from the left edge, y
     from the top), radius in image pixels (0: no disc in that slot), grey level in [0, 1],
-    front 1 where the disc is drawn in front of the cart and pole. Per episode 3 to 5 discs,
+    front 1 where the disc is drawn in front of the cart and pole (slots 1, 3, 5; slots 2 and
+    4 are behind). Per episode 3 to 5 discs,
     radius uniform in [0.5, 1] x severity x image_size, speed uniform in 0.3 to 1 pixel per
     step at 32 px (scaled with the side), starting anywhere in the image and bouncing off its
     borders.
@@ -166,7 +168,7 @@ def distractor_discs(
     radius = rng.uniform(0.5, 1.0, (n_ep, MAX_DISCS)) * severity * size
     radius *= k[None, :] < count[:, None]
     shade = rng.uniform(*_SHADE, (n_ep, MAX_DISCS))
-    front = (rng.random((n_ep, MAX_DISCS)) < 0.5).astype(np.float64)
+    front = np.broadcast_to(k % 2 == 0, (n_ep, MAX_DISCS)).astype(np.float64)
     start = rng.uniform(0.0, size, (n_ep, MAX_DISCS, 2))
     angle = rng.uniform(0.0, 2 * np.pi, (n_ep, MAX_DISCS))
     speed = rng.uniform(*_SPEED, (n_ep, MAX_DISCS)) * size / 32.0
