@@ -173,3 +173,24 @@ def test_parser_errors_are_one_line_with_status_2(args: list[str], needle: str) 
 def test_debug_flag_is_accepted_after_the_command(tmp_path: Path) -> None:
     res = run("info", str(tmp_path / "missing.h5"), "--debug")
     assert res.returncode == 1 and "DatasetError" in res.stderr and "Traceback" in res.stderr
+
+
+def test_info_warns_where_a_position_barely_moves_the_picture(tiny_dataset: Path, tmp_path) -> None:
+    """32 px of the crop view: one std of theta (and of x, on these short episodes) is under a
+    pixel (warned); at 128 px neither is."""
+    from dataclasses import replace
+
+    from typer.testing import CliRunner
+
+    from latentbench.cli import app
+    from latentbench.collect import collect
+    from latentbench.presets import PRESETS
+
+    res = CliRunner().invoke(app, ["info", str(tiny_dataset)], env={"COLUMNS": "200"})
+    assert res.exit_code == 0, res.output
+    assert "warning: one standard deviation of theta moves the picture by 0." in res.output
+    big = tmp_path / "big.h5"
+    collect(replace(PRESETS["quick"].collect, episodes=9, max_steps=60, epsilon=0.3,
+                    image_size=128), big)  # fmt: skip
+    res = CliRunner().invoke(app, ["info", str(big)], env={"COLUMNS": "200"})
+    assert res.exit_code == 0 and "warning" not in res.output, res.output

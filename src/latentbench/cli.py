@@ -42,6 +42,10 @@ DataOption = Annotated[
 app.add_typer(build_train_app(console), name="train")
 
 
+#: `info` warns where one standard deviation of a position moves the frame by fewer pixels
+MOTION_WARN_PX = 1.0
+
+
 def _say(text: str) -> None:
     """One line on stdout (the terminal may wrap it; a log keeps it whole)."""
     console.print(text, markup=False, highlight=False, soft_wrap=True)
@@ -199,6 +203,13 @@ def info(path: Annotated[Path, typer.Argument(help="Dataset file.")]) -> None:
         col = ds.states[:, i]
         table.add_row(name, f"{col.min():.4f}", f"{col.max():.4f}", f"{std[i]:.4f}", f"{px[i]:.2f}")
     console.print(table)
+    for i, name in ((0, "x"), (2, "theta")):  # the positions a frame shows
+        if px[i] < MOTION_WARN_PX:
+            _say(
+                f"warning: one standard deviation of {name} moves the picture by {px[i]:.2f} "
+                f"image pixels (under {MOTION_WARN_PX:g}): a learned latent may miss it, as "
+                "the reconstruction loss barely sees it (a larger --image-size shows more)"
+            )
     cov = coverage(ds.states, ds.episode, str(view_name))
     swingup = task.name == "swingup"  # the targets are the swing-up task's own
     ctable = Table("coverage (theta wrapped)", "value", *(["swing-up target"] if swingup else []))
