@@ -282,3 +282,39 @@ def test_per_frame_methods_predict_or_hold_through_a_gap(small_sets: dict[str, P
     last = obs.last_seen()
     for i, t in zip(*torch.nonzero(~seen, as_tuple=True), strict=True):
         assert torch.equal(held[i, t], held[i, last[i, t]])
+
+
+def _run(path: Path, cls: type | None, method: str, monkeypatch) -> dict:
+    from latentbench import runner
+    from latentbench.registry import MethodSpec
+
+    ds = load_dataset(path)
+    if cls is not None:
+        monkeypatch.setattr(runner, "get_class", lambda name: cls)
+    (spec,) = runner.build_grid([MethodSpec(method)], [0], ds.checksum)
+    row, _ = runner.execute_run(spec, runner.CompareContext(str(path), ds.checksum, "unused"))
+    assert row["status"] == "ok", row["reason"]
+    return row
+
+
+def test_the_noise_and_distractor_columns(small_sets: dict[str, Path], monkeypatch) -> None:
+    """Per noise level, the oracle's coverage is there; the distractor probe reads nothing of
+    the discs from the oracle's state, and all of them from a latent that holds them."""
+    from latentbench.scoring import distractor_r2
+
+    noise = _run(small_sets["noise"], None, "ekf", monkeypatch)
+    for k in range(1, nz.NOISE_BINS + 1):
+        assert 0.5 < noise[f"cov90_noise{k}"] <= 1.0 and noise[f"r2_theta_noise{k}"] > 0.9
+    assert not np.isfinite(noise.get("r2_distractor", np.nan))
+    oracle = _run(small_sets["distractors"], None, "ekf", monkeypatch)
+    assert np.isfinite(oracle["r2_distractor"]) and oracle["r2_distractor"] < 0.1
+    # the metric itself: a latent that holds the discs' positions (plus a little noise)
+    d = nz.distractor_discs(np.full(40, 50), 32, 0.1, np.random.default_rng(1))
+    frames = np.arange(2000).reshape(40, 50)
+    target = nz.distractor_targets({"distractors": d}, frames)
+    g = torch.Generator().manual_seed(0)
+    z = torch.from_numpy(target) + 0.1 * torch.randn(target.shape, generator=g, dtype=torch.float64)
+    out_a, out_b = FilterOutput(means=z[:20]), FilterOutput(means=z[20:])
+    assert distractor_r2(out_a, target[:20], out_b, target[20:], burn_in=5) > 0.99
+    blind_a, blind_b = (FilterOutput(means=torch.randn(20, 50, 6, generator=g)) for _ in "ab")
+    assert distractor_r2(blind_a, target[:20], blind_b, target[20:], burn_in=5) < 0.05
