@@ -88,7 +88,8 @@ def test_dropout_mask_rate_first_frames_and_test_gaps() -> None:
     rng = np.random.default_rng(0)
     lengths = np.array([200, 120, 49, 150] * 25)
     test = np.arange(len(lengths)) % 4 == 0
-    obs = nz.dropout_mask(lengths, test, 0.5, rng).astype(bool)
+    segment = 50
+    obs = nz.dropout_mask(lengths, test, 0.5, rng, segment).astype(bool)
     starts = np.cumsum(lengths) - lengths
     step = np.arange(lengths.sum()) - np.repeat(starts, lengths)
     assert obs[step < nz.FIRST_SEEN].all()
@@ -96,16 +97,26 @@ def test_dropout_mask_rate_first_frames_and_test_gaps() -> None:
     rate = 1 - obs[not_test].mean()  # about 14k Bernoulli(0.5) draws: sd 0.004
     assert abs(rate - 0.5) < 0.02
     for e in np.flatnonzero(test):
-        for seg in range(0, lengths[e] - nz.SEGMENT + 1, nz.SEGMENT):
-            seen = obs[starts[e] + seg : starts[e] + seg + nz.SEGMENT]
+        for seg in range(0, lengths[e] - segment + 1, segment):
+            seen = obs[starts[e] + seg : starts[e] + seg + segment]
             # a gap of GAP missing frames that starts after the segment's first FIRST_SEEN
             assert any(
-                not seen[g : g + nz.GAP].any()
-                for g in range(nz.FIRST_SEEN, nz.SEGMENT - nz.GAP + 1)
+                not seen[g : g + nz.GAP].any() for g in range(nz.FIRST_SEEN, segment - nz.GAP + 1)
             )
     # the gaps are what the random drops are not: test frames are missing more often
     in_test = np.repeat(test, lengths) & (step >= nz.FIRST_SEEN)
     assert 1 - obs[in_test].mean() > rate + 0.1
+
+
+def test_the_gap_is_per_segment_of_the_presets_eval_length() -> None:
+    from latentbench.presets import get_preset
+
+    for preset in ("quick", "standard"):
+        cfg = get_task("dropout").collect_config(preset)
+        assert cfg.test_segment == get_preset(preset).compare.eval_length
+    assert get_task("standard").collect_config("standard").test_segment == 0
+    with pytest.raises(ValueError, match="segment must be at least 25"):
+        nz.dropout_mask(np.array([60]), np.array([True]), 0.5, np.random.default_rng(0), 20)
 
 
 def test_noise_levels_stay_in_range_drift_and_reach_both_ends() -> None:

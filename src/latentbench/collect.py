@@ -216,7 +216,8 @@ def _nuisance(
     lengths = np.bincount(arrays["episode"])
     if kind == "dropout":
         test = arrays["episode_split"] == SPLITS.index("test")
-        return {"observed": nz.dropout_mask(lengths, test, cfg.severity, rng)}, rng
+        mask = nz.dropout_mask(lengths, test, cfg.severity, rng, cfg.test_segment)
+        return {"observed": mask}, rng
     if kind == "noise":
         levels = nz.noise_levels(lengths, cfg.severity, rng)
         return {"noise_level": levels, "jitter": nz.jitter_offsets(len(levels), rng)}, rng
@@ -276,7 +277,7 @@ def collect_or_reuse(
     if isinstance(stored, dict) and "task" not in stored:  # written before tasks: standard
         stored = {"task": "standard", **stored}
     if isinstance(stored, dict) and "severity" not in stored:  # ... or before nuisance tasks
-        stored = {**stored, "severity": 0.0}
+        stored = {**stored, "severity": 0.0, "test_segment": 0}
     if not isinstance(stored, dict) or stored != asdict(cfg):
         diff = _first_difference(stored, asdict(cfg))
         raise UsageError(f"{out} exists and holds another dataset ({diff}); {hint}")

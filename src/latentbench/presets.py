@@ -40,6 +40,9 @@ class CollectConfig:
     #: a nuisance task's strength (its `Task.severity_means`; the task sets its default); 0 on
     #: the clean tasks
     severity: float = 0.0
+    #: the dropout task's test segment length, one gap in each (its preset's eval_length; 0
+    #: elsewhere)
+    test_segment: int = 0
 
     def validate(self) -> None:
         """Raise UsageError naming the first impossible setting."""

@@ -84,6 +84,8 @@ class Task:
         changes: dict[str, Any] = {**self.collect, **self.sizes.get(preset, {})}
         if self.nuisance:
             changes["severity"] = self.severity
+        if self.nuisance == "dropout":  # one gap in each segment `compare` scores
+            changes["test_segment"] = get_preset(preset).compare.eval_length
         return replace(base, task=self.name, **changes)
 
     def check_severity(self, severity: float) -> None:

@@ -6,9 +6,9 @@ the same); only what the frames show changes. Every draw here comes from its own
 stream (`nuisance_rng`), never from the rollout's.
 
 - dropout (KVAE's two masks): every frame after an episode's first `FIRST_SEEN` is missing
-  independently with probability p (the severity), and every test segment (the presets' 50
-  frames from each test episode's start) has one contiguous gap of `GAP` missing frames,
-  starting after the segment's first `FIRST_SEEN` frames.
+  independently with probability p (the severity), and every test segment (the preset's
+  `eval_length` frames, from each test episode's start, as `compare` cuts them) has one
+  contiguous gap of `GAP` missing frames, starting after the segment's first `FIRST_SEEN`.
 - noise (RKN's drifting noise, Jonschkowski et al.'s pixel noise and shifted frames): each
   frame's Gaussian pixel noise has a standard deviation that follows a random walk reflected
   into [0, sigma_max] (the severity, of full scale), plus a camera shake of up to
@@ -27,7 +27,6 @@ import numpy as np
 __all__ = [
     "FIRST_SEEN",
     "GAP",
-    "SEGMENT",
     "JITTER_PX",
     "WALK_STEP",
     "MAX_DISCS",
@@ -46,7 +45,6 @@ __all__ = [
 
 FIRST_SEEN = 5  #: frames at the start of every episode (and of every test gap's segment) seen
 GAP = 20  #: frames of the contiguous gap in every test segment
-SEGMENT = 50  #: the test segments' length (the presets' eval_length)
 JITTER_PX = 2  #: the camera shake's largest shift per axis, image pixels
 WALK_STEP = 0.1  #: the noise level's random-walk step, a fraction of sigma_max, per frame
 MAX_DISCS = 5  #: discs per episode at most (at least 3); absent ones have radius 0
@@ -69,7 +67,11 @@ def _starts(lengths: np.ndarray) -> np.ndarray:
 
 
 def dropout_mask(
-    lengths: np.ndarray, test_episode: np.ndarray, p: float, rng: np.random.Generator
+    lengths: np.ndarray,
+    test_episode: np.ndarray,
+    p: float,
+    rng: np.random.Generator,
+    segment: int,
 ) -> np.ndarray:
     """Which frames are observed.
 
@@ -77,6 +79,8 @@ def dropout_mask(
         lengths: (E,) episode lengths, in file order.
         test_episode: (E,) bool, the episodes of the test split.
         p: probability that a frame after an episode's first FIRST_SEEN is missing.
+        segment: the test segments' length (the preset's eval_length), at least
+            FIRST_SEEN + GAP.
 
     Returns:
         (F,) uint8, 1 where the frame is observed.
@@ -85,10 +89,12 @@ def dropout_mask(
     n = int(lengths.sum())
     step = np.arange(n) - np.repeat(_starts(lengths), lengths)
     observed = (rng.random(n) >= p) | (step < FIRST_SEEN)
+    if segment < FIRST_SEEN + GAP:
+        raise ValueError(f"segment must be at least {FIRST_SEEN + GAP} frames, got {segment}")
     for e in np.flatnonzero(test_episode):
         a, length = int(_starts(lengths)[e]), int(lengths[e])
-        for seg in range(0, length - SEGMENT + 1, SEGMENT):  # the segments `compare` scores
-            g = int(rng.integers(FIRST_SEEN, SEGMENT - GAP + 1))
+        for seg in range(0, length - segment + 1, segment):  # the segments `compare` scores
+            g = int(rng.integers(FIRST_SEEN, segment - GAP + 1))
             observed[a + seg + g : a + seg + g + GAP] = False
     return observed.astype(np.uint8)
 
