@@ -274,10 +274,8 @@ def collect_or_reuse(
     except DatasetError as exc:
         raise UsageError(f"{out} exists and is not a usable dataset ({exc}); {hint}") from None
     stored = old.attrs.get("collect_config")
-    if isinstance(stored, dict) and "task" not in stored:  # written before tasks: standard
-        stored = {"task": "standard", **stored}
-    if isinstance(stored, dict) and "severity" not in stored:  # ... or before nuisance tasks
-        stored = {**stored, "severity": 0.0, "test_segment": 0}
+    if isinstance(stored, dict):  # a file written before tasks (standard) or their settings
+        stored = {"task": "standard", "severity": 0.0, "test_segment": 0, **stored}
     if not isinstance(stored, dict) or stored != asdict(cfg):
         diff = _first_difference(stored, asdict(cfg))
         raise UsageError(f"{out} exists and holds another dataset ({diff}); {hint}")
