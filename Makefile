@@ -46,6 +46,9 @@ bench: install
 	$(PY) bench/render.py
 	$(PY) bench/filter.py
 	$(PY) bench/compare_scale.py
+	$(PY) bench/online.py
+	$(VENV)/bin/latentbench collect
+	$(PY) bench/train_throughput.py
 
 # Only these two targets rewrite the published reference results (tracked in git).
 results: install
