@@ -252,3 +252,41 @@ def test_the_step_filter_is_the_batch_filter_one_step_at_a_time(system) -> None:
             np.testing.assert_allclose(cov, res.covs[i, t], atol=1e-12, rtol=0)
     with pytest.raises(ValueError, match="needs the previous control"):
         kf.step(y[0, 0], None)
+
+
+def test_smoother_and_em_with_missing_observations(system) -> None:
+    """Missing steps: the smoother equals the dense conditional on the observed steps alone,
+    the E-step's statistics skip those frames for the observation model, EM climbs the
+    likelihood of the observed frames, and all True is the unmasked path exactly."""
+    params, u, y = system
+    n, t_total, p = y.shape
+    d = params.latent_dim
+    rng = np.random.default_rng(5)
+    observed = rng.random((n, t_total)) > 0.35
+    observed[0, 0] = False
+    filt = K.kalman_filter(params, y, u, observed=observed)
+    sm = K.rts_smoother(params, filt, observed=observed)
+    for i in range(n):
+        mean, cov = dense_joint(params, u[i])
+        seen = np.flatnonzero(observed[i])
+        obs_idx = np.concatenate([t_total * d + t * p + np.arange(p) for t in seen])
+        m, c = condition(mean, cov, obs_idx, y[i, seen].ravel(), np.arange(t_total * d))
+        np.testing.assert_allclose(sm.means[i], m.reshape(t_total, d), atol=1e-8)
+        for t in range(t_total):
+            blk = slice(t * d, (t + 1) * d)
+            np.testing.assert_allclose(sm.covs[i, t], c[blk, blk], atol=1e-8)
+            if t > 0:
+                prev = slice((t - 1) * d, t * d)
+                np.testing.assert_allclose(sm.cross_covs[i, t], c[blk, prev], atol=1e-8)
+    lengths = np.full(n, t_total)
+    flat_y, flat_u, flat_seen = y.reshape(-1, p), u.reshape(n * t_total, -1), observed.ravel()
+    st, syy, _ = K.em_statistics(params, flat_y, flat_u, lengths, observed=flat_seen)
+    assert st.n_frames == int(observed.sum()) and st.n_pairs == n * (t_total - 1)
+    np.testing.assert_allclose(syy, (flat_y[flat_seen] ** 2).sum(0))
+    _, history = K.em_fit(params, flat_y, flat_u, lengths, iters=4, observed=flat_seen)
+    assert all(b >= a - 1e-6 for a, b in zip(history, history[1:], strict=False)), history
+    every = np.ones(n * t_total, dtype=bool)
+    full, _ = K.em_step(params, flat_y, flat_u, lengths)
+    same, _ = K.em_step(params, flat_y, flat_u, lengths, observed=every)
+    np.testing.assert_array_equal(full.A, same.A)
+    np.testing.assert_array_equal(full.R_diag, same.R_diag)

@@ -402,8 +402,31 @@ def _smoothed_means(filtered: FilterResult, gains: np.ndarray, mask: np.ndarray)
     return ms
 
 
+def _smooth_each(
+    params: LGSSMParams, filtered: FilterResult, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RTS smoothing with each trajectory's own covariances (a filter with missing
+    observations): smoothed means (N, T, d), covariances and cross-covariances (N, T, d, d)."""
+    mf, mp = filtered.means, filtered.pred_means
+    pf, pp = np.asarray(filtered.covs), np.asarray(filtered.pred_covs)
+    gains = np.swapaxes(np.linalg.solve(pp[:, 1:], params.A @ pf[:, :-1]), -1, -2)
+    ms, ps = mf.copy(), pf.copy()
+    cross = np.zeros_like(ps)
+    for t in range(mf.shape[1] - 2, -1, -1):
+        g, nxt = gains[:, t], mask[:, t + 1]
+        sm = mf[:, t] + np.einsum("nab,nb->na", g, ms[:, t + 1] - mp[:, t + 1])
+        sc = _sym(pf[:, t] + g @ (ps[:, t + 1] - pp[:, t + 1]) @ np.swapaxes(g, -1, -2))
+        ms[:, t] = np.where(nxt[:, None], sm, mf[:, t])
+        ps[:, t] = np.where(nxt[:, None, None], sc, pf[:, t])
+        cross[:, t + 1] = np.where(nxt[:, None, None], ps[:, t + 1] @ np.swapaxes(g, -1, -2), 0.0)
+    return ms, ps, cross
+
+
 def rts_smoother(
-    params: LGSSMParams, filtered: FilterResult, lengths: np.ndarray | None = None
+    params: LGSSMParams,
+    filtered: FilterResult,
+    lengths: np.ndarray | None = None,
+    observed: np.ndarray | None = None,
 ) -> SmootherResult:
     """Rauch-Tung-Striebel smoother on a `kalman_filter` result.
 
@@ -411,13 +434,17 @@ def rts_smoother(
         params: the model the filter ran with.
         filtered: its FilterResult, (N, T, ...).
         lengths: the same lengths given to the filter, or None.
+        observed: the same observed mask given to the filter, or None.
 
     Returns:
-        SmootherResult (means (N, T, d), covs (N, T, d, d), cross_covs (N, T, d, d)); the
-        covariances depend only on each trajectory's length and are shared between equal ones.
+        SmootherResult (means (N, T, d), covs (N, T, d, d), cross_covs (N, T, d, d)); with
+        every step observed the covariances depend only on each trajectory's length and are
+        shared between equal ones.
     """
     n, t_total, _ = filtered.means.shape
     mask = _mask(n, t_total, lengths)
+    if observed is not None and not np.asarray(observed, dtype=bool).all():
+        return SmootherResult(*_smooth_each(params, filtered, mask))
     lens = mask.sum(1)
     gains = _gains(params, filtered)
     uniq, inv = np.unique(lens, return_inverse=True)
@@ -502,6 +529,45 @@ def _expectations(
     return ms, ps[inv, 0], sxx, szz, sxz, sxx_dyn, pair
 
 
+def _expectations_each(
+    params: LGSSMParams,
+    filtered: FilterResult,
+    u: np.ndarray,
+    lengths: np.ndarray,
+    seen: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`_expectations` with each trajectory's own covariances (missing observations): Sxx over
+    the observed steps (`seen` (N, T)), the dynamics' sums over every valid pair."""
+    n, t_total, d = filtered.means.shape
+    mask = _mask(n, t_total, lengths)
+    ms, ps, cross = _smooth_each(params, filtered, mask)
+    w = (mask & seen).astype(np.float64)
+    pair = (mask[:, 1:] & mask[:, :-1]).astype(np.float64)
+    mp, up, mn = ms[:, :-1], u[:, :-1], ms[:, 1:]
+    wm = ms * w[..., None]
+    k = u.shape[2]
+    sxx = np.zeros((d + 1, d + 1))
+    sxx[:d, :d] = np.einsum("nt,ntab->ab", w, ps) + np.einsum("nta,ntb->ab", wm, ms)
+    sxx[:d, d] = sxx[d, :d] = wm.sum((0, 1))
+    sxx[d, d] = w.sum()
+    pm, pu = mp * pair[..., None], up * pair[..., None]
+    szz = np.zeros((d + k + 1, d + k + 1))
+    szz[:d, :d] = np.einsum("nt,ntab->ab", pair, ps[:, :-1]) + np.einsum("nta,ntb->ab", pm, mp)
+    szz[:d, d : d + k] = np.einsum("nta,ntb->ab", pm, up)
+    szz[:d, d + k] = pm.sum((0, 1))
+    szz[d : d + k, d : d + k] = np.einsum("nta,ntb->ab", pu, up)
+    szz[d : d + k, d + k] = pu.sum((0, 1))
+    szz[d + k, d + k] = pair.sum()
+    szz = np.triu(szz) + np.triu(szz, 1).T
+    pn = mn * pair[..., None]
+    sxz = np.zeros((d, d + k + 1))
+    sxz[:, :d] = np.einsum("nt,ntab->ab", pair, cross[:, 1:]) + np.einsum("nta,ntb->ab", pn, mp)
+    sxz[:, d : d + k] = np.einsum("nta,ntb->ab", pn, up)
+    sxz[:, d + k] = pn.sum((0, 1))
+    sxx_dyn = np.einsum("nt,ntab->ab", pair, ps[:, 1:]) + np.einsum("nta,ntb->ab", pn, mn)
+    return ms, ps[:, 0], sxx, szz, sxz, sxx_dyn, pair
+
+
 def _m_step(
     params: LGSSMParams,
     st: EMStats,
@@ -534,9 +600,15 @@ def initial_state_m_step(st: EMStats) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _filter_flat(
-    params: LGSSMParams, y: np.ndarray, u: np.ndarray, lengths: np.ndarray, chunk: int
+    params: LGSSMParams,
+    y: np.ndarray,
+    u: np.ndarray,
+    lengths: np.ndarray,
+    chunk: int,
+    observed: np.ndarray | None = None,
 ) -> tuple[FilterResult, np.ndarray, np.ndarray]:
-    """Filter frames concatenated episode after episode; also returns padded u and lengths."""
+    """Filter frames concatenated episode after episode; also returns padded u and lengths.
+    `observed` (F,) bool, or None: as `kalman_filter`'s, per frame."""
     lengths = np.asarray(lengths, dtype=np.int64)
     n_frames = int(y.shape[0])
     if lengths.ndim != 1 or int(lengths.sum()) != n_frames or lengths.min(initial=1) < 1:
@@ -546,7 +618,10 @@ def _filter_flat(
     for a in range(0, n_frames, chunk):
         h[a : a + chunk], s[a : a + chunk] = _project(params, y[a : a + chunk])
     u_pad = pad(np.asarray(u, dtype=np.float64).reshape(n_frames, -1), lengths)
-    filt = filter_projected(params, pad(h, lengths), pad(s, lengths), u_pad, lengths)
+    seen = None  # all observed: the shared covariance sequence, as without a mask
+    if observed is not None and not np.asarray(observed, dtype=bool).all():
+        seen = pad(np.asarray(observed, dtype=bool), lengths)
+    filt = filter_projected(params, pad(h, lengths), pad(s, lengths), u_pad, lengths, seen)
     return filt, u_pad, lengths
 
 
@@ -567,10 +642,16 @@ def filter_flat(
 
 
 def log_likelihood(
-    params: LGSSMParams, y: np.ndarray, u: np.ndarray, lengths: np.ndarray, chunk: int = 4096
+    params: LGSSMParams,
+    y: np.ndarray,
+    u: np.ndarray,
+    lengths: np.ndarray,
+    chunk: int = 4096,
+    observed: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(E,) exact log p(y | u) of each episode; y (F, p), u (F, m), lengths (E,) as in em_step."""
-    return _filter_flat(params, y, u, lengths, chunk)[0].log_lik
+    """(E,) exact log p(y | u) of each episode (of its observed frames); arguments as in
+    em_step."""
+    return _filter_flat(params, y, u, lengths, chunk, observed)[0].log_lik
 
 
 def em_statistics(
@@ -580,28 +661,42 @@ def em_statistics(
     lengths: np.ndarray,
     *,
     chunk: int = 4096,
+    observed: np.ndarray | None = None,
 ) -> tuple[EMStats, np.ndarray, np.ndarray]:
     """The E-step: Kalman filter and RTS smoother, summed into sufficient statistics.
 
     Arguments:
         params: current model. y: (F, p) observations (frames concatenated episode after
             episode, touched in chunks of rows); u: (F, m) controls; lengths: (E,) episodes.
+        observed: (F,) bool, False where y_t is missing, or None: the observation model's
+            statistics (sxy, sxx, syy, n_frames) are over the observed frames, the dynamics'
+            over every pair of consecutive steps (the state exists where the frame is missing).
 
     Returns:
         the statistics (`EMStats`), syy (p,) the sum of y_t^2 per dim, and the log-likelihood
         (E,) of each episode under `params`.
     """
-    filt, u_pad, lengths = _filter_flat(params, y, u, lengths, chunk)
+    missing = observed is not None and not np.asarray(observed, dtype=bool).all()
+    filt, u_pad, lengths = _filter_flat(params, y, u, lengths, chunk, observed)
     n_frames = int(y.shape[0])
-    ms, p0s, sxx, szz, sxz, sxx_dyn, pair = _expectations(params, filt, u_pad, lengths)
+    if missing:
+        seen = np.asarray(observed, dtype=bool)
+        ms, p0s, sxx, szz, sxz, sxx_dyn, pair = _expectations_each(
+            params, filt, u_pad, lengths, pad(seen, lengths)
+        )
+    else:
+        seen = np.ones(n_frames, dtype=bool)
+        ms, p0s, sxx, szz, sxz, sxx_dyn, pair = _expectations(params, filt, u_pad, lengths)
     ex = np.concatenate((unpad(ms, lengths), np.ones((n_frames, 1))), 1)  # (F, d + 1)
+    ex *= seen[:, None]
     sxy = np.zeros((params.latent_dim + 1, params.obs_dim))
     syy = np.zeros(params.obs_dim)
     for a in range(0, n_frames, chunk):
-        yc = np.asarray(y[a : a + chunk], dtype=np.float64)
+        yc = np.asarray(y[a : a + chunk], dtype=np.float64) * seen[a : a + chunk, None]
         sxy += ex[a : a + chunk].T @ yc
         syy += (yc * yc).sum(0)
-    st = EMStats(sxy, sxx, szz, sxz, sxx_dyn, ms[:, 0], p0s, n_frames, int(pair.sum()))
+    n_seen = int(seen.sum())
+    st = EMStats(sxy, sxx, szz, sxz, sxx_dyn, ms[:, 0], p0s, n_seen, int(pair.sum()))
     return st, syy, filt.log_lik
 
 
@@ -614,6 +709,7 @@ def em_step(
     noise: str = "diag",
     r_floor: float = 0.0,
     chunk: int = 4096,
+    observed: np.ndarray | None = None,
 ) -> tuple[LGSSMParams, np.ndarray]:
     """One EM iteration (Kalman filter + RTS smoother, then the closed-form M-step).
 
@@ -627,6 +723,7 @@ def em_step(
         noise: "diag" (one variance per observation dim) or "isotropic" (one shared variance).
         r_floor: lower bound on the noise variances (0: none).
         chunk: rows of y processed at a time.
+        observed: (F,) bool, False where y_t is missing (see `em_statistics`), or None.
 
     Returns:
         the updated parameters (drift always estimated) and the log-likelihood (E,) of the data
@@ -634,7 +731,7 @@ def em_step(
     """
     if noise not in ("diag", "isotropic"):
         raise ValueError(f"noise must be 'diag' or 'isotropic', got {noise!r}")
-    st, syy, log_lik = em_statistics(params, y, u, lengths, chunk=chunk)
+    st, syy, log_lik = em_statistics(params, y, u, lengths, chunk=chunk, observed=observed)
     return _m_step(params, st, syy, noise=noise, r_floor=r_floor), log_lik
 
 
@@ -647,6 +744,7 @@ def em_fit(
     iters: int,
     noise: str = "diag",
     r_floor: float = 0.0,
+    observed: np.ndarray | None = None,
 ) -> tuple[LGSSMParams, list[float]]:
     """`iters` EM iterations from `params` (arguments as in `em_step`).
 
@@ -656,9 +754,9 @@ def em_fit(
     """
     history: list[float] = []
     for _ in range(iters):
-        params, ll = em_step(params, y, u, lengths, noise=noise, r_floor=r_floor)
+        params, ll = em_step(params, y, u, lengths, noise=noise, r_floor=r_floor, observed=observed)
         history.append(float(ll.sum()))
-    history.append(float(log_likelihood(params, y, u, lengths).sum()))
+    history.append(float(log_likelihood(params, y, u, lengths, observed=observed).sum()))
     return params, history
 
 
