@@ -657,7 +657,15 @@ def test_missing_frames_are_predicted_through_as_the_exact_filter_does(proposal:
     if proposal == "optimal":
         kwargs["make_proposal"] = lambda tr, gen: OptimalProposal(sys, gen)
     check_matches_kalman(ref, run_pf(sys, M_LARGE, seed=5, **kwargs))
-    # all observed is the filter without a mask, draw for draw
+    # one trajectory's mask changes no other trajectory's draws
+    flipped = observed.copy()
+    flipped[0, 3:] = ~flipped[0, 3:]
+    kwargs["observed"] = torch.from_numpy(observed)
+    one = run_pf(sys, 64, seed=6, **dict(kwargs))
+    kwargs["observed"] = torch.from_numpy(flipped)
+    two = run_pf(sys, 64, seed=6, **dict(kwargs))
+    assert torch.equal(one.means[1:], two.means[1:]) and not torch.equal(one.means, two.means)
+    # bootstrap: all observed is the filter without a mask, draw for draw
     every = torch.ones(N_TRAJ, N_STEPS, dtype=torch.bool)
     a, b = run_pf(sys, 64, seed=6), run_pf(sys, 64, seed=6, observed=every)
     assert torch.equal(a.means, b.means) and torch.equal(a.log_evidence, b.log_evidence)

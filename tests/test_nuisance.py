@@ -329,3 +329,29 @@ def test_the_noise_and_distractor_columns(small_sets: dict[str, Path], monkeypat
     assert distractor_r2(out_a, target[:20], out_b, target[20:], burn_in=5) > 0.99
     blind_a, blind_b = (FilterOutput(means=torch.randn(20, 50, 6, generator=g)) for _ in "ab")
     assert distractor_r2(blind_a, target[:20], blind_b, target[20:], burn_in=5) < 0.05
+
+
+def test_predecessors_never_point_at_a_missing_frame() -> None:
+    seen = torch.tensor([[False, False, True, False, True, True]])
+    obs = Observations(torch.zeros(1, 6, 1, 4, 4, dtype=torch.uint8), torch.zeros(1, 6, 1),
+                       observed=seen)  # fmt: skip
+    assert obs.predecessors().tolist() == [0, 1, 2, 2, 2, 4]
+    assert obs.last_seen().tolist() == [[0, 1, 2, 2, 4, 5]]
+    from latentbench.datatypes import SplitData
+
+    split = SplitData(torch.zeros(10, 1, 4, 4, dtype=torch.uint8), torch.zeros(10, 1),
+                      torch.tensor([4, 6]),
+                      observed=torch.tensor([1, 0, 0, 1, 0, 0, 1, 0, 0, 1]).bool())  # fmt: skip
+    assert split.predecessors().tolist() == [0, 0, 0, 0, 4, 5, 6, 6, 6, 6]
+
+
+def test_compare_warns_when_the_gaps_are_not_per_scored_segment(tmp_path: Path) -> None:
+    from latentbench.compare import run_compare
+    from latentbench.presets import PRESETS
+    from latentbench.registry import parse_methods
+
+    path = tmp_path / "d.h5"
+    collect(_small("dropout", test_segment=25), path)
+    with pytest.warns(UserWarning, match="one gap in every 25 test frames but compare scores"):
+        run_compare(data=path, specs=parse_methods("ekf"), seeds=[0], out=tmp_path / "r",
+                    preset=PRESETS["quick"], progress=False, control_episodes=0)  # fmt: skip

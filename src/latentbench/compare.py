@@ -165,6 +165,15 @@ def run_compare(
             UserWarning,
             stacklevel=2,
         )
+    gap_every = ds.attrs.get("collect_config", {}).get("test_segment", 0)
+    if "observed" in ds.nuisance and gap_every != preset.compare.eval_length:
+        warnings.warn(
+            f"{data} has one gap in every {gap_every} test frames but compare scores segments "
+            f"of {preset.compare.eval_length} (--preset {preset.name}); collect the dropout "
+            "task at the preset you compare with",
+            UserWarning,
+            stacklevel=2,
+        )
     runs = build_grid(specs, seeds, ds.checksum, preset.compare.method_params)
     for split in ("train", "test"):
         if len(ds.split(split).window_starts(preset.compare.eval_length)) == 0:

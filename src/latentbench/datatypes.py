@@ -83,10 +83,16 @@ class Observations:
 
     def predecessors(self) -> Tensor:
         """(N * T,) flat frame indices of each step's predecessor for a two-frame feature:
-        the last observed step before it (the first step stands in for its own)."""
+        the last observed step before it, or the step itself where none is (the first step,
+        or a trajectory that starts with missing frames)."""
         n, t = self.images.shape[:2]
-        last = self.last_seen()
-        prev = torch.cat((last[:, :1].clamp(max=0), last[:, :-1]), 1)
+        steps = torch.arange(t).expand(n, t)
+        if self.observed is None:
+            prev = (steps - 1).clamp(min=0)
+        else:
+            seen = torch.where(self.observed.cpu(), steps, -1)
+            before = torch.cat((torch.full((n, 1), -1), torch.cummax(seen, 1).values[:, :-1]), 1)
+            prev = torch.where(before < 0, steps, before)
         return (torch.arange(n)[:, None] * t + prev).flatten()
 
     def subset(self, idx: Tensor) -> Observations:
@@ -199,15 +205,16 @@ class SplitData:
 
     def predecessors(self) -> Tensor:
         """(F,) each frame's predecessor for a two-frame feature: the last observed frame
-        before it in its episode (an episode's first frame stands in for its own)."""
+        before it in its episode, or the frame itself where none is (an episode's first)."""
         idx = torch.arange(self.n_frames)
         start = torch.zeros(self.n_frames, dtype=torch.bool)
         start[self._starts[self.lengths > 0]] = True
         if self.observed is None:
             return torch.where(start, idx, idx - 1)
-        seen = start | self.observed
-        last = torch.cummax(torch.where(seen, idx, -1), dim=0).values  # >= the episode start
-        return torch.where(start, idx, torch.cat((last[:1], last[:-1])))
+        last = torch.cummax(torch.where(self.observed, idx, -1), dim=0).values
+        before = torch.cat((torch.full((1,), -1), last[:-1]))
+        episode_start = torch.repeat_interleave(self._starts, self.lengths)
+        return torch.where(start | (before < episode_start), idx, before)
 
     def episode(self, i: int) -> Observations:
         """Episode i as one trajectory: Observations with N = 1, T = its length."""

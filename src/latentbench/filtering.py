@@ -260,7 +260,9 @@ def _first_step(
     A trajectory whose frame is missing (`observed` (N,) False) draws from `initial` and
     gets no weight (0): there is no frame to propose from or to weigh with.
     """
-    some_missing = observed is not None and not bool(observed.all())
+    # with a mask, both draws are made whatever its pattern (so one trajectory's mask never
+    # changes another's random numbers)
+    some_missing = observed is not None
     if initial_proposal is None or some_missing:
         x = initial.sample(n, m)
         log_q = None
@@ -311,12 +313,12 @@ def _next_step(
     transition and gets no weight (0): the filter predicts through the gap.
     """
     shape = tuple(x_prev.shape)
-    some_missing = observed is not None and not bool(observed.all())
+    # with a mask, the transition and the proposal both draw whatever its pattern (so one
+    # trajectory's mask never changes another's random numbers)
+    some_missing = observed is not None
     if proposal is None or some_missing:
         x_prior = transition.sample(x_prev, u_prev, t)
         _check(x_prior, shape, "transition.sample", t)
-        if observed is not None and not bool(observed.any()):  # no frame at all: predict
-            return x_prior, torch.zeros(shape[:2], dtype=x_prior.dtype, device=x_prior.device)
         if proposal is None:
             log_incr = log_likelihood(x_prior, t)
             _check(log_incr, shape[:2], "log_likelihood", t)

@@ -329,7 +329,8 @@ def _disc_windows(discs: torch.Tensor, n: int) -> list[_Disc]:
         # a few hundredths of the exact area per edge pixel, and 6x cheaper than it
         dist = (dv[:, :, None] + du[:, None, :]).sqrt_()
         cover = (r[:, None, None] + 0.5 - dist).clamp_(0.0, 1.0).mul_((r > 0)[:, None, None])
-        offsets = (torch.arange(kw, device=d.device)[:, None] * n + torch.arange(kw)).flatten()
+        cells = torch.arange(kw, device=d.device)
+        offsets = (cells[:, None] * n + cells).flatten()
         flat = (i0.long() * n + j0.long())[:, None] + offsets  # (N, k * k)
         out.append((flat, cover.flatten(1), 255.0 * d[:, 3], d[:, 4] > 0.5))
     return out
