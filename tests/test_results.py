@@ -118,3 +118,19 @@ def test_the_swingup_baseline_is_the_committed_runs() -> None:
             cells = " | ".join(f"{r[c]:.3f}" for c in cols)
             label = {"readout": "readout (supervised)", "ekf": "ekf (oracle)"}.get(method, method)
             assert f"| {label} | {cells} |" in text, (doc.name, method, cells)
+
+
+@pytest.mark.parametrize("task", ["noise"])
+def test_a_nuisance_baseline_is_the_committed_runs(task: str) -> None:
+    """results/<task>/: every method ran (status ok) on the task's standard dataset, and the
+    baseline table of docs/tasks.md is its runs.csv, rounded."""
+    runs = pd.read_csv(ROOT / "results" / task / "runs.csv").set_index("method")
+    every = {"ekf", "pca", "lgssm", "readout", "ae-kf", "nfpf", "sindy-ae", "cnfpf"}
+    assert set(runs.index) == every and (runs["status"] == "ok").all()
+    assert runs["dataset_path"].str.endswith(f"{task}-standard.h5").all()
+    text = (ROOT / "docs" / "tasks.md").read_text()
+    cols = ["r2_x", "r2_x_dot", "r2_theta", "r2_theta_dot", "nrmse"]
+    for method, r in runs.iterrows():
+        cells = " | ".join(f"{r[c]:.3f}" for c in cols)
+        label = {"readout": "readout (supervised)", "ekf": "ekf (oracle)"}.get(method, method)
+        assert f"| {label} | {cells} |" in text, (method, cells)

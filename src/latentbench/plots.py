@@ -270,10 +270,10 @@ def plot_by_noise(summary: pd.DataFrame, path: Path) -> bool:
     x = (np.arange(NOISE_BINS) + 0.5) / NOISE_BINS  # bin centres, fractions of sigma_max
     fig, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.6))
     for ax, (pattern, title) in zip(axes, panels, strict=True):
-        for _, r in rows.iterrows():
+        for i, (_, r) in enumerate(rows.iterrows()):  # one colour per method in every panel
             y = np.array([r.get(f"{pattern.format(b)}_mean", math.nan) for b in bins], float)
             if np.isfinite(y).any():
-                ax.plot(x, y, marker="o", ms=3, label=str(r["method_label"]))
+                ax.plot(x, y, marker="o", ms=3, color=f"C{i % 10}", label=str(r["method_label"]))
         if title.startswith("coverage"):
             ax.axhline(0.9, color="0.6", lw=1, ls="--")
             ax.set_ylim(0, 1.02)
