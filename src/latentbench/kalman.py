@@ -504,6 +504,45 @@ def _expectations(
     cov_prev = np.einsum("j,jt,jtab->ab", counts, pair_u, ps[:, :-1])
     cov_next = np.einsum("j,jt,jtab->ab", counts, pair_u, ps[:, 1:])
     cross_sum = np.einsum("j,jt,jtab->ab", counts, pair_u, cross[:, 1:])
+    sums = _assemble(ms, u, w, pair, cov_all, cov_prev, cov_next, cross_sum)
+    return (ms, ps[inv, 0], *sums, pair)
+
+
+def _expectations_each(
+    params: LGSSMParams,
+    filtered: FilterResult,
+    u: np.ndarray,
+    lengths: np.ndarray,
+    seen: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`_expectations` with each trajectory's own covariances (missing observations): Sxx over
+    the observed steps (`seen` (N, T)), the dynamics' sums over every valid pair."""
+    n, t_total, d = filtered.means.shape
+    mask = _mask(n, t_total, lengths)
+    ms, ps, cross = _smooth_each(params, filtered, mask)
+    w = (mask & seen).astype(np.float64)
+    pair = (mask[:, 1:] & mask[:, :-1]).astype(np.float64)
+    cov_all = np.einsum("nt,ntab->ab", w, ps)
+    cov_prev = np.einsum("nt,ntab->ab", pair, ps[:, :-1])
+    cov_next = np.einsum("nt,ntab->ab", pair, ps[:, 1:])
+    cross_sum = np.einsum("nt,ntab->ab", pair, cross[:, 1:])
+    sums = _assemble(ms, u, w, pair, cov_all, cov_prev, cov_next, cross_sum)
+    return (ms, ps[:, 0], *sums, pair)
+
+
+def _assemble(
+    ms: np.ndarray,
+    u: np.ndarray,
+    w: np.ndarray,
+    pair: np.ndarray,
+    cov_all: np.ndarray,
+    cov_prev: np.ndarray,
+    cov_next: np.ndarray,
+    cross_sum: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sxx, Szz, Sxz, Sxx_dyn (see EMStats) from the smoothed means ms (N, T, d), controls u,
+    the step weights w (N, T) and pair mask (N, T - 1), and the summed covariances."""
+    d = ms.shape[2]
     mp, up, mn = ms[:, :-1], u[:, :-1], ms[:, 1:]
     wm = ms * w[..., None]
     k = u.shape[2]
@@ -526,46 +565,7 @@ def _expectations(
     sxz[:, d : d + k] = np.einsum("nta,ntb->ab", pn, up)
     sxz[:, d + k] = pn.sum((0, 1))
     sxx_dyn = cov_next + np.einsum("nta,ntb->ab", pn, mn)
-    return ms, ps[inv, 0], sxx, szz, sxz, sxx_dyn, pair
-
-
-def _expectations_each(
-    params: LGSSMParams,
-    filtered: FilterResult,
-    u: np.ndarray,
-    lengths: np.ndarray,
-    seen: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """`_expectations` with each trajectory's own covariances (missing observations): Sxx over
-    the observed steps (`seen` (N, T)), the dynamics' sums over every valid pair."""
-    n, t_total, d = filtered.means.shape
-    mask = _mask(n, t_total, lengths)
-    ms, ps, cross = _smooth_each(params, filtered, mask)
-    w = (mask & seen).astype(np.float64)
-    pair = (mask[:, 1:] & mask[:, :-1]).astype(np.float64)
-    mp, up, mn = ms[:, :-1], u[:, :-1], ms[:, 1:]
-    wm = ms * w[..., None]
-    k = u.shape[2]
-    sxx = np.zeros((d + 1, d + 1))
-    sxx[:d, :d] = np.einsum("nt,ntab->ab", w, ps) + np.einsum("nta,ntb->ab", wm, ms)
-    sxx[:d, d] = sxx[d, :d] = wm.sum((0, 1))
-    sxx[d, d] = w.sum()
-    pm, pu = mp * pair[..., None], up * pair[..., None]
-    szz = np.zeros((d + k + 1, d + k + 1))
-    szz[:d, :d] = np.einsum("nt,ntab->ab", pair, ps[:, :-1]) + np.einsum("nta,ntb->ab", pm, mp)
-    szz[:d, d : d + k] = np.einsum("nta,ntb->ab", pm, up)
-    szz[:d, d + k] = pm.sum((0, 1))
-    szz[d : d + k, d : d + k] = np.einsum("nta,ntb->ab", pu, up)
-    szz[d : d + k, d + k] = pu.sum((0, 1))
-    szz[d + k, d + k] = pair.sum()
-    szz = np.triu(szz) + np.triu(szz, 1).T
-    pn = mn * pair[..., None]
-    sxz = np.zeros((d, d + k + 1))
-    sxz[:, :d] = np.einsum("nt,ntab->ab", pair, cross[:, 1:]) + np.einsum("nta,ntb->ab", pn, mp)
-    sxz[:, d : d + k] = np.einsum("nta,ntb->ab", pn, up)
-    sxz[:, d + k] = pn.sum((0, 1))
-    sxx_dyn = np.einsum("nt,ntab->ab", pair, ps[:, 1:]) + np.einsum("nta,ntb->ab", pn, mn)
-    return ms, ps[:, 0], sxx, szz, sxz, sxx_dyn, pair
+    return sxx, szz, sxz, sxx_dyn
 
 
 def _m_step(
