@@ -230,3 +230,52 @@ def test_online_filter_equals_filter(trained, dots) -> None:
         # a conv encoder rounds a prefix batch differently from the whole trajectory (~1e-6)
         got = step_through(online, one).to(want.dtype)
         torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
+
+
+def _with_gaps(split: SplitData, fill: str, seed: int = 3) -> SplitData:
+    """`split` with 40% of its frames missing (never an episode's first two), their images
+    zeros (as `Dataset.split` blanks them) or noise (what a trainer must never read)."""
+    rng = np.random.default_rng(seed)
+    seen = rng.random(split.n_frames) > 0.4
+    seen[split.starts] = True
+    seen[split.starts + 1] = True
+    images = split.images.clone()
+    gone = torch.from_numpy(~seen)
+    if fill == "zeros":
+        images[gone] = 0
+    else:
+        images[gone] = torch.randint(0, 256, images[gone].shape, dtype=torch.uint8)
+    return SplitData(
+        images, split.controls, split.lengths, split.states, split.name, torch.from_numpy(seen)
+    )
+
+
+def test_code_nll_skips_missing_codes_as_the_kalman_filter_does(trained, dots) -> None:
+    trainer, _ = trained
+    params = trainer.model.lgssm()
+    obs = dots[2].segments(20)
+    codes = _estimator(trainer).encode(obs.without_states())
+    u = obs.controls.double().numpy()
+    seen = np.random.default_rng(0).random(codes.shape[:2]) > 0.3
+    exact = kalman.kalman_filter(params, codes, u, observed=seen).log_lik.sum()
+    kf = KFTerms(params, params.mu0, params.P0)
+    got = code_nll(
+        kf, torch.from_numpy(codes), torch.from_numpy(u), skip=0, seen=torch.from_numpy(seen)
+    )
+    assert float(got) == pytest.approx(-exact / (seen.sum() * codes.shape[2]), rel=1e-9)
+
+
+@pytest.mark.parametrize("finetune", [0, 1])
+def test_training_never_reads_a_missing_frame(dots, finetune) -> None:
+    """The same mask with zeros or noise in the missing frames trains the same model, to the
+    bit (batches, pixel statistics, code standardization, EM and the joint windows)."""
+    cfg = replace(DOT_CFG, epochs=3, finetune_epochs=finetune, window=8, em_iters=5)
+    val = dots[1].without_states()
+    models = [
+        train_with(AEKFTrainer, _with_gaps(dots[0], fill).without_states(), val, cfg).model
+        for fill in ("zeros", "noise")
+    ]
+    a, b = (m.state_dict() for m in models)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    clean = train_with(AEKFTrainer, dots[0].without_states(), val, cfg).model.state_dict()
+    assert not torch.equal(a["ssm_A"], clean["ssm_A"])  # the mask changed what was fitted

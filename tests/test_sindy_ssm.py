@@ -132,3 +132,21 @@ def test_several_starts_keep_the_fit_with_the_highest_code_likelihood() -> None:
     assert both.history == single[winner].history
     with pytest.raises(UsageError, match="EM starts"):
         ssm.fit_sparse_ssm(codes, controls, DT, starts=("dense",), **kw)
+
+
+@pytest.mark.parametrize("start", ["smooth", "raw"])
+def test_missing_codes_are_skipped_and_the_terms_still_found(start) -> None:
+    """30% of the codes missing: whatever they hold is never read (two fills, one fit) and the
+    sparse EM still finds the active terms from the observed ones."""
+    codes, controls, _ = _simulate(40, 100, 1)
+    rng = np.random.default_rng(2)
+    observed = [rng.random(len(a)) > 0.3 for a in codes]
+    kw = dict(em_iters=40, threshold=0.3, threshold_start=20, r_floor=1e-6, starts=(start,))
+    fits = []
+    for fill in (0.0, 1e3):
+        filled = [np.where(seen[:, None], a, fill) for a, seen in zip(codes, observed, strict=True)]
+        fits.append(ssm.fit_sparse_ssm(filled, controls, DT, observed=observed, **kw))
+    np.testing.assert_array_equal(fits[0].xi, fits[1].xi)
+    assert fits[0].history == fits[1].history
+    np.testing.assert_array_equal(fits[0].mask, XI_TRUE != 0)
+    np.testing.assert_allclose(fits[0].xi, XI_TRUE, atol=0.15 * np.abs(XI_TRUE).max())

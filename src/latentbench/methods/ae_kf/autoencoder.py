@@ -17,6 +17,11 @@ raise their likelihood). Windows are drawn besides the frames, not instead of th
 a few windows of correlated frames made the reconstruction 3 times worse on the dot system.
 `finish` refits the model of the codes afterwards.
 
+Missing frames (the dropout task, `SplitData.observed`) are never trained on: the batches, the
+pixel statistics, the code standardization and the validation use the observed frames only;
+the model of the codes skips a missing frame's code (no update, no likelihood), in EM and in
+the joint epochs' windows alike.
+
 See docs/ae_kf.md.
 """
 
@@ -51,11 +56,12 @@ PIXEL_EPS = 0.05  #: pixels are standardized by (x - mean) / (std + PIXEL_EPS)
 W_KF, W_NORM = 0.3, 0.1
 
 
-def _previous_index(split: SplitData) -> Tensor:
-    """(F,) index of each frame's predecessor; an episode's first frame is its own."""
-    prev = torch.arange(split.n_frames) - 1
-    prev[split.starts] = split.starts
-    return prev
+def _observed_index(split: SplitData) -> Tensor:
+    """(F_o,) indices of the split's observed frames (every frame where it has no mask): the
+    only frames the autoencoder trains on, normalizes with or validates on."""
+    if split.observed is None:
+        return torch.arange(split.n_frames)
+    return torch.nonzero(split.observed)[:, 0]
 
 
 def _frames(split: SplitData, idx: Tensor, prev: Tensor, frames: int) -> Observations:
@@ -67,7 +73,8 @@ def _frames(split: SplitData, idx: Tensor, prev: Tensor, frames: int) -> Observa
 
 
 def _window_starts(split: SplitData, window: int) -> Tensor:
-    """First frames of every window of `window` frames that has a predecessor in its episode."""
+    """First frames of every window of `window` frames that has a predecessor in its episode
+    (missing frames inside a window are masked in its likelihood, `code_nll`)."""
     out = [
         torch.arange(a + 1, a + n - window + 1)
         for a, n in zip(split.starts.tolist(), split.lengths.tolist(), strict=True)
@@ -110,11 +117,12 @@ class AutoencoderTrainer(Trainer):
             )
         self.train, self.val = train.without_states(), val.without_states()
         # diagnostic only (never a training signal): the val frames' true positions
-        self._val_states = None if val.states is None else val.states[:_VAL_FRAMES]
+        self._val_states = val.states
         self.config, self.device = cfg, torch.device(device)
         self.noise_seed = self.data_seed = cfg.seed
         self.image_shape = tuple(int(s) for s in train.images.shape[1:])
-        self._prev = _previous_index(self.train)
+        self._prev = self.train.predecessors()
+        self._seen = _observed_index(self.train)
         self.em_history: list[float] = []
         self.joint = False
         self._kf: KFTerms | None = None
@@ -145,14 +153,14 @@ class AutoencoderTrainer(Trainer):
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.config.lr)
 
     def initialize(self, gens: Generators) -> None:
-        """Per-pixel mean and std of (at most 8192) train frames."""
-        idx = torch.randperm(self.train.n_frames, generator=gens.data)[:8192]
+        """Per-pixel mean and std of (at most 8192) observed train frames."""
+        idx = self._seen[torch.randperm(len(self._seen), generator=gens.data)[:8192]]
         x = self.train.images[idx].float().div(255.0)
         self.model.pix_mean.copy_(x.mean(0))
         self.model.pix_scale.copy_(x.std(0) + PIXEL_EPS)
 
     def steps_per_epoch(self) -> int:
-        return math.ceil(self.train.n_frames / self.config.batch)
+        return math.ceil(len(self._seen) / self.config.batch)
 
     def lr_factor(self, progress: float) -> float:
         return cosine_factor(progress, _LR_FLOOR)
@@ -161,13 +169,13 @@ class AutoencoderTrainer(Trainer):
         """The first joint epoch fits the model of the codes that fine-tuning holds fixed."""
         self.joint = epoch >= self.config.epochs - self.config.finetune_epochs
         if self.joint and self._kf is None:
-            codes, controls = self._fit_ssm()
-            prior = window_prior(self.model.lgssm(), codes, controls)
+            codes, controls, observed = self._fit_ssm()
+            prior = window_prior(self.model.lgssm(), codes, controls, observed)
             self._kf = KFTerms(self.model.lgssm(), *prior).to(self.device)
             self.model.train()
 
     def batches(self, epoch: int, gens: Generators) -> Iterator[Observations]:
-        order = torch.randperm(self.train.n_frames, generator=gens.data)
+        order = self._seen[torch.randperm(len(self._seen), generator=gens.data)]
         for a in range(0, len(order), self.config.batch):
             yield _frames(
                 self.train, order[a : a + self.config.batch], self._prev, self.config.frames
@@ -188,7 +196,9 @@ class AutoencoderTrainer(Trainer):
         x = self.train.images[idx].to(self.device).float().div_(255.0)
         u = self.train.controls[idx[:, 1:]].to(self.device)
         wcodes = self.model.encode(x[:, 1:], x[:, 0])
-        nll = code_nll(self._kf, wcodes, u).float()
+        seen = None if self.train.observed is None else self.train.observed[idx[:, 1:]]
+        nll = code_nll(self._kf, wcodes, u, seen=None if seen is None else seen.to(self.device))
+        nll = nll.float()
         norm = (codes.mean(0).pow(2) + codes.var(0).log().pow(2)).sum()
         total = recon + W_KF * nll + W_NORM * norm
         logged = {"recon": recon, "kf_nll": nll, "norm": norm}
@@ -196,22 +206,23 @@ class AutoencoderTrainer(Trainer):
 
     @torch.no_grad()
     def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:
-        """Reconstruction error on (the first 1024) val frames; where val has states, the
-        in-sample R^2 of an affine probe of their codes on x and theta (a diagnostic)."""
-        n = min(self.val.n_frames, _VAL_FRAMES)
+        """Reconstruction error on (the first 1024 observed) val frames; where val has states,
+        the in-sample R^2 of an affine probe of their codes on x and theta (a diagnostic)."""
+        frames = _observed_index(self.val)[:_VAL_FRAMES]
+        n = len(frames)
         if n == 0:
             return {}
-        prev = _previous_index(self.val)
+        prev = self.val.predecessors()
         total, codes = 0.0, []
         for a in range(0, n, 256):
-            idx = torch.arange(a, min(a + 256, n))
+            idx = frames[a : a + 256]
             obs = _frames(self.val, idx, prev, self.config.frames)
             loss, code = _recon_loss(self.model, obs.float_images(self.device))
             total += float(loss) * len(idx)
             codes.append(code.double().cpu().numpy())
         out = {"val_mse": total / n}
         if self._val_states is not None:  # affine probe of the codes alone, in-sample on val
-            z, s = np.concatenate(codes), self._val_states[:n].numpy()
+            z, s = np.concatenate(codes), self._val_states[frames].numpy()
             r2 = r2_per_dim(fit_probe(z, s).apply(z), s)
             out.update({"val_code_r2_x": float(r2[0]), "val_code_r2_theta": float(r2[2])})
         return out
@@ -221,25 +232,34 @@ class AutoencoderTrainer(Trainer):
         self._fit_ssm()
 
     @torch.no_grad()
-    def _fit_ssm(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """Standardize the codes, fit the model of them; returns the codes and controls."""
+    def _fit_ssm(
+        self,
+    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray] | None]:
+        """Standardize the codes (by the observed frames' statistics), fit the model of them;
+        returns the codes, controls and observed masks per episode (None: all observed)."""
         model = self.model.eval()
         codes = encode_split(model, self.train, self.device)
-        flat = torch.from_numpy(np.concatenate(codes))
+        flat = torch.from_numpy(np.concatenate(codes))[self._seen]
         mean, std = flat.mean(0), flat.std(0)
         model.standardize_codes_(mean.float(), std.float())
         codes = [(a - mean.numpy()) / std.clamp(min=1e-8).numpy() for a in codes]
-        controls = [
-            self.train.episode(i).controls[0].double().numpy() for i in range(self.train.n_episodes)
-        ]
-        model.set_lgssm(self.fit_code_model(codes, controls))
-        return codes, controls
+        episodes = [self.train.episode(i) for i in range(self.train.n_episodes)]
+        controls = [ep.controls[0].double().numpy() for ep in episodes]
+        observed = None
+        if self.train.observed is not None:
+            observed = [ep.observed[0].numpy() for ep in episodes]  # type: ignore[index]
+        model.set_lgssm(self.fit_code_model(codes, controls, observed))
+        return codes, controls, observed
 
     def fit_code_model(
-        self, codes: list[np.ndarray], controls: list[np.ndarray]
+        self,
+        codes: list[np.ndarray],
+        controls: list[np.ndarray],
+        observed: list[np.ndarray] | None,
     ) -> kalman.LGSSMParams:
         """The state-space model of the standardized codes (per episode (T_e, p) codes and
-        (T_e, 1) controls); sets `em_history`."""
+        (T_e, 1) controls; (T_e,) bool observed masks, or None: a missing frame's code is
+        unused); sets `em_history`."""
         raise NotImplementedError
 
     def extra_state(self) -> dict[str, Any]:

@@ -21,7 +21,40 @@ from torch import Tensor
 from latentbench import kalman
 from latentbench.errors import UsageError
 
-__all__ = ["init_code_ssm", "fit_code_ssm", "KFTerms", "code_nll", "window_prior"]
+__all__ = [
+    "init_code_ssm",
+    "fit_code_ssm",
+    "observed_runs",
+    "KFTerms",
+    "code_nll",
+    "window_prior",
+]
+
+
+def observed_runs(
+    codes: list[np.ndarray], controls: list[np.ndarray], observed: list[np.ndarray] | None
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The codes and controls cut into runs of consecutive observed frames (a missing frame's
+    code carries nothing, so no difference may span it); unchanged where `observed` is None.
+
+    Arguments:
+        codes: per episode (T_e, p); controls: per episode (T_e, 1); observed: per episode
+            (T_e,) bool, or None.
+    """
+    if observed is None:
+        return codes, controls
+    out_a, out_u = [], []
+    for a, ctl, seen in zip(codes, controls, observed, strict=True):
+        edges = np.flatnonzero(np.diff(np.concatenate(([0], seen.astype(np.int8), [0]))))
+        for s, e in zip(edges[::2], edges[1::2], strict=True):
+            out_a.append(a[s:e])
+            out_u.append(ctl[s:e])
+    return out_a, out_u
+
+
+def _flat_observed(observed: list[np.ndarray] | None) -> np.ndarray | None:
+    """(F,) bool of per-episode masks, or None."""
+    return None if observed is None else np.concatenate(observed).astype(bool)
 
 
 def init_code_ssm(
@@ -76,19 +109,31 @@ def init_code_ssm(
 
 
 def fit_code_ssm(
-    codes: list[np.ndarray], controls: list[np.ndarray], *, em_iters: int, r_floor: float
+    codes: list[np.ndarray],
+    controls: list[np.ndarray],
+    *,
+    em_iters: int,
+    r_floor: float,
+    observed: list[np.ndarray] | None = None,
 ) -> tuple[kalman.LGSSMParams, list[float]]:
-    """The state-space model of the codes: `init_code_ssm`, then `em_iters` EM iterations.
+    """The state-space model of the codes: `init_code_ssm` (on the runs of observed frames),
+    then `em_iters` EM iterations (on the full episodes, a missing frame's code unused).
+
+    Arguments:
+        codes, controls: per episode (T_e, p) and (T_e, 1). observed: per episode (T_e,) bool,
+            False where the frame is missing, or None (every frame observed).
 
     Returns:
-        the parameters and the total log-likelihood of the codes (nats) under the start and
-        after each EM iteration (em_iters + 1 values, non-decreasing up to rounding).
+        the parameters and the total log-likelihood of the observed codes (nats) under the
+        start and after each EM iteration (em_iters + 1 values, non-decreasing up to rounding).
     """
-    params = init_code_ssm(codes, controls, r_floor=r_floor)
+    params = init_code_ssm(*observed_runs(codes, controls, observed), r_floor=r_floor)
     y = np.concatenate(codes)
     u = np.concatenate(controls).astype(np.float64)
     lengths = np.array([len(a) for a in codes])
-    return kalman.em_fit(params, y, u, lengths, iters=em_iters, r_floor=r_floor)
+    return kalman.em_fit(
+        params, y, u, lengths, iters=em_iters, r_floor=r_floor, observed=_flat_observed(observed)
+    )
 
 
 class KFTerms:
@@ -115,46 +160,64 @@ class KFTerms:
         return self
 
 
-def code_nll(kf: KFTerms, codes: Tensor, u: Tensor, skip: int = 2) -> Tensor:
+def code_nll(
+    kf: KFTerms, codes: Tensor, u: Tensor, skip: int = 2, seen: Tensor | None = None
+) -> Tensor:
     """Negative Kalman log-likelihood of windows of codes per code value, steps >= `skip`.
 
     Arguments:
         kf: the fixed model. codes: (B, K, p) codes; u: (B, K, 1) controls (u_t after frame t).
         skip: first steps whose likelihood is left out (the window's prior is broad).
+        seen: (B, K) bool, False where the frame is missing (its code gets no update and no
+            likelihood), or None (every frame observed).
 
     Returns:
-        a scalar (float64), differentiable with respect to the codes.
+        a scalar (float64), differentiable with respect to the codes: the mean over the
+        observed code values at steps >= skip.
     """
     y, u = codes.double(), u.double()
     n, k, p = y.shape
     mu = kf.mean.expand(n, -1)
-    cov = kf.cov
+    cov = kf.cov.expand(n, -1, -1) if seen is not None else kf.cov
     total = y.new_zeros(())
+    count = n * max(k - skip, 1) if seen is None else max(int(seen[:, skip:].sum()), 1)
     for t in range(k):
         if t > 0:
             mu = mu @ kf.a.T + u[:, t - 1] @ kf.b.T + kf.drift
             cov = kf.a @ cov @ kf.a.T + kf.q
         s = kf.cmat @ cov @ kf.cmat.T + torch.diag(kf.r)
-        chol = torch.linalg.cholesky(0.5 * (s + s.T))
+        chol = torch.linalg.cholesky(0.5 * (s + s.mT))
         e = y[:, t] - mu @ kf.cmat.T - kf.c  # (B, p)
-        w = torch.cholesky_solve(e[:, :, None], chol)[:, :, 0]  # S^-1 e
+        w = torch.cholesky_solve(e[..., None], chol)[..., 0]  # S^-1 e
+        on = None if seen is None else seen[:, t].to(y.dtype)  # (B,)
         if t >= skip:
-            logdet = 2.0 * torch.log(torch.diagonal(chol)).sum()
-            total = total + 0.5 * ((e * w).sum(1) + logdet + p * math.log(2 * math.pi)).sum()
+            logdet = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+            term = 0.5 * ((e * w).sum(1) + logdet + p * math.log(2 * math.pi))
+            total = total + (term.sum() if on is None else (term * on).sum())
         gain = cov @ kf.cmat.T  # P C^T; the update is mu + P C^T S^-1 e
-        mu = mu + w @ gain.T
-        cov = cov - gain @ torch.cholesky_solve(gain.T, chol)
-    return total / (n * max(k - skip, 1) * p)
+        if on is None:
+            mu = mu + w @ gain.T
+            cov = cov - gain @ torch.cholesky_solve(gain.T, chol)
+        else:  # a missing frame: the posterior is the prediction
+            mu = mu + on[:, None] * (w[:, None, :] @ gain.mT)[:, 0]
+            cov = cov - on[:, None, None] * (gain @ torch.cholesky_solve(gain.mT, chol))
+    return total / (count * p)
 
 
 def window_prior(
-    params: kalman.LGSSMParams, codes: list[np.ndarray], controls: list[np.ndarray]
+    params: kalman.LGSSMParams,
+    codes: list[np.ndarray],
+    controls: list[np.ndarray],
+    observed: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and covariance of the filtered latent over all train frames (a window's prior)."""
+    """Mean and covariance of the filtered latent over all train frames (a window's prior);
+    `observed` as in `fit_code_ssm`."""
     lengths = np.array([len(a) for a in codes])
     y = kalman.pad(np.concatenate(codes), lengths)
     u = kalman.pad(np.concatenate(controls), lengths)
-    res = kalman.kalman_filter(params, y, u, lengths)
+    flat = _flat_observed(observed)
+    seen = None if flat is None else kalman.pad(flat, lengths)
+    res = kalman.kalman_filter(params, y, u, lengths, observed=seen)
     means = kalman.unpad(res.means, lengths)
     covs = kalman.unpad(np.ascontiguousarray(res.covs), lengths)
     return means.mean(0), np.cov(means.T, bias=True) + covs.mean(0)

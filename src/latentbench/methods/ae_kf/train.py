@@ -30,12 +30,15 @@ class AEKFTrainer(AutoencoderTrainer):
     kind = KIND
 
     def fit_code_model(
-        self, codes: list[np.ndarray], controls: list[np.ndarray]
+        self,
+        codes: list[np.ndarray],
+        controls: list[np.ndarray],
+        observed: list[np.ndarray] | None,
     ) -> kalman.LGSSMParams:
         """The state-space model of the standardized codes (`fit_code_ssm`); sets em_history."""
         cfg = self.config
         params, self.em_history = fit_code_ssm(
-            codes, controls, em_iters=cfg.em_iters, r_floor=cfg.r_floor
+            codes, controls, em_iters=cfg.em_iters, r_floor=cfg.r_floor, observed=observed
         )
         return params
 

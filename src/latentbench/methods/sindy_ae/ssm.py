@@ -26,7 +26,7 @@ import numpy as np
 
 from latentbench import kalman
 from latentbench.errors import UsageError
-from latentbench.methods.ae_kf.ssm import fit_code_ssm
+from latentbench.methods.ae_kf.ssm import fit_code_ssm, observed_runs
 
 __all__ = [
     "term_names",
@@ -182,22 +182,30 @@ def sparse_m_step(
 
 
 def smoothed_codes(
-    codes: list[np.ndarray], controls: list[np.ndarray], *, em_iters: int, r_floor: float
+    codes: list[np.ndarray],
+    controls: list[np.ndarray],
+    *,
+    em_iters: int,
+    r_floor: float,
+    observed: list[np.ndarray] | None = None,
 ) -> tuple[list[np.ndarray], np.ndarray]:
     """The codes as the RTS smoother of a dense linear-Gaussian model of them sees them.
 
     The model is ae-kf's (`fit_code_ssm`: second-order least squares, then `em_iters` EM
     iterations), with no sparsity and no structure imposed; only its smoothed codes
-    C E[x_t | all codes] + c and its code noise are used, as SINDy's start.
+    C E[x_t | all codes] + c and its code noise are used, as SINDy's start. A missing frame
+    (`observed` per episode (T_e,) bool, or None) gets the smoother's code from its neighbours.
 
     Returns:
         (per episode (T_e, p) smoothed codes, (p,) the dense model's code noise variances).
     """
-    dense, _ = fit_code_ssm(codes, controls, em_iters=em_iters, r_floor=r_floor)
+    dense, _ = fit_code_ssm(codes, controls, em_iters=em_iters, r_floor=r_floor, observed=observed)
     lengths = np.array([len(a) for a in codes])
     y = kalman.pad(np.concatenate(codes), lengths)
     u = kalman.pad(np.concatenate(controls).astype(np.float64), lengths)
-    sm = kalman.rts_smoother(dense, kalman.kalman_filter(dense, y, u, lengths), lengths)
+    seen = None if observed is None else kalman.pad(np.concatenate(observed), lengths)
+    filt = kalman.kalman_filter(dense, y, u, lengths, observed=seen)
+    sm = kalman.rts_smoother(dense, filt, lengths, observed=seen)
     flat = kalman.unpad(sm.means, lengths) @ dense.C.T + dense.c
     return np.split(flat, np.cumsum(lengths)[:-1]), dense.R_diag
 
@@ -209,6 +217,7 @@ def init_sparse_ssm(
     *,
     r_floor: float,
     smooth_iters: int = 0,
+    observed: list[np.ndarray] | None = None,
 ) -> tuple[kalman.LGSSMParams, np.ndarray]:
     """A least-squares start from finite differences: z'_t = (a_{t+1} - a_t) / dt, Xi by least
     squares of (z'_{t+1} - z'_t) / dt on Theta(a_t, z'_t, u_t) (all terms).
@@ -222,6 +231,9 @@ def init_sparse_ssm(
 
     Arguments:
         codes: per episode (T_e, p) standardized codes; controls: per episode (T_e, 1).
+        observed: per episode (T_e,) bool, False where the frame is missing, or None: the
+            smoothed codes fill the gaps; raw differences are taken inside runs of observed
+            frames only.
 
     Returns:
         (params, xi (L, p)).
@@ -230,6 +242,13 @@ def init_sparse_ssm(
         UsageError: too few steps with a second difference to fit Xi.
     """
     p = codes[0].shape[1]
+    if smooth_iters > 0:
+        codes, r_dense = smoothed_codes(
+            codes, controls, em_iters=smooth_iters, r_floor=r_floor, observed=observed
+        )
+    else:
+        r_dense = None
+        codes, controls = observed_runs(codes, controls, observed)
     n_rows = sum(max(len(a) - 2, 0) for a in codes)
     n_terms = 2 * p + 2
     if n_rows < 4 * n_terms:
@@ -237,9 +256,6 @@ def init_sparse_ssm(
             f"sindy-ae: the train split has {n_rows} steps with a second difference of the "
             f"codes; the model needs at least {4 * n_terms} (more or longer episodes)"
         )
-    r_dense = None
-    if smooth_iters > 0:
-        codes, r_dense = smoothed_codes(codes, controls, em_iters=smooth_iters, r_floor=r_floor)
     feats, targets, starts = [], [], []
     for a, u in zip(codes, controls, strict=True):
         if len(a) < 3:
@@ -292,6 +308,7 @@ def fit_sparse_ssm(
     threshold_start: int,
     r_floor: float,
     starts: tuple[str, ...] = ("smooth",),
+    observed: list[np.ndarray] | None = None,
 ) -> SparseFit:
     """EM of the sparse model from each start in `starts`; the fit whose codes' log-likelihood
     is highest wins (unsupervised: only the codes are used).
@@ -302,6 +319,8 @@ def fit_sparse_ssm(
 
     Arguments:
         codes: per episode (T_e, p) standardized codes; controls: per episode (T_e, 1).
+        observed: per episode (T_e,) bool, False where the frame is missing (its code gets no
+            update and no likelihood), or None.
 
     Raises:
         UsageError: an unknown or no start.
@@ -311,17 +330,18 @@ def fit_sparse_ssm(
     y = np.concatenate(codes)
     u = np.concatenate(controls).astype(np.float64)
     lengths = np.array([len(a) for a in codes])
+    seen = None if observed is None else np.concatenate(observed).astype(bool)
     best: SparseFit | None = None
     final: dict[str, float] = {}
     for start in starts:
         smooth_iters = em_iters if start == "smooth" else 0
         params, xi = init_sparse_ssm(
-            codes, controls, dt, r_floor=r_floor, smooth_iters=smooth_iters
+            codes, controls, dt, r_floor=r_floor, smooth_iters=smooth_iters, observed=observed
         )
         mask = np.ones(xi.shape, dtype=bool)
         history = []
         for it in range(em_iters):
-            st, syy, ll = kalman.em_statistics(params, y, u, lengths)
+            st, syy, ll = kalman.em_statistics(params, y, u, lengths, observed=seen)
             history.append(float(ll.sum()))
             params, xi, mask = sparse_m_step(
                 st,
@@ -331,7 +351,7 @@ def fit_sparse_ssm(
                 r_floor=r_floor,
                 threshold=threshold if it >= threshold_start else None,
             )
-        history.append(float(kalman.log_likelihood(params, y, u, lengths).sum()))
+        history.append(float(kalman.log_likelihood(params, y, u, lengths, observed=seen).sum()))
         final[start] = history[-1]
         if best is None or history[-1] > best.history[-1]:
             best = SparseFit(params, xi, mask, history, final)

@@ -45,7 +45,10 @@ class SindyAETrainer(AutoencoderTrainer):
     model: SindyAE
 
     def fit_code_model(
-        self, codes: list[np.ndarray], controls: list[np.ndarray]
+        self,
+        codes: list[np.ndarray],
+        controls: list[np.ndarray],
+        observed: list[np.ndarray] | None,
     ) -> kalman.LGSSMParams:
         """The sparse second-order model of the standardized codes; stores Xi and its mask."""
         cfg = self.config
@@ -58,6 +61,7 @@ class SindyAETrainer(AutoencoderTrainer):
             threshold_start=cfg.threshold_start,
             r_floor=cfg.r_floor,
             starts=tuple(cfg.em_starts.split(",")),
+            observed=observed,
         )
         self.em_history, self.em_final = fitted.history, fitted.final
         self.model.set_sparse(fitted.xi, fitted.mask)
