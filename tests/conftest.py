@@ -125,6 +125,25 @@ def dot_split(n_ep: int, steps: int, seed: int, size: int = 16) -> SplitData:
     )
 
 
+def with_gaps(split: SplitData, fill: str, seed: int = 3) -> SplitData:
+    """`split` with 40% of its frames missing (never an episode's first two), their images
+    zeros (as `Dataset.split` blanks them) or noise (what a trainer must never read)."""
+    rng = np.random.default_rng(seed)
+    seen = rng.random(split.n_frames) > 0.4
+    seen[split.starts] = True
+    seen[split.starts + 1] = True
+    images = split.images.clone()
+    gone = torch.from_numpy(~seen)
+    if fill == "zeros":
+        images[gone] = 0
+    else:
+        noise = torch.Generator().manual_seed(seed)
+        images[gone] = torch.randint(0, 256, images[gone].shape, dtype=torch.uint8, generator=noise)
+    return SplitData(
+        images, split.controls, split.lengths, split.states, split.name, torch.from_numpy(seen)
+    )
+
+
 @pytest.fixture(scope="session")
 def swingup_quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The swing-up task's quick dataset (30 episodes of 251 frames, 32x32), as collected."""

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import dot_split
+from conftest import dot_split, with_gaps
 from latentbench import kalman
 from latentbench import metrics as M
 from latentbench.datatypes import SplitData
@@ -232,24 +232,6 @@ def test_online_filter_equals_filter(trained, dots) -> None:
         torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
 
 
-def _with_gaps(split: SplitData, fill: str, seed: int = 3) -> SplitData:
-    """`split` with 40% of its frames missing (never an episode's first two), their images
-    zeros (as `Dataset.split` blanks them) or noise (what a trainer must never read)."""
-    rng = np.random.default_rng(seed)
-    seen = rng.random(split.n_frames) > 0.4
-    seen[split.starts] = True
-    seen[split.starts + 1] = True
-    images = split.images.clone()
-    gone = torch.from_numpy(~seen)
-    if fill == "zeros":
-        images[gone] = 0
-    else:
-        images[gone] = torch.randint(0, 256, images[gone].shape, dtype=torch.uint8)
-    return SplitData(
-        images, split.controls, split.lengths, split.states, split.name, torch.from_numpy(seen)
-    )
-
-
 def test_code_nll_skips_missing_codes_as_the_kalman_filter_does(trained, dots) -> None:
     trainer, _ = trained
     params = trainer.model.lgssm()
@@ -272,7 +254,7 @@ def test_training_never_reads_a_missing_frame(dots, finetune) -> None:
     cfg = replace(DOT_CFG, epochs=3, finetune_epochs=finetune, window=8, em_iters=5)
     val = dots[1].without_states()
     models = [
-        train_with(AEKFTrainer, _with_gaps(dots[0], fill).without_states(), val, cfg).model
+        train_with(AEKFTrainer, with_gaps(dots[0], fill).without_states(), val, cfg).model
         for fill in ("zeros", "noise")
     ]
     a, b = (m.state_dict() for m in models)

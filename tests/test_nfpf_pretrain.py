@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import dot_split
+from conftest import dot_split, with_gaps
 from latentbench import kalman
 from latentbench.datatypes import Observations
 from latentbench.dequant import dequantize
@@ -409,3 +409,19 @@ def test_an_interrupted_staged_fit_resumes_to_the_same_model(
     resumed = train_with(NFPFTrainer, train, val, cfg, out=out, resume=True).model
     for k, v in whole.state_dict().items():
         assert torch.equal(v, resumed.state_dict()[k]), k
+
+
+def test_training_never_reads_a_missing_frame(dots, ae_path) -> None:
+    """The staged recipe after its autoencoder (whose masking test_ae_kf.py tests): smoothing,
+    mu_phi regression, position noise, flow fit, and a particle-filter epoch, on a split with
+    missing frames: zeros or noise in them train the same model, to the bit."""
+    cfg = replace(
+        CFG, ae_checkpoint=str(ae_path), base_steps=20, flow_steps=10, epochs=1, window=8,
+        batch=8, code_noise="modes",
+    )  # fmt: skip
+    models = [
+        train_with(NFPFTrainer, with_gaps(dots[0], fill).without_states(), dots[1], cfg).model
+        for fill in ("zeros", "noise")
+    ]
+    a, b = (m.state_dict() for m in models)
+    assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])]

@@ -203,6 +203,13 @@ class SplitData:
         """The same split with `states` (F, S) (or None) in place of its states."""
         return SplitData(self.images, self.controls, self.lengths, states, self.name, self.observed)
 
+    def observed_frames(self) -> Tensor:
+        """(F_o,) int64 indices of the observed frames (every frame where there is no mask): the
+        only frames a trainer may fit to."""
+        if self.observed is None:
+            return torch.arange(self.n_frames)
+        return torch.nonzero(self.observed)[:, 0]
+
     def predecessors(self) -> Tensor:
         """(F,) each frame's predecessor for a two-frame feature: the last observed frame
         before it in its episode, or the frame itself where none is (an episode's first)."""

@@ -161,9 +161,13 @@ class Trainer:
         raise NotImplementedError
 
     def to_device(self, batch: Any) -> Any:
-        """A CPU batch on the trainer's device (default: an `Observations` window batch)."""
+        """A CPU batch on the trainer's device (default: an `Observations` window batch, its
+        observed mask with it)."""
+        seen = None if batch.observed is None else batch.observed.to(self.device)
         return Observations(
-            images=batch.images.to(self.device), controls=batch.controls.to(self.device)
+            images=batch.images.to(self.device),
+            controls=batch.controls.to(self.device),
+            observed=seen,
         )
 
     def frames(self, batch: Any) -> int:

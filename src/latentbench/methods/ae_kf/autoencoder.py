@@ -56,14 +56,6 @@ PIXEL_EPS = 0.05  #: pixels are standardized by (x - mean) / (std + PIXEL_EPS)
 W_KF, W_NORM = 0.3, 0.1
 
 
-def _observed_index(split: SplitData) -> Tensor:
-    """(F_o,) indices of the split's observed frames (every frame where it has no mask): the
-    only frames the autoencoder trains on, normalizes with or validates on."""
-    if split.observed is None:
-        return torch.arange(split.n_frames)
-    return torch.nonzero(split.observed)[:, 0]
-
-
 def _frames(split: SplitData, idx: Tensor, prev: Tensor, frames: int) -> Observations:
     """Frames idx (B,) as Observations (B, frames, ...): [predecessor, frame] or [frame]."""
     cols = idx[:, None] if frames == 1 else torch.stack([prev[idx], idx], 1)
@@ -122,7 +114,7 @@ class AutoencoderTrainer(Trainer):
         self.noise_seed = self.data_seed = cfg.seed
         self.image_shape = tuple(int(s) for s in train.images.shape[1:])
         self._prev = self.train.predecessors()
-        self._seen = _observed_index(self.train)
+        self._seen = self.train.observed_frames()
         self.em_history: list[float] = []
         self.joint = False
         self._kf: KFTerms | None = None
@@ -208,7 +200,7 @@ class AutoencoderTrainer(Trainer):
     def end_epoch(self, epoch: int, gens: Generators) -> dict[str, float]:
         """Reconstruction error on (the first 1024 observed) val frames; where val has states,
         the in-sample R^2 of an affine probe of their codes on x and theta (a diagnostic)."""
-        frames = _observed_index(self.val)[:_VAL_FRAMES]
+        frames = self.val.observed_frames()[:_VAL_FRAMES]
         n = len(frames)
         if n == 0:
             return {}

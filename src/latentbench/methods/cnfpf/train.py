@@ -56,9 +56,9 @@ def validate(model: CNFPFModel, val: SplitData, settings: Validation) -> dict[st
     length = min(settings.length, int(val.lengths.max()))
     segs = val.segments(length)
     dev = next(model.parameters()).device
-    obs = Observations(
-        segs.images[: settings.segments].to(dev), segs.controls[: settings.segments].to(dev)
-    )
+    n = settings.segments
+    seen = None if segs.observed is None else segs.observed[:n].to(dev)
+    obs = Observations(segs.images[:n].to(dev), segs.controls[:n].to(dev), observed=seen)
     out = {}
     for name, use in (("", True), ("_bootstrap", False)):
         gen = torch.Generator(device=dev).manual_seed(cfg.seed + 7)

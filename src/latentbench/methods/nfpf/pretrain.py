@@ -20,7 +20,9 @@ The Kalman VAE / NF-DPF recipe (issue 14, idea 3), before the particle-filter tr
    log p(y_t | x_hat'_t): a conditional density fit with the latent held where the codes put
    it, so the flow can sharpen the image density without taking the state out of it.
 
-Only images and controls are used (the autoencoder and its model see no states).
+Only images and controls are used (the autoencoder and its model see no states). A missing
+frame (the dropout task) is never fitted: the autoencoder skips it (ae-kf's training), the
+smoother fills its latent from its neighbours, and stages 5-6 draw observed frames only.
 """
 
 from __future__ import annotations
@@ -115,14 +117,17 @@ def smoothed_codes_state(
     """Codes of every train episode, Kalman-smoothed under the ae-kf's model of them.
 
     Returns:
-        the smoothed latent of every train frame, (F, d) float64 in frame order, and the model.
+        the smoothed latent of every train frame, (F, d) float64 in frame order (a missing
+        frame's from its neighbours' codes), and the model.
     """
     params = ae.lgssm()
     codes = encode_split(ae, train, device)
     lengths = np.array([len(a) for a in codes])
     y = kalman.pad(np.concatenate(codes), lengths)
     u = kalman.pad(train.controls.double().numpy(), lengths)
-    smoothed = kalman.rts_smoother(params, kalman.kalman_filter(params, y, u, lengths), lengths)
+    seen = None if train.observed is None else kalman.pad(train.observed.numpy(), lengths)
+    filtered = kalman.kalman_filter(params, y, u, lengths, observed=seen)
+    smoothed = kalman.rts_smoother(params, filtered, lengths, observed=seen)
     return kalman.unpad(smoothed.means, lengths), params
 
 
@@ -209,6 +214,7 @@ class StageTrainer(Trainer):
         self.model, self.train, self.states, self.config = model, train, states, cfg
         self.device = states.device
         self.grad_clip = cfg.grad_clip
+        self.seen = train.observed_frames()
         self.params: list[Tensor] = []
 
     def build(self, checkpoint: Checkpoint | None) -> None:
@@ -224,9 +230,10 @@ class StageTrainer(Trainer):
         return min(self.config.steps, STAGE_CHUNK)
 
     def batches(self, epoch: int, gens: Generators) -> Iterator[Tensor]:
-        """Indices (batch,) of random train frames, a fresh draw per step."""
+        """Indices (batch,) of random observed train frames, a fresh draw per step."""
         for _ in range(min(STAGE_CHUNK, self.config.steps - epoch * STAGE_CHUNK)):
-            yield torch.randint(self.train.n_frames, (self.config.batch,), generator=gens.data)
+            pick = torch.randint(len(self.seen), (self.config.batch,), generator=gens.data)
+            yield self.seen[pick]
 
     def to_device(self, batch: Tensor) -> Tensor:
         return batch  # indices into the CPU frames; `loss` moves the frames it reads
@@ -266,10 +273,10 @@ class BaseFit(StageTrainer):
 
     @torch.no_grad()
     def finish(self, gens: Generators) -> None:
-        base, flow, n = self.model.flow.base, self.model.flow, self.train.n_frames
+        base, flow, n = self.model.flow.base, self.model.flow, len(self.seen)
         total = torch.zeros(flow.n_dims, device=self.device)
         for a in range(0, n, _BATCH):
-            idx = torch.arange(a, min(a + _BATCH, n))
+            idx = self.seen[a : a + _BATCH]
             z, _ = flow.encode(dequantize(self.train.images[idx].to(self.device), gens.noise))
             total += (base.decoder(self.states[idx]) - z).square().sum(0)
         var = total / n
@@ -355,7 +362,8 @@ def _fit_position_noise(
     (eigenvalues clipped at 1e-8). Unsupervised: the positions are the codes' smoothed ones.
     """
     base, flow = model.flow.base, model.flow
-    idx = torch.randperm(train.n_frames, generator=data_generator)[:frames].sort().values
+    seen = train.observed_frames()
+    idx = seen[torch.randperm(len(seen), generator=data_generator)[:frames]].sort().values
     outer, lap = [], []
     for a in range(0, len(idx), _BATCH):
         sub = idx[a : a + _BATCH]

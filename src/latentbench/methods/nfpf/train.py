@@ -65,7 +65,8 @@ def validate(
     segs = val.segments(length)
     idx = slice(0, settings.segments)
     dev = next(model.parameters()).device
-    obs = Observations(images=segs.images[idx].to(dev), controls=segs.controls[idx].to(dev))
+    seen = None if segs.observed is None else segs.observed[idx].to(dev)
+    obs = Observations(segs.images[idx].to(dev), segs.controls[idx].to(dev), observed=seen)
     gen = torch.Generator(device=dev).manual_seed(cfg.seed + 7)
     res = model.evidence(obs, particles=settings.particles, generator=gen, proposal=False)
     enc = model.evidence(obs, particles=particles, generator=gen, proposal=True)
@@ -139,12 +140,14 @@ class NFPFTrainer(Trainer):
         )
 
     def initialize(self, gens: Generators) -> None:
-        """Actnorm and pre-scaling from 64 fixed train windows."""
+        """Actnorm and pre-scaling from the observed frames of 64 fixed train windows."""
         first = next(
             self.train.windows(self.config.window, 64, generator=torch.Generator().manual_seed(0))
         )
-        images = dequantize(first.images.to(self.device), gens.noise)
-        self.model.flow.initialize(images.flatten(0, 1))
+        images = dequantize(first.images.to(self.device), gens.noise).flatten(0, 1)
+        if first.observed is not None:
+            images = images[first.observed.flatten().to(self.device)]
+        self.model.flow.initialize(images)
         if self.config.staged:  # staged start: dynamics and mu_phi from codes
             self.pretrain_stats = pretrain_from_ae_kf(
                 self.model, self.train, self.val, self.config, gens=gens, run=self.run
