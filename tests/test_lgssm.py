@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import with_gaps
 from latentbench import kalman as K
 from latentbench.data import SplitData, load_dataset
 from latentbench.dequant import dequantize
@@ -214,3 +215,26 @@ def test_bad_use(tiny_fit) -> None:
     small = Observations(obs.images[..., :16, :16], obs.controls)
     with pytest.raises(UsageError, match="pixel frames"):
         tiny_fit[0].filter(small, seed=0)
+
+
+@pytest.mark.parametrize("space", ["pixels", "codes"])
+def test_missing_train_frames_are_never_fitted(synthetic, space) -> None:
+    """40% of the train frames missing: zeros or noise in them fit the same model (PCA, the
+    start and the noise from the observed frames, EM skipping the rest)."""
+    _, train, test = synthetic
+    outs, hists = [], []
+    for fill in ("zeros", "noise"):
+        est = LGSSMEstimator(latent_dim=4, em_iters=5, space=space)
+        est.fit(with_gaps(train, fill), train, seed=0, device="cpu")
+        outs.append(est.filter(test, seed=7))
+        hists.append(est.history)
+    torch.testing.assert_close(outs[0].means, outs[1].means, rtol=0, atol=0)
+    assert hists[0] == hists[1]
+
+
+def test_missing_train_frames_still_give_the_true_dynamics(synthetic) -> None:
+    params, train, _ = synthetic
+    est = LGSSMEstimator(latent_dim=4, em_iters=60)
+    est.fit(with_gaps(train, "zeros"), train, seed=0, device="cpu")
+    ev = np.sort_complex(np.linalg.eigvals(est.dynamics_matrices()[0]))
+    np.testing.assert_allclose(ev, np.sort_complex(np.linalg.eigvals(params.A)), atol=0.03)

@@ -63,6 +63,7 @@ __all__ = [
     "filter_flat",
     "filter_projected",
     "init_params",
+    "observed_runs",
     "pad",
     "unpad",
 ]
@@ -625,20 +626,48 @@ def _filter_flat(
     return filt, u_pad, lengths
 
 
+def observed_runs(lengths: np.ndarray, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The observed frames cut into runs of consecutive frames inside episodes: what a
+    least-squares start of a dynamics model may difference (no pair spans a missing frame).
+
+    Arguments:
+        lengths: (E,) episode lengths; observed: (F,) bool over the frames of those episodes.
+
+    Returns:
+        (F_o,) int64 indices of the observed frames in order, and (R,) the lengths of their
+        runs (summing to F_o).
+    """
+    lengths = np.asarray(lengths, dtype=np.int64)
+    seen = np.asarray(observed, dtype=bool)
+    idx = np.flatnonzero(seen)
+    start = np.zeros(len(seen), dtype=bool)
+    start[np.cumsum(lengths)[:-1]] = True  # episode starts (the first is 0)
+    start[0] = True
+    new_run = start[idx] | np.concatenate(([True], np.diff(idx) > 1))
+    bounds = np.flatnonzero(new_run)
+    return idx, np.diff(np.concatenate((bounds, [len(idx)])))
+
+
 def filter_flat(
-    params: LGSSMParams, y: np.ndarray, u: np.ndarray, lengths: np.ndarray, chunk: int = 4096
+    params: LGSSMParams,
+    y: np.ndarray,
+    u: np.ndarray,
+    lengths: np.ndarray,
+    chunk: int = 4096,
+    observed: np.ndarray | None = None,
 ) -> FilterResult:
     """`kalman_filter` on frames concatenated episode after episode (the `SplitData` layout).
 
     Arguments:
         y: (F, p) observations (any float dtype, touched in chunks of rows); u: (F, m)
-            controls; lengths: (E,) episode lengths summing to F.
+            controls; lengths: (E,) episode lengths summing to F; observed: (F,) bool, or None
+            (as `kalman_filter`'s, per frame).
 
     Returns:
         FilterResult padded to (E, max(lengths), ...); `unpad(result.means, lengths)` gives the
         (F, d) filtered means in frame order.
     """
-    return _filter_flat(params, y, u, lengths, chunk)[0]
+    return _filter_flat(params, y, u, lengths, chunk, observed)[0]
 
 
 def log_likelihood(

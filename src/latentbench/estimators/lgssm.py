@@ -134,37 +134,47 @@ class LGSSMEstimator(Estimator):
         y = torch.cat(
             [dequantize(train.images[s].flatten(1), gen) for s in _slices(n_frames)]
         )  # (F, D) float32
-        mean = column_mean(lambda s: y[s], n_frames)
-        basis, _, _ = randomized_pca(lambda s: y[s] - mean, n_frames, k, generator=gen)
-        codes = torch.cat([(y[s] - mean) @ basis for s in _slices(n_frames)]).double().numpy()
-        # second-order start: state [z_t, z_t - z_t-1], an episode's first difference 0
-        prev = np.arange(n_frames) - 1
-        prev[train.starts.numpy()] = train.starts.numpy()
-        z = np.concatenate((codes, codes - codes[prev]), 1)
-        yn = y.numpy()
         u = train.controls.double().numpy()
         lengths = train.lengths.numpy()
+        # a missing frame (the dropout task) is fitted nowhere: PCA, the start and the noise
+        # come from the observed frames, EM skips it (`observed`)
+        seen = None if train.observed is None else train.observed.numpy()
+        y_fit = y if seen is None else y[torch.from_numpy(seen)]
+        n_fit = int(y_fit.shape[0])
+        mean = column_mean(lambda s: y_fit[s], n_fit)
+        basis, _, _ = randomized_pca(lambda s: y_fit[s] - mean, n_fit, k, generator=gen)
+        codes = torch.cat([(y[s] - mean) @ basis for s in _slices(n_frames)]).double().numpy()
+        yn = y.numpy()
+        # second-order start: state [z_t, z_t - z_t-1] by least squares over runs of observed
+        # frames (every episode, where nothing is missing), a run's first difference 0
+        idx, runs = (
+            (np.arange(n_frames), lengths) if seen is None else kalman.observed_runs(lengths, seen)
+        )
+        starts = np.concatenate(([0], np.cumsum(runs)[:-1]))
+        prev = np.arange(len(idx)) - 1
+        prev[starts] = starts
+        z = np.concatenate((codes[idx], codes[idx] - codes[idx][prev]), 1)
         iters, noise = int(self.hparams["em_iters"]), str(self.hparams["noise"])
         t0 = time.perf_counter()
         if self.hparams["space"] == "pixels":
-            start = kalman.init_params(z, yn, u, lengths, r_floor=R_FLOOR)
+            start = kalman.init_params(z, yn[idx], u[idx], runs, r_floor=R_FLOOR)
             if noise == "isotropic":
                 start = replace(start, R_diag=np.full_like(start.R_diag, start.R_diag.mean()))
             self.model, self.history = kalman.em_fit(
-                start, yn, u, lengths, iters=iters, noise=noise, r_floor=R_FLOOR
+                start, yn, u, lengths, iters=iters, noise=noise, r_floor=R_FLOOR, observed=seen
             )
             self.dynamics = self.model
         else:
-            start = kalman.init_params(z, codes, u, lengths)
+            start = kalman.init_params(z, codes[idx], u[idx], runs)
             # the codes are exact functions of the state at the start: give them a noise of a
             # hundredth of their variance for EM to adjust
-            start = replace(start, R_diag=np.maximum(1e-2 * codes.var(0), R_FLOOR))
+            start = replace(start, R_diag=np.maximum(1e-2 * codes[idx].var(0), R_FLOOR))
             self.dynamics, self.history = kalman.em_fit(
-                start, codes, u, lengths, iters=iters, r_floor=R_FLOOR
+                start, codes, u, lengths, iters=iters, r_floor=R_FLOOR, observed=seen
             )
             basis64, mean64 = basis.double().numpy(), mean.double().numpy()
             self._pca = (basis64, mean64)
-            resid = _residual_variance(yn, mean64, basis64)
+            resid = _residual_variance(y_fit.numpy(), mean64, basis64)
             if noise == "isotropic":  # isotropic in the complement of the PCA subspace
                 self._r_perp = max(float(resid.sum()) / (dim - k), R_FLOOR) if dim > k else 1.0
             else:
@@ -175,15 +185,17 @@ class LGSSMEstimator(Estimator):
         if not np.isfinite(self.history[-1]):
             raise WorkError("lgssm EM produced a non-finite log-likelihood")
         obs = yn if self.hparams["space"] == "pixels" else codes
-        self._prior = _stationary_prior(self.dynamics, obs, u, lengths)
-        self._n_pixels, self._train_frames = dim, n_frames
+        self._prior = _stationary_prior(self.dynamics, obs, u, lengths, seen)
+        self._n_pixels, self._train_frames = dim, n_fit
         self._n_pixels_fit = dim
         if self.model is not None:
-            self._train_ll = float(kalman.log_likelihood(self.model, yn, u, lengths).sum())
+            ll = kalman.log_likelihood(self.model, yn, u, lengths, observed=seen)
+            self._train_ll = float(ll.sum())
         else:
-            codes_ll = float(kalman.log_likelihood(self.dynamics, codes, u, lengths).sum())
-            sq = float(((yn.astype(np.float64) - mean64) ** 2).sum() - (codes**2).sum())
-            self._train_ll = codes_ll + float(self._complement_ll(sq, n_frames))
+            ll = kalman.log_likelihood(self.dynamics, codes, u, lengths, observed=seen)
+            sq = float(((y_fit.numpy().astype(np.float64) - mean64) ** 2).sum())
+            sq -= float((codes[idx] ** 2).sum())
+            self._train_ll = float(ll.sum()) + float(self._complement_ll(sq, n_fit))
 
     def _complement_ll(self, sq: float | np.ndarray, steps: int) -> float | np.ndarray:
         """Log-density of the PCA residuals (sum of squares sq over `steps` frames) under the
@@ -351,18 +363,27 @@ def _residual_variance(y: np.ndarray, mean: np.ndarray, basis: np.ndarray) -> np
 
 
 def _stationary_prior(
-    dyn: kalman.LGSSMParams, obs: np.ndarray, u: np.ndarray, lengths: np.ndarray
+    dyn: kalman.LGSSMParams,
+    obs: np.ndarray,
+    u: np.ndarray,
+    lengths: np.ndarray,
+    observed: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Initial mean and covariance for filtering segments that start anywhere in an episode.
 
     EM's (mu0, P0) describe episode starts (CartPole starts near rest, so P0 is tiny), but the
     harness filters segments cut from the middle of episodes too. This is the mean and
     covariance of the filtered state over every train frame plus the filter's final
-    covariance: the state's spread over the data, not at the start.
+    covariance: the state's spread over the data, not at the start. With missing frames
+    (`observed` (F,) bool) each episode has its own covariances: their mean over the frames.
     """
-    filt = kalman.filter_flat(dyn, obs, u, lengths)
+    filt = kalman.filter_flat(dyn, obs, u, lengths, observed=observed)
     means = kalman.unpad(filt.means, lengths)
-    cov = np.atleast_2d(np.cov(means.T, bias=True)) + filt.covs[0, -1]
+    if observed is None or np.asarray(observed).all():
+        final = filt.covs[0, -1]
+    else:
+        final = kalman.unpad(np.ascontiguousarray(filt.covs), lengths).mean(0)
+    cov = np.atleast_2d(np.cov(means.T, bias=True)) + final
     return means.mean(0), 0.5 * (cov + cov.T)
 
 

@@ -43,13 +43,10 @@ def observed_runs(
     """
     if observed is None:
         return codes, controls
-    out_a, out_u = [], []
-    for a, ctl, seen in zip(codes, controls, observed, strict=True):
-        edges = np.flatnonzero(np.diff(np.concatenate(([0], seen.astype(np.int8), [0]))))
-        for s, e in zip(edges[::2], edges[1::2], strict=True):
-            out_a.append(a[s:e])
-            out_u.append(ctl[s:e])
-    return out_a, out_u
+    lengths = np.array([len(a) for a in codes])
+    idx, runs = kalman.observed_runs(lengths, np.concatenate(observed))
+    cut = np.cumsum(runs)[:-1]
+    return np.split(np.concatenate(codes)[idx], cut), np.split(np.concatenate(controls)[idx], cut)
 
 
 def _flat_observed(observed: list[np.ndarray] | None) -> np.ndarray | None:
