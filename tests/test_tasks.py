@@ -26,6 +26,9 @@ from latentbench.tasks.coverage import COVERAGE_TARGETS, coverage
 #: content checksum of `latentbench collect --preset quick` before tasks existed (main at
 #: 972b7d3): the standard task must keep writing these very bytes
 QUICK_CHECKSUM = "2fc89ca196f45708513b5e87e8df7ee03926f7a6d15a9845060a83c1d85b6fb1"
+#: ... and of `--preset standard` since 45f6b96, whose axle arithmetic moved one pixel of one
+#: frame by one grey level; the published standard run (d8bc1c9) has 2412d782f75a before it
+STANDARD_CHECKSUM = "91e48b38a29565fca4167d871b189d21b292b8e5dd2c7cc2de57ccfb0005dbb2"
 
 
 def test_registry_names_and_lookup() -> None:
@@ -43,9 +46,13 @@ def test_the_standard_task_is_the_preset_itself() -> None:
     assert task_of({"collect_config": json.dumps({"task": "swingup"})}).name == "swingup"
 
 
-def test_standard_quick_dataset_keeps_its_checksum(tmp_path: Path) -> None:
-    res = collect(get_task("standard").collect_config("quick"), tmp_path / "quick.h5")
-    assert res.checksum == QUICK_CHECKSUM
+@pytest.mark.parametrize(
+    ("preset", "checksum"), [("quick", QUICK_CHECKSUM), ("standard", STANDARD_CHECKSUM)]
+)
+def test_standard_datasets_keep_their_checksums(tmp_path: Path, preset, checksum) -> None:
+    """A renderer or simulator change that moves a single byte of either preset fails here."""
+    res = collect(get_task("standard").collect_config(preset), tmp_path / f"{preset}.h5")
+    assert res.checksum == checksum
 
 
 def test_a_file_from_before_tasks_is_reused(tmp_path: Path) -> None:
