@@ -376,6 +376,10 @@ def test_calibration_columns_and_reliability_plot(tmp_path: Path, tiny_dataset: 
     assert df.loc["ekf", "rel90"] == pytest.approx(df.loc["ekf", "coverage90"], abs=1e-9)
     summary_md = (tmp_path / "r" / "summary.md").read_text()
     assert "Calibration of the probed posterior" in summary_md and "| ekf |" in summary_md
+    probes = summary_md.split("nonlinear probe's")[1].split("Calibration")[0]
+    assert "| VPT steps | VPT s |" in probes
+    ekf_row = next(line for line in probes.splitlines() if line.startswith("| ekf |"))
+    assert f"| {df.loc['ekf', 'vpt_steps']:.0f} |" in ekf_row
     for name in ("reliability.png", "r2_nonlinear.png"):
         assert (tmp_path / "r" / "plots" / name).read_bytes()[:4] == b"\x89PNG", name
 

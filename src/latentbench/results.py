@@ -340,6 +340,31 @@ def calibration_rows(summary: pd.DataFrame) -> tuple[list[str], list[list[str]]]
     return header, rows
 
 
+def probe_rows(summary: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
+    """Header and cells of the probes-and-dynamics table: per target the affine R^2 beside the
+    nonlinear probe's (`r2nl_*`), then the valid prediction time in steps and seconds (mean ±
+    std across seeds); no rows when the summary has no `r2nl_*` column."""
+    targets = [t for t in _TARGETS if summary.get(f"r2nl_{t}_mean", pd.Series()).notna().any()]
+    if not targets:
+        return [], []
+    short = {"x": "x", "x_dot": "xdot", "theta": "th", "cos_theta": "cos", "sin_theta": "sin",
+             "theta_dot": "thdot"}  # fmt: skip
+    cols = []
+    for t in targets:
+        cols += [(f"r2_{t}", f"R2 {short[t]}", "{:.3f}"), (f"r2nl_{t}", f"nl {short[t]}", "{:.3f}")]
+    cols += [("vpt_steps", "VPT steps", "{:.0f}"), ("vpt_s", "VPT s", "{:.2f}")]
+    header = ["method", *(h for _, h, _ in cols)]
+    rows = []
+    for _, r in summary.iterrows():
+        cells = []
+        for c, _, f in cols:
+            mean = r.get(f"{c}_mean", math.nan)
+            std = r.get(f"{c}_std", math.nan)
+            cells.append(_cell(float(mean), float(std), f))
+        rows.append([str(r["method_label"]), *cells])
+    return header, rows
+
+
 def task_rows(summary: pd.DataFrame) -> tuple[str, list[str], list[list[str]]]:
     """The nuisance task's table, if the summary has its columns: (a one-line caption, header,
     cells). Dropout: R^2 and coverage90 on the missing steps beside all steps; noise: R^2 of
@@ -377,12 +402,21 @@ def task_rows(summary: pd.DataFrame) -> tuple[str, list[str], list[list[str]]]:
 
 def markdown_table(summary: pd.DataFrame) -> str:
     """The headline table as GitHub markdown (mean ± std across seeds; n/a where undefined),
-    then, where a method has a posterior, the calibration table (`calibration_rows`), and on
-    a nuisance task its own table (`task_rows`)."""
+    then on a nuisance task its own table (`task_rows`), the probes-and-dynamics table
+    (`probe_rows`) and, where a method has a posterior, the calibration table
+    (`calibration_rows`)."""
     text = _markdown(*headline_rows(summary))
     caption, header, rows = task_rows(summary)
     if rows:
         text += f"\n{caption}\n\n" + _markdown(header, rows)
+    header, rows = probe_rows(summary)
+    if rows:
+        text += (
+            "\nThe affine probe's R^2 beside the nonlinear probe's (`nl`: cubic ridge on the "
+            "affine probe's residual, `latentbench.nonlinear_probe`), and the valid prediction "
+            "time of the learned dynamics (open loop, `latentbench.vpt`):\n\n"
+            + _markdown(header, rows)
+        )
     header, rows = calibration_rows(summary)
     if rows:
         text += (
