@@ -290,3 +290,16 @@ def test_smoother_and_em_with_missing_observations(system) -> None:
     same, _ = K.em_step(params, flat_y, flat_u, lengths, observed=every)
     np.testing.assert_array_equal(full.A, same.A)
     np.testing.assert_array_equal(full.R_diag, same.R_diag)
+
+
+def test_q_floor_raises_only_the_small_eigenvalues() -> None:
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(4, 4))
+    q = a @ np.diag([1e-7, 1e-6, 0.1, 1.0]) @ a.T
+    params = K.LGSSMParams(
+        A=np.eye(4), B=np.zeros((4, 1)), Q=q, C=np.eye(2, 4), c=np.zeros(2),
+        R_diag=np.ones(2), mu0=np.zeros(4), P0=np.eye(4),
+    )  # fmt: skip
+    assert K.with_q_floor(params, 0.0) is params
+    w_old, w_new = np.linalg.eigvalsh(q), np.linalg.eigvalsh(K.with_q_floor(params, 1e-3).Q)
+    np.testing.assert_allclose(w_new, np.maximum(w_old, 1e-3), rtol=1e-9, atol=1e-12)

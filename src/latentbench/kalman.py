@@ -42,7 +42,7 @@ Public API:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -64,6 +64,7 @@ __all__ = [
     "filter_projected",
     "init_params",
     "observed_runs",
+    "with_q_floor",
     "pad",
     "unpad",
 ]
@@ -624,6 +625,16 @@ def _filter_flat(
         seen = pad(np.asarray(observed, dtype=bool), lengths)
     filt = filter_projected(params, pad(h, lengths), pad(s, lengths), u_pad, lengths, seen)
     return filt, u_pad, lengths
+
+
+def with_q_floor(params: LGSSMParams, floor: float) -> LGSSMParams:
+    """`params` with the process noise's eigenvalues raised to at least `floor` (same
+    eigenvectors); unchanged where `floor` is 0."""
+    if floor <= 0:
+        return params
+    w, v = np.linalg.eigh(0.5 * (params.Q + params.Q.T))
+    q = (v * np.maximum(w, floor)) @ v.T
+    return replace(params, Q=0.5 * (q + q.T))
 
 
 def observed_runs(lengths: np.ndarray, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

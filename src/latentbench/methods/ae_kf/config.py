@@ -46,6 +46,11 @@ class AEKFConfig:
         "floor of the code noise variances (the codes have unit variance; see docs)",
         stage="model of the codes",
     )
+    q_floor: float = option(
+        0.0,
+        "floor of the process noise's eigenvalues after EM (0: none; see docs)",
+        stage="model of the codes",
+    )
     finetune_epochs: int = option(
         0,
         "last epochs trained jointly on reconstruction + the codes' Kalman likelihood (0: none)",
@@ -72,6 +77,8 @@ class AEKFConfig:
                 )
         if self.em_iters < 0:
             raise UsageError(f"{self.method}: --em-iters must be >= 0, got {self.em_iters}")
+        if not self.q_floor >= 0:
+            raise UsageError(f"{self.method}: --q-floor must be >= 0, got {self.q_floor}")
         for name in ("lr", "r_floor"):
             if not getattr(self, name) > 0:
                 flag = name.replace("_", "-")

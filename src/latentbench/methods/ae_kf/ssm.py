@@ -112,9 +112,11 @@ def fit_code_ssm(
     em_iters: int,
     r_floor: float,
     observed: list[np.ndarray] | None = None,
+    q_floor: float = 0.0,
 ) -> tuple[kalman.LGSSMParams, list[float]]:
     """The state-space model of the codes: `init_code_ssm` (on the runs of observed frames),
-    then `em_iters` EM iterations (on the full episodes, a missing frame's code unused).
+    then `em_iters` EM iterations (on the full episodes, a missing frame's code unused), then
+    the process noise's eigenvalues floored at `q_floor` (`kalman.with_q_floor`; 0: none).
 
     Arguments:
         codes, controls: per episode (T_e, p) and (T_e, 1). observed: per episode (T_e,) bool,
@@ -122,15 +124,17 @@ def fit_code_ssm(
 
     Returns:
         the parameters and the total log-likelihood of the observed codes (nats) under the
-        start and after each EM iteration (em_iters + 1 values, non-decreasing up to rounding).
+        start and after each EM iteration (em_iters + 1 values, non-decreasing up to rounding;
+        before the Q floor).
     """
     params = init_code_ssm(*observed_runs(codes, controls, observed), r_floor=r_floor)
     y = np.concatenate(codes)
     u = np.concatenate(controls).astype(np.float64)
     lengths = np.array([len(a) for a in codes])
-    return kalman.em_fit(
+    params, history = kalman.em_fit(
         params, y, u, lengths, iters=em_iters, r_floor=r_floor, observed=_flat_observed(observed)
     )
+    return kalman.with_q_floor(params, q_floor), history
 
 
 class KFTerms:

@@ -38,7 +38,12 @@ class AEKFTrainer(AutoencoderTrainer):
         """The state-space model of the standardized codes (`fit_code_ssm`); sets em_history."""
         cfg = self.config
         params, self.em_history = fit_code_ssm(
-            codes, controls, em_iters=cfg.em_iters, r_floor=cfg.r_floor, observed=observed
+            codes,
+            controls,
+            em_iters=cfg.em_iters,
+            r_floor=cfg.r_floor,
+            observed=observed,
+            q_floor=cfg.q_floor,
         )
         return params
 
