@@ -120,7 +120,7 @@ def test_the_swingup_baseline_is_the_committed_runs() -> None:
             assert f"| {label} | {cells} |" in text, (doc.name, method, cells)
 
 
-@pytest.mark.parametrize("task", ["noise", "dropout"])
+@pytest.mark.parametrize("task", ["noise", "dropout", "distractors"])
 def test_a_nuisance_baseline_is_the_committed_runs(task: str) -> None:
     """results/<task>/: every method ran (status ok) on the task's standard dataset, and the
     baseline table of docs/tasks.md is its runs.csv, rounded."""
