@@ -97,3 +97,14 @@ def test_config_from_dict_needs_exactly_the_fields() -> None:
         config_from_dict(_Cfg, {"depth": 3, "heads": 2}, source="m.pt")
     with pytest.raises(UsageError, match="not a dict"):
         config_from_dict(_Cfg, [1, 2], source="m.pt")
+
+
+def test_a_backfilled_field_missing_from_an_older_checkpoint_takes_its_default() -> None:
+    from dataclasses import asdict
+
+    from latentbench.methods.ae_kf.config import AEKFConfig
+
+    old = {k: v for k, v in asdict(AEKFConfig(epochs=3)).items() if k != "q_floor"}
+    assert config_from_dict(AEKFConfig, old, source="m.pt") == AEKFConfig(epochs=3)
+    with pytest.raises(UsageError, match="lacks lr"):
+        config_from_dict(AEKFConfig, {k: v for k, v in old.items() if k != "lr"}, source="m.pt")

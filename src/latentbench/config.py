@@ -52,12 +52,14 @@ def option(
     choices: tuple[ParamValue, ...] | None = None,
     *,
     stage: str = "",
+    backfill: bool = False,
 ) -> Any:
     """A config field with its one default, one help text, (optionally) allowed values and the
-    stage of training it belongs to."""
-    return dataclasses.field(
-        default=default, metadata={"help": help, "choices": choices, "stage": stage}
-    )
+    stage of training it belongs to. `backfill`: the field was added after checkpoints were
+    written and its default is exactly what they did, so a checkpoint without it loads with the
+    default (`checkpoint.config_from_dict`)."""
+    meta = {"help": help, "choices": choices, "stage": stage, "backfill": backfill}
+    return dataclasses.field(default=default, metadata=meta)
 
 
 def nested(cls: type, help: str) -> Any:

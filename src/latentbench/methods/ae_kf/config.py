@@ -50,6 +50,7 @@ class AEKFConfig:
         0.0,
         "floor of the process noise's eigenvalues after EM (0: none; see docs)",
         stage="model of the codes",
+        backfill=True,
     )
     finetune_epochs: int = option(
         0,
