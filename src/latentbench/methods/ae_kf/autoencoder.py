@@ -102,9 +102,10 @@ class AutoencoderTrainer(Trainer):
 
     def __init__(self, train: SplitData, val: SplitData, cfg: AEKFConfig, device: str) -> None:
         cfg.validate()
-        if train.n_frames < cfg.batch:
+        n_seen = len(train.observed_frames())  # the frames it trains on
+        if n_seen < cfg.batch:
             raise UsageError(
-                f"{cfg.method}: the train split has {train.n_frames} frames, fewer than --batch "
+                f"{cfg.method}: the train split has {n_seen} observed frames, fewer than --batch "
                 f"{cfg.batch}"
             )
         self.train, self.val = train.without_states(), val.without_states()
