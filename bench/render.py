@@ -5,7 +5,7 @@ Both renderers get the same random states (fixed seed, plausible ranges) in the 
 the script prints frames/s for each, the ratio (target >= 50x at 64x64), and how far the two
 pictures differ on the frames both rendered. Then the distractors task's frames (the same
 states with its discs, `tasks.nuisance.distractor_discs` at the default severity) against the
-clean frames, best of three each in turn (target: at most 2x the clean frames' time).
+clean frames, best of five each in turn (target: at most 2x the clean frames' time).
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import torch  # noqa: E402
 
 from latentbench import render as R  # noqa: E402
 from latentbench.envs.cartpole import make_env  # noqa: E402
+from latentbench.torch_settings import keep_freed_memory  # noqa: E402
 
 
 def plausible_states(n: int, seed: int) -> np.ndarray:
@@ -84,6 +85,7 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[64, 32])
     ap.add_argument("--view", default=R.DEFAULT_VIEW, choices=list(R.VIEWS))
     args = ap.parse_args()
+    keep_freed_memory()  # as `latentbench collect` runs (bench/heap.py measures it)
     torch.set_num_threads(args.threads)
     states = plausible_states(max(args.n_gym, args.n_raster), args.seed)
     gym_only = gym_render_only(states[: args.n_gym])
@@ -115,7 +117,7 @@ def main() -> None:
 
 
 def distractors(states: np.ndarray, sizes: list[int], view: str, seed: int) -> None:
-    """The distractor discs' cost: best of three renders with and without them, alternated."""
+    """The distractor discs' cost: best of five renders with and without them, alternated."""
     from latentbench.tasks import get_task
     from latentbench.tasks.nuisance import distractor_discs, nuisance_rng
 
@@ -127,7 +129,7 @@ def distractors(states: np.ndarray, sizes: list[int], view: str, seed: int) -> N
         discs = distractor_discs(lengths, n, severity, nuisance_rng(seed, "distractors"))
         kw = {"image_size": n, "channels": 1, "view": view}
         best = {"clean": 0.0, "discs": 0.0}
-        for _ in range(3):
+        for _ in range(5):
             best["clean"] = max(best["clean"], timed(lambda s, kw=kw: R.render(s, **kw), st)[0])
             fps = timed(lambda s, kw=kw, d=discs: R.render(s, discs=d, **kw), st)[0]
             best["discs"] = max(best["discs"], fps)

@@ -159,9 +159,9 @@ def test_shapes_batches_and_progress(channels: int) -> None:
 
 def test_large_images_are_rendered_in_smaller_batches() -> None:
     seen: list[int] = []
-    states = np.zeros((171, 4))
+    states = np.zeros((22, 4))
     img = R.render(states, image_size=256, channels=3, progress=seen.append)
-    assert seen == [170, 1]  # 2^25 values per batch at most
+    assert seen == [21, 1]  # 2^22 values per batch at most
     np.testing.assert_array_equal(img[0], img[-1])
 
 

@@ -71,7 +71,11 @@ _POLE_RGB = (202.0, 152.0, 101.0)
 _AXLE_RGB = (129.0, 132.0, 203.0)
 _TRACK_RGB = (0.0, 0.0, 0.0)
 _LUMA = (0.299, 0.587, 0.114)  # ITU-R 601
-_BATCH_FLOATS = 1 << 25  # render() caps a raster batch at about this many output values
+# render() caps a raster batch at this many output values (16 MiB of float32 per buffer):
+# larger buffers are mmap-ed afresh for every batch and the page faults of first touching them
+# cost more than the drawing (measured in bench/render.py: 4096 frames of 64x64 with
+# distractors drew at half the speed of 1024)
+_BATCH_FLOATS = 1 << 22
 
 
 @dataclass(frozen=True)
@@ -305,7 +309,7 @@ _Disc = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 def _disc_windows(discs: torch.Tensor, n: int) -> list[_Disc]:
-    """Each distractor slot's coverage, computed once for both layers.
+    """Each distractor slot's coverage, computed once for both layers, every slot at once.
 
     Arguments:
         discs: (N, K, 5) [column, row, radius, shade, front] in image pixels (radius 0: none).
@@ -314,34 +318,43 @@ def _disc_windows(discs: torch.Tensor, n: int) -> list[_Disc]:
         per slot with a disc in some frame: the flat pixel indices of its window (N, k * k),
         its coverage there (N, k * k), shade (N,) in [0, 255] and front (N,) bool.
     """
-    out = []
-    for d in discs.unbind(1):
-        r = d[:, 2]
-        if not bool((r > 0).any()):
-            continue
-        kw = min(math.ceil(2 * float(r.max())) + 2, n)
-        j0 = torch.floor(d[:, 0] - r).clamp_(0, n - kw)
-        i0 = torch.floor(d[:, 1] - r).clamp_(0, n - kw)
-        ar = torch.arange(kw, device=d.device, dtype=d.dtype) + 0.5
-        du = (j0[:, None] + ar - d[:, :1]).square_()  # (N, kw) squared offsets of the centres
-        dv = (i0[:, None] + ar - d[:, 1:2]).square_()
-        # the linear-ramp coverage (1 inside r - 1/2 of the centre, 0 beyond r + 1/2): within
-        # a few hundredths of the exact area per edge pixel, and 6x cheaper than it
-        dist = (dv[:, :, None] + du[:, None, :]).sqrt_()
-        cover = (r[:, None, None] + 0.5 - dist).clamp_(0.0, 1.0).mul_((r > 0)[:, None, None])
-        cells = torch.arange(kw, device=d.device)
-        offsets = (cells[:, None] * n + cells).flatten()
-        flat = (i0.long() * n + j0.long())[:, None] + offsets  # (N, k * k)
-        out.append((flat, cover.flatten(1), 255.0 * d[:, 3], d[:, 4] > 0.5))
-    return out
+    used = (discs[..., 2] > 0).any(0)
+    if not bool(used.any()):
+        return []
+    d = discs[:, used].transpose(0, 1).contiguous()  # (S, N, 5): a slot's rows contiguous
+    r = d[..., 2]
+    # a pixel is covered where its centre lies within r + 1/2 of the disc's: the columns
+    # floor(u - r) .. ceil(u + r) - 1, at most ceil(2 r) + 1 of them
+    kw = min(math.ceil(2 * float(r.max())) + 1, n)
+    j0 = torch.floor(d[..., 0] - r).clamp_(0, n - kw)
+    i0 = torch.floor(d[..., 1] - r).clamp_(0, n - kw)
+    ar = torch.arange(kw, device=d.device, dtype=d.dtype) + 0.5
+    du = (j0[..., None] + ar - d[..., :1]).square_()  # (S, N, kw) squared offsets of the centres
+    dv = (i0[..., None] + ar - d[..., 1:2]).square_()
+    # the linear-ramp coverage (1 inside r - 1/2 of the centre, 0 beyond r + 1/2): within a
+    # few hundredths of the exact area per edge pixel, and 6x cheaper than it; an empty slot
+    # (r = 0) gets an edge at -inf, so no coverage
+    edge = torch.where(r > 0, r + 0.5, -math.inf)[..., None, None]
+    dist = (dv[..., :, None] + du[..., None, :]).sqrt_()
+    cover = torch.sub(edge, dist, out=dist).clamp_(0.0, 1.0).flatten(2)  # (S, N, k * k)
+    cells = torch.arange(kw, device=d.device)
+    offsets = (cells[:, None] * n + cells).flatten()
+    flat = (i0.long() * n + j0.long())[..., None] + offsets  # (S, N, k * k)
+    shade, front = 255.0 * d[..., 3], d[..., 4] > 0.5
+    return list(zip(flat, cover, shade, front, strict=True))
 
 
-def _paint_discs(img: torch.Tensor, windows: list[_Disc], front: bool) -> None:
+def _paint_discs(
+    img: torch.Tensor, windows: list[_Disc], front: bool, blank: torch.Tensor | None = None
+) -> None:
     """Composite the distractor discs of one layer (behind or in front) into img in place.
 
     Arguments:
         img: (N, n, n, C) float frames, contiguous.
         windows: `_disc_windows` of the frames' discs.
+        blank: (C,) the colour every pixel of img has, if it is still one colour (the
+            background before the discs behind the scene): the first disc then reads no
+            pixels.
     """
     n_frames, channels = img.shape[0], img.shape[-1]
     flat = img.view(n_frames, -1)  # a 2-d gather: several times faster than a 3-d one
@@ -351,7 +364,11 @@ def _paint_discs(img: torch.Tensor, windows: list[_Disc], front: bool) -> None:
         if not bool(sel.any()):
             continue
         index = idx if channels == 1 else (idx[..., None] * channels + chan).flatten(1)
-        local = torch.gather(flat, 1, index)  # (N, k * k * C)
+        if blank is None:
+            local = torch.gather(flat, 1, index)  # (N, k * k * C)
+        else:
+            local = blank.repeat(index.shape[1] // channels).expand(n_frames, -1).clone()
+            blank = None
         alpha = cover if bool(sel.all()) else cover * sel[:, None]
         alpha = alpha if channels == 1 else alpha.repeat_interleave(channels, dim=1)
         local.lerp_(shade[:, None].expand_as(local), alpha)
@@ -369,9 +386,13 @@ def _static_cover(
     return _overlap(v_lo, v_hi, cells)[:, None] * ox[None, :]
 
 
-def _quantize_torch(img: torch.Tensor) -> torch.Tensor:
-    """Round half up and clamp to uint8 (both renderers; consumes `img`)."""
-    return img.add_(0.5).floor_().clamp_(0.0, 255.0).to(torch.uint8)
+def _quantize_torch(img: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Round half up and clamp to uint8 (both renderers; consumes `img`), into `out` if given.
+
+    The cast truncates toward zero, which is the floor on the clamped, non-negative values.
+    """
+    img.add_(0.5).clamp_(0.0, 255.0)
+    return img.to(torch.uint8) if out is None else out.copy_(img)
 
 
 def render_raster_torch(
@@ -424,7 +445,7 @@ def render_raster_torch(
     windows = []
     if discs is not None:
         windows = _disc_windows(discs.to(device=dev, dtype=torch.float32), n)
-        _paint_discs(img, windows, front=False)
+        _paint_discs(img, windows, front=False, blank=colors[0])
     for color, (r0, j0, cov) in zip(colors[1:4], layers, strict=True):
         _paint(img, r0 - b0, j0, cov, color)
     line = _static_cover(0.0, SCREEN_WIDTH, *_TRACK_Y, vw, n, dev)[t0:t1, :, None]
@@ -439,7 +460,7 @@ def render_raster_torch(
         img.lerp_(colors[0].expand_as(img), (1 - screen)[..., None])
     if discs is not None:
         _paint_discs(img, windows, front=True)
-    out[:, b0:b1] = _quantize_torch(img)
+    _quantize_torch(img, out[:, b0:b1])
     return out
 
 
@@ -575,8 +596,8 @@ def render(
         channels: 1 (grayscale, ITU-R 601 luma) or 3 (RGB).
         view: a `View` or a key of VIEWS.
         renderer: "raster" (torch) or "gymnasium" (pygame, for reference).
-        batch_size: frames per raster batch, lowered so a batch holds at most 2^25 output
-            values (4096 frames up to 90x90 grayscale); the gymnasium renderer reports every
+        batch_size: frames per raster batch, lowered so a batch holds at most 2^22 output
+            values (4096 frames up to 32x32 grayscale); the gymnasium renderer reports every
             256 frames at most.
         progress: called with the number of frames just finished, after each batch.
         device: torch device of the raster renderer.
