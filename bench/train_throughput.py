@@ -9,6 +9,7 @@ stages 5 and 6), and NFPF's particle-filter bound (the optional PF epochs). The 
 step (forward and backward) are counted by torch's FlopCounterMode (matmuls and
 convolutions), and the core's peak is a large float32 matmul timed in the same process, so
 the distance to the physical limit is on the page. The first `--warmup` steps are not timed.
+The C heap is set as the CLI sets it (`torch_settings.keep_freed_memory`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +28,7 @@ from latentbench.config import config_from_params
 from latentbench.data import load_dataset
 from latentbench.presets import get_preset
 from latentbench.registry import get_class
-from latentbench.torch_settings import flush_denormal
+from latentbench.torch_settings import flush_denormal, keep_freed_memory
 from latentbench.training import Generators, Trainer
 
 
@@ -51,13 +53,20 @@ def step_once(trainer: Trainer, batch: Any, gens: Generators, epoch: int) -> Non
     trainer.after_step()
 
 
+def _endless(trainer: Trainer, epoch: int, gens: Generators) -> Iterator[Any]:
+    """The epoch's batches over and over: a small dataset's epoch may hold fewer than the steps
+    timed (the particle-filter bound's segments on the quick preset)."""
+    while True:
+        yield from trainer.batches(epoch, gens)
+
+
 def measure(
     name: str, trainer: Trainer, gens: Generators, epoch: int, steps: int, warmup: int, peak: float
-) -> None:
-    """Time `steps` steps of epoch `epoch`'s batches and print one row."""
+) -> float:
+    """Time `steps` steps of epoch `epoch`'s batches, print one row, return its frames/s."""
     trainer.start_epoch(epoch)
     trainer.model.train()
-    batches = iter(trainer.batches(epoch, gens))
+    batches = _endless(trainer, epoch, gens)
     with flush_denormal(trainer.flush_denormal):
         for _ in range(warmup):
             step_once(trainer, next(batches), gens, epoch)
@@ -77,6 +86,7 @@ def measure(
         f"{name:<24} {frames / dt:>10,.0f} {1000 * dt / steps:>9.1f} {flops / 1e9:>9.3f} "
         f"{rate / 1e9:>8.2f} {100 * rate / peak:>6.1f}%"
     )
+    return frames / dt
 
 
 def _generators(trainer: Trainer) -> Generators:
@@ -139,6 +149,7 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
+    keep_freed_memory()  # as the CLI and every run's worker do (bench/heap.py measures it)
     torch.set_num_threads(args.threads)
     if not args.data.exists():
         raise SystemExit(f"{args.data}: no such dataset (run `latentbench collect` first)")

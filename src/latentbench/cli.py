@@ -667,6 +667,9 @@ def main() -> None:
 
     from typer import Abort, Exit
 
+    from latentbench.torch_settings import keep_freed_memory
+
+    keep_freed_memory()  # process-wide, before any tensor: see its docstring
     warnings.formatwarning = _warning_line  # type: ignore[assignment]
     click_exception = _click_exception_type()
     args = [a for a in sys.argv[1:] if a != "--debug"]  # --debug works before or after the command

@@ -33,7 +33,7 @@ from latentbench.errors import LatentbenchError, UsageError
 from latentbench.estimators.base import Estimator
 from latentbench.io import atomic_path, atomic_write_text
 from latentbench.registry import MethodSpec, format_value, get_class
-from latentbench.torch_settings import flush_denormal, isolated
+from latentbench.torch_settings import flush_denormal, isolated, keep_freed_memory
 
 __all__ = [
     "RunSpec",
@@ -285,6 +285,7 @@ def execute_run(spec: RunSpec, ctx: CompareContext) -> tuple[dict[str, Any], dic
         run ends, wherever it ran.
     """
 
+    keep_freed_memory()  # every backend's worker is a process of its own; idempotent
     with isolated(ctx.torch_threads):  # no run leaks a process-wide torch setting
         return _execute(spec, ctx)
 

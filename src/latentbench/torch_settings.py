@@ -9,14 +9,46 @@ torch has no getter for flush-denormal, so its state is tracked here.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 import torch
 
-__all__ = ["flush_denormal", "isolated", "seeded"]
+__all__ = ["flush_denormal", "isolated", "keep_freed_memory", "seeded"]
 
 _FLUSH = False  # torch's default; every change goes through this module
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
+_MMAP_THRESHOLD = 256 << 20
+_TRIM_THRESHOLD = 1 << 30
+
+
+def keep_freed_memory() -> bool:
+    """Let the C heap keep freed memory for reuse (glibc; elsewhere nothing), process-wide.
+
+    torch's CPU tensors come from malloc, and glibc hands a block of more than 128 KiB back to
+    the kernel when it is freed (mmap), or trims the heap's top; the next tensor of that size
+    then page-faults its memory in afresh, and with the batches of a training step or a render
+    being freed and allocated again at every step, the faults cost more than some of the
+    arithmetic. Serving blocks up to 256 MiB from the heap and trimming only beyond 1 GiB free
+    keeps them: measured by bench/heap.py (child processes of each setting, alternated), the
+    autoencoder's joint steps run 1.15x faster, its reconstruction steps 1.02x, and rendering
+    (whose batches are already sized to stay clear of it) 1.01-1.03x. The arithmetic is
+    unchanged; the price is that a process keeps its peak heap (up to 1 GiB more than it uses)
+    until it exits. Returns whether the C library took the setting (False on a C library
+    without mallopt).
+    """
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError, TypeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)) and bool(
+        mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
+    )
 
 
 def _set_flush(enabled: bool) -> None:
