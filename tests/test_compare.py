@@ -385,8 +385,9 @@ def test_calibration_columns_and_reliability_plot(tmp_path: Path, tiny_dataset: 
 
 
 def test_the_grid_starts_the_longest_runs_first(test_estimators) -> None:
-    """Longest first (the published standard costs), a run that reuses another method's model
-    of its replicate after that run, an unknown cost (a plug-in) first of all."""
+    """Longest first (the published standard costs), a run that reuses other methods' models
+    of its replicate after those runs (CNFPF after NFPF after ae-kf), an unknown cost (a
+    plug-in) first of all."""
     from latentbench.registry import MethodSpec, get_class
     from latentbench.runner import build_grid, longest_first
 
@@ -395,14 +396,32 @@ def test_the_grid_starts_the_longest_runs_first(test_estimators) -> None:
     order = longest_first(runs)
     assert sorted(r.run_id for r in order) == sorted(r.run_id for r in runs)
     methods = [r.method for r in order]
-    assert methods[:4] == ["nfpf", "nfpf", "sindy-ae", "sindy-ae"]
-    assert methods[-2:] == ["ekf", "ekf"]
+    chain = ["ae-kf", "nfpf", "cnfpf"]
+    assert methods[:8] == ["sindy-ae", "sindy-ae", *chain, *chain]
+    assert [r.replicate for r in order[2:8]] == [0, 0, 0, 1, 1, 1]
+    rest = [get_class(m).standard_cost_s for m in methods[8:]]
+    assert rest == sorted(rest, reverse=True) and methods[-2:] == ["ekf", "ekf"]
+    # a replicate's chain shares one run seed: each reuses the model of the one before
+    seeds = {(r.method, r.replicate): r.seed for r in runs}
     for rep in (0, 1):
-        at = {r.method: k for k, r in enumerate(order) if r.replicate == rep}
-        assert at["nfpf"] < at["cnfpf"]
-    costs = [get_class(m).standard_cost_s for m in methods]
-    assert costs == sorted(costs, reverse=True)
+        assert len({seeds[m, rep] for m in chain}) == 1
+    assert seeds["ae-kf", 0] != seeds["ae-kf", 1] != seeds["sindy-ae", 1]
     # a cnfpf grid without its nfpf row, and a plug-in (its cost unknown: first of all)
     specs = [MethodSpec("pca"), MethodSpec("cnfpf"), MethodSpec("slowcentroid")]
     alone = longest_first(build_grid(specs, [0], "abc"))
     assert [r.method for r in alone] == ["slowcentroid", "cnfpf", "pca"]
+
+
+def test_a_run_that_would_wait_for_a_model_in_training_starts_later(test_estimators) -> None:
+    """With --jobs 2, NFPF waits for the autoencoder its replicate's ae-kf run is training:
+    the next worker takes a run that need not wait, where there is one."""
+    from latentbench.registry import MethodSpec
+    from latentbench.runner import build_grid, next_ready
+
+    runs = build_grid([MethodSpec(n) for n in ("ae-kf", "nfpf", "cnfpf", "pca")], [0, 1], "abc")
+    by = {(r.method, r.replicate): r for r in runs}
+    queue = [by["nfpf", 0], by["cnfpf", 0], by["ae-kf", 1], by["pca", 0]]
+    assert next_ready(queue, [by["ae-kf", 0]]) == 2
+    assert next_ready(queue, [by["ae-kf", 1]]) == 0  # another replicate's model
+    assert next_ready(queue[:2], [by["ae-kf", 0]]) == 0  # every run would wait: the first
+    assert next_ready([by["cnfpf", 0], by["pca", 0]], [by["nfpf", 0]]) == 1

@@ -26,11 +26,28 @@ def _trainer(calls: list[Path], seconds: float = 0.0):
 def test_trains_once_per_key_and_keeps_the_training_time(tmp_path: Path) -> None:
     calls: list[Path] = []
     path, fit_s, reused = shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls, 0.05))
-    assert not reused and path.read_bytes() == b"model" and fit_s >= 0.05
+    assert reused == 0.0 and path.read_bytes() == b"model" and fit_s >= 0.05
     again, fit_again, reused = shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls))
-    assert reused and again == path and fit_again == fit_s and len(calls) == 1
+    assert reused == fit_s and again == path and fit_again == fit_s and len(calls) == 1
     other, _, reused = shared_checkpoint(tmp_path, "m", {"a": 2}, _trainer(calls))
-    assert not reused and other != path and len(calls) == 2
+    assert reused == 0.0 and other != path and len(calls) == 2
+
+
+def test_a_nested_shared_model_counts_in_the_outer_models_cost(tmp_path: Path) -> None:
+    """NFPF's training shares its first stage (ae-kf's model): where that stage was trained by
+    another run, the NFPF model's recorded cost still includes it, and the NFPF call reports
+    the stage's seconds as not spent by itself; a run that loads the NFPF model reuses all."""
+    calls: list[Path] = []
+    inner, inner_s, _ = shared_checkpoint(tmp_path, "ae", {"a": 1}, _trainer(calls, 0.2))
+
+    def outer(path: Path) -> None:
+        assert shared_checkpoint(tmp_path, "ae", {"a": 1}, _trainer(calls))[0] == inner
+        _trainer(calls, 0.05)(path)
+
+    _, fit_s, reused = shared_checkpoint(tmp_path, "nfpf", {"b": 1}, outer)
+    assert len(calls) == 2 and reused == inner_s and fit_s >= inner_s + 0.05
+    _, again, reused = shared_checkpoint(tmp_path, "nfpf", {"b": 1}, outer)
+    assert len(calls) == 2 and again == fit_s and reused == fit_s
 
 
 def test_a_checkpoint_without_its_record_is_trained_again(tmp_path: Path) -> None:
@@ -40,7 +57,7 @@ def test_a_checkpoint_without_its_record_is_trained_again(tmp_path: Path) -> Non
     path, _, _ = shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls))
     path.with_suffix(".json").unlink()
     _, _, reused = shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls))
-    assert not reused and len(calls) == 2
+    assert reused == 0.0 and len(calls) == 2
 
 
 def test_a_second_run_waits_for_the_first_instead_of_training(tmp_path: Path) -> None:
@@ -48,7 +65,7 @@ def test_a_second_run_waits_for_the_first_instead_of_training(tmp_path: Path) ->
     got: list[bool] = []
 
     def run() -> None:
-        got.append(shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls, 0.3))[2])
+        got.append(shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls, 0.3))[2] > 0)
 
     threads = [threading.Thread(target=run) for _ in range(2)]
     for t in threads:
@@ -97,3 +114,45 @@ def test_cnfpf_reuses_the_nfpf_row_without_changing_a_number(
     assert both.loc["cnfpf", "fit_s"] > nfpf_s
     metrics = ["r2_x", "r2_x_dot", "r2_theta", "r2_theta_dot", "bpd", "state_nll", "cnfpf_val_bpd"]
     pd.testing.assert_series_equal(both.loc["cnfpf", metrics], alone.loc["cnfpf", metrics])
+
+
+@pytest.mark.slow
+def test_nfpf_shares_its_autoencoder_with_the_ae_kf_row_without_changing_a_number(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """NFPF's staged start is ae-kf's autoencoder with ae-kf's settings: in a compare the ae-kf
+    row's model, trained once. Both rows are the ones they get alone, and NFPF's fit_s is its
+    full cost (the autoencoder's seconds included)."""
+    from latentbench.compare import run_compare
+    from latentbench.presets import PRESETS
+    from latentbench.registry import parse_methods
+
+    quick = PRESETS["quick"]
+    params = {
+        "ae-kf": {"epochs": 2, "finetune_epochs": 1},
+        "nfpf": {
+            "particles": 16, "ae_epochs": 2, "ae_finetune_epochs": 1, "base_steps": 20,
+            "flow_steps": 10,
+        },
+    }  # fmt: skip
+    preset = replace(quick, compare=replace(quick.compare, method_params=params))
+
+    def compare(methods: str, out: Path) -> pd.DataFrame:
+        run_compare(
+            data=tiny_dataset, specs=parse_methods(methods), seeds=[0], out=out, preset=preset,
+            progress=False, control_episodes=0,
+        )  # fmt: skip
+        return pd.read_csv(out / "runs.csv").set_index("method")
+
+    both = compare("ae-kf,nfpf", tmp_path / "both")
+    alone = {m: compare(m, tmp_path / m) for m in ("ae-kf", "nfpf")}
+    assert (both["status"] == "ok").all(), both["reason"]
+    records = sorted((tmp_path / "both" / "cache").glob("ae-kf-*.json"))
+    assert len(records) == 1  # trained once
+    ae_s = json.loads(records[0].read_text())["fit_s"]
+    assert both.loc["nfpf", "fit_s"] > ae_s
+    metrics = ["r2_x", "r2_x_dot", "r2_theta", "r2_theta_dot", "state_nll", "coverage90"]
+    for m, row in alone.items():
+        assert row.loc[m, "status"] == "ok", row.loc[m, "reason"]
+        pd.testing.assert_series_equal(both.loc[m, metrics], row.loc[m, metrics])
+    assert both.loc["nfpf", "bpd"] == alone["nfpf"].loc["nfpf", "bpd"]

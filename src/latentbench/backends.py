@@ -12,7 +12,7 @@ from collections.abc import Callable
 from typing import Any
 
 from latentbench.errors import UsageError
-from latentbench.runner import CompareContext, RunSpec, execute_run
+from latentbench.runner import CompareContext, RunSpec, execute_run, next_ready
 
 __all__ = ["BACKENDS", "check_backend", "run_all", "threads_per_job"]
 
@@ -142,7 +142,7 @@ def _loky_pool(
     try:
         while queue or futures:
             while queue and len(futures) < jobs and not broken:
-                spec = queue.pop(0)
+                spec = queue.pop(next_ready(queue, list(futures.values())))
                 on_start(spec)
                 futures[ex.submit(execute_run, spec, ctx)] = spec
             if not futures:

@@ -8,6 +8,10 @@ config with the train split's bytes, the device and torch's thread count, so a r
 the one the run would have trained itself, bit for bit: sharing changes what a run costs,
 never its numbers. The training seconds are kept beside the checkpoint, so that a run which
 reuses a model still reports its full cost (`Estimator.reused_fit_s`).
+
+Shared trainings nest: NFPF's staged start is ae-kf's autoencoder, shared with the ae-kf row,
+and CNFPF shares NFPF's whole model. A model's recorded seconds are its full cost, the nested
+models it reused included, and each call says how much of that it did not spend itself.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict
@@ -57,9 +62,18 @@ def _locked(path: Path) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+_LOCAL = threading.local()  # .open: per shared training running in this thread, seconds it reused
+
+
+def _open() -> list[float]:
+    if not hasattr(_LOCAL, "open"):
+        _LOCAL.open = []
+    return _LOCAL.open
+
+
 def shared_checkpoint(
     cache_dir: Path, name: str, key: dict[str, Any], train: Callable[[Path], None]
-) -> tuple[Path, float, bool]:
+) -> tuple[Path, float, float]:
     """The finished checkpoint for `key`, trained here unless another run already did.
 
     Arguments:
@@ -70,21 +84,33 @@ def shared_checkpoint(
             left there by a run that died).
 
     Returns:
-        (checkpoint path, seconds its training took, True if this call reused it).
+        (checkpoint path, seconds its training cost in all, seconds of that not spent in this
+        call: all of them where the model was loaded, else those of the shared models its
+        training reused).
     """
     full = {**key, "torch_threads": torch.get_num_threads()}
     digest = hashlib.sha256(json.dumps(full, sort_keys=True, default=str).encode()).hexdigest()
     cache_dir.mkdir(parents=True, exist_ok=True)
     path = cache_dir / f"{name}-{digest[:16]}.pt"
     meta = path.with_suffix(".json")  # written last: its presence means the model is finished
+    stack = _open()
     with _locked(path.with_suffix(".lock")):
         if meta.exists():
-            return path, float(json.loads(meta.read_text())["fit_s"]), True
-        t0 = time.perf_counter()
-        train(path)
-        fit_s = time.perf_counter() - t0
-        atomic_write_text(meta, json.dumps({"fit_s": fit_s, "key": full}, indent=1, default=str))
-        return path, fit_s, False
+            fit_s = float(json.loads(meta.read_text())["fit_s"])
+            reused = fit_s
+        else:
+            t0 = time.perf_counter()
+            stack.append(0.0)
+            try:
+                train(path)
+            finally:
+                reused = stack.pop()
+            fit_s = time.perf_counter() - t0 + reused
+            record = {"fit_s": fit_s, "reused_s": reused, "key": full}
+            atomic_write_text(meta, json.dumps(record, indent=1, default=str))
+    if stack:  # inside another shared training: its cost includes what this one reused
+        stack[-1] += reused
+    return path, fit_s, reused
 
 
 def train_shared(
@@ -95,12 +121,14 @@ def train_shared(
     cache_dir: Path,
     *,
     device: str = "cpu",
-) -> tuple[Any, Checkpoint, float, bool]:
+) -> tuple[Any, Checkpoint, float, float]:
     """`train_with(trainer_class, ...)` once per compare: the model of `cfg` on these splits from
-    the compare's shared folder, trained here (resumably) if no run has trained it yet.
+    the compare's shared folder, trained here (resumably) if no run has trained it yet; its
+    training may share its own first stage through the same folder.
 
     Returns:
-        (model in eval mode, its checkpoint, the seconds its training took, True if reused).
+        (model in eval mode, its checkpoint, the seconds its training cost in all, the seconds
+        of that not spent here: see `shared_checkpoint`).
     """
     key = {
         "config": asdict(cfg),
@@ -110,7 +138,10 @@ def train_shared(
     }
 
     def run(path: Path) -> None:
-        train_with(trainer_class, train, val, cfg, out=path, resume=True, device=device)
+        train_with(
+            trainer_class, train, val, cfg, out=path, resume=True, device=device,
+            cache_dir=Path(cache_dir),
+        )  # fmt: skip
 
     path, fit_s, reused = shared_checkpoint(Path(cache_dir), trainer_class.kind, key, run)
     model, ckpt = load_with(trainer_class, path, device)

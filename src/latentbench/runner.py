@@ -48,6 +48,9 @@ __all__ = [
     "probe_subset",
     "probe_indices",
     "longest_first",
+    "next_ready",
+    "prerequisites",
+    "seed_label",
 ]
 
 
@@ -86,6 +89,27 @@ def run_seed(base_seed: int, label: str, checksum: str, replicate: int) -> int:
     return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
 
 
+def seed_label(method: str) -> str | None:
+    """The method whose run seed a run of `method` takes: the end of its `seed_as` chain (CNFPF
+    takes NFPF's, which takes ae-kf's), or None (its own label's)."""
+    label, seen = None, {method}
+    while (nxt := get_class(label or method).seed_as) is not None:
+        if nxt in seen:
+            raise UsageError(f"method {method!r}: seed_as loops back to {nxt!r}")
+        label = nxt
+        seen.add(nxt)
+    return label
+
+
+def prerequisites(spec: RunSpec, runs: list[RunSpec]) -> list[RunSpec]:
+    """The runs of `runs` whose models `spec`'s run may reuse: those of its replicate whose
+    method is on its `seed_as` chain."""
+    chain, method = [], spec.method
+    while (method := get_class(method).seed_as) is not None and method not in chain:
+        chain.append(method)
+    return [r for r in runs if r.method in chain and r.replicate == spec.replicate]
+
+
 def build_grid(
     specs: list[MethodSpec],
     seeds: list[int],
@@ -117,7 +141,7 @@ def build_grid(
                     spec.label,
                     params,
                     rep,
-                    run_seed(0, cls.seed_as or spec.label, checksum, rep),
+                    run_seed(0, seed_label(spec.name) or spec.label, checksum, rep),
                     run_id,
                 )
             )
@@ -203,33 +227,41 @@ def _seed_all(seed: int) -> None:
 
 def longest_first(runs: list[RunSpec]) -> list[RunSpec]:
     """The runs in the order that keeps every core busy to the end: the longest first
-    (`Estimator.standard_cost_s`, an unknown cost first of all), a run that reuses another
-    method's model of its replicate (`Estimator.seed_as`) after that method's run, ties in
-    grid order. Results do not depend on the order (each run's seed is hashed from its
-    identity)."""
+    (`Estimator.standard_cost_s`, an unknown cost first of all), a run that reuses other
+    methods' models of its replicate (`Estimator.seed_as`, followed to its end) after those
+    methods' runs, ties in grid order. Results do not depend on the order (each run's seed is
+    hashed from its identity)."""
 
     def cost(spec: RunSpec) -> float:
         c = get_class(spec.method).standard_cost_s
         return math.inf if c is None else float(c)
 
     order = sorted(range(len(runs)), key=lambda i: -cost(runs[i]))
+    index = {id(r): i for i, r in enumerate(runs)}
     out: list[RunSpec] = []
     placed: set[int] = set()
+
+    def place(i: int) -> None:
+        if i in placed:
+            return
+        placed.add(i)
+        needs = prerequisites(runs[i], runs)
+        for j in sorted((index[id(r)] for r in needs), key=lambda j: -cost(runs[j])):
+            place(j)  # the runs it reuses, and theirs, go first
+        out.append(runs[i])
+
     for i in order:
-        needs = get_class(runs[i].method).seed_as
-        for j in order:  # the run it reuses, if the grid has it, goes first
-            if (
-                needs
-                and j not in placed
-                and runs[j].method == needs
-                and (runs[j].replicate == runs[i].replicate)
-            ):
-                out.append(runs[j])
-                placed.add(j)
-        if i not in placed:
-            out.append(runs[i])
-            placed.add(i)
+        place(i)
     return out
+
+
+def next_ready(queue: list[RunSpec], in_flight: list[RunSpec]) -> int:
+    """Index in `queue` of the run to start next: the first that would not wait for a model an
+    in-flight run is still training (`prerequisites`), or the first of all if each would."""
+    for k, spec in enumerate(queue):
+        if not any(r in in_flight for r in prerequisites(spec, queue + in_flight)):
+            return k
+    return 0
 
 
 def probe_indices(n: int, k: int, seed: int) -> torch.Tensor:

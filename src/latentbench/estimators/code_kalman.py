@@ -23,6 +23,7 @@ from latentbench.errors import WorkError
 from latentbench.estimators.base import Estimator
 from latentbench.filtering import roll_each_start
 from latentbench.methods.ae_kf.model import AEKF
+from latentbench.model_cache import train_shared
 from latentbench.online import KalmanOnline
 from latentbench.training import load_with, train_with
 
@@ -48,11 +49,22 @@ class CodeKalmanEstimator(Estimator):
         size = int(data_attrs.get("image_size", 8))
         return None if size >= 8 else f"image_size {size} is smaller than 8"
 
+    #: in a compare, train through the shared model folder (`latentbench.model_cache`): ae-kf,
+    #: whose model is NFPF's staged start
+    shares_training: ClassVar[bool] = False
+
     def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
-        """Train the autoencoder and fit the state-space model on the train split."""
+        """Train the autoencoder and fit the state-space model on the train split (in a
+        compare, once for every row that trains the same model: `shares_training`)."""
         self.device = torch.device(device)
         assert self.trainer_class is not None
         # val keeps its states: the per-epoch diagnostic probe
+        if self.shares_training and self.cache_dir is not None:
+            self.model, _, _, self.reused_fit_s = train_shared(  # type: ignore[assignment]
+                self.trainer_class, train.without_states(), val, self.config(seed),
+                self.cache_dir, device=device,
+            )  # fmt: skip
+            return
         trainer = train_with(
             self.trainer_class, train.without_states(), val, self.config(seed), device=device
         )

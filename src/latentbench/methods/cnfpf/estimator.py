@@ -61,7 +61,7 @@ class CNFPFEstimator(FlowPFEstimator):
         assert isinstance(trainer, CNFPFTrainer)
         self.model, self.history = trainer.model, trainer.history
         self.nfpf_fit_s = trainer.nfpf_fit_s
-        self.reused_fit_s = trainer.nfpf_fit_s if trainer.nfpf_reused else 0.0
+        self.reused_fit_s = trainer.nfpf_reused_s
 
     def extra_columns(self) -> dict[str, Any]:
         """The last epoch's validation numbers and the NFPF pre-training's seconds."""

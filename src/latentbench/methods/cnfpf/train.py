@@ -105,8 +105,8 @@ class CNFPFTrainer(Trainer):
         self.train, self.val, self.config = train.without_states(), val, cfg
         self.device = torch.device(device)
         self.noise_seed = self.data_seed = cfg.seed + 1000
-        #: seconds of the NFPF pre-training, and whether it was reused from nfpf_cache
-        self.nfpf_fit_s, self.nfpf_reused = math.nan, False
+        #: seconds of the NFPF pre-training, and those of them spent by another run (a compare)
+        self.nfpf_fit_s, self.nfpf_reused_s = math.nan, 0.0
         self.model: CNFPFModel
 
     def _nfpf(self) -> Any:
@@ -123,7 +123,7 @@ class CNFPFTrainer(Trainer):
                 )
             return model
         if run.cache_dir is not None:  # a compare: the replicate's nfpf row trains the same
-            model, _, self.nfpf_fit_s, self.nfpf_reused = train_shared(
+            model, _, self.nfpf_fit_s, self.nfpf_reused_s = train_shared(
                 nfpf, self.train, self.val, cfg.nfpf_config(), run.cache_dir,
                 device=str(self.device),
             )  # fmt: skip

@@ -29,7 +29,10 @@ __all__ = ["NFPFEstimator"]
 class NFPFEstimator(FlowPFEstimator):
     """Normalizing-flow particle filter (the NFPF report's method)."""
 
-    standard_cost_s: ClassVar[float | None] = 926.0  # published standard fit_s
+    # the published standard fit_s (926 s) less ae-kf's autoencoder (660 s), which is shared
+    standard_cost_s: ClassVar[float | None] = 266.0
+    #: the staged start is ae-kf's autoencoder: under the ae-kf row's seed it is that row's model
+    seed_as: ClassVar[str | None] = "ae-kf"
 
     name: ClassVar[str] = "nfpf"
     description: ClassVar[str] = "flow likelihood, linear dynamics, particle filter"
@@ -61,18 +64,18 @@ class NFPFEstimator(FlowPFEstimator):
     def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
         """Train from train windows (images and controls only); val for diagnostics. In a
         compare (`cache_dir` set) the model is shared with the runs that train the same one
-        (CNFPF's pre-training of this replicate)."""
+        (CNFPF's pre-training of this replicate), and its staged start's autoencoder with the
+        ae-kf row's."""
         self.device = torch.device(device)
         train, cfg = train.without_states(), self.config(seed)
         if self.cache_dir is None:
             trainer = train_with(NFPFTrainer, train, val, cfg, device=device)
             self.model, self.history = trainer.model, trainer.history
             return
-        self.model, ckpt, fit_s, reused = train_shared(
+        self.model, ckpt, _, self.reused_fit_s = train_shared(
             NFPFTrainer, train, val, cfg, self.cache_dir, device=device
         )
         self.history = list(ckpt.state.get("history", []))
-        self.reused_fit_s = fit_s if reused else 0.0
 
     def use_proposal(self) -> bool:
         """Whether the test filter uses the training proposal (`filter_proposal`)."""

@@ -48,6 +48,7 @@ from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.model import AEKF, encode_split
 from latentbench.methods.nfpf.config import GRAD_CLIP, Q_MIN, NFPFConfig
 from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.model_cache import train_shared
 from latentbench.registry import get_class
 from latentbench.training import (
     Generators,
@@ -83,7 +84,8 @@ def ae_config_of(cfg: NFPFConfig) -> AEKFConfig:
 def _autoencoder(
     train: SplitData, val: SplitData, cfg: NFPFConfig, device: torch.device, run: RunFiles
 ) -> AEKF:
-    """Stage 1: the trained ae-kf (loaded from `ae_checkpoint`, or trained here)."""
+    """Stage 1: the trained ae-kf (loaded from `ae_checkpoint`, or trained here; in a compare,
+    shared with the ae-kf row of the same seed and settings through `run.cache_dir`)."""
     code_dim = cfg.latent_dim // 2
     trainer_class = get_class("ae-kf").trainer_class  # ae-kf's own training, by its record
     assert trainer_class is not None
@@ -95,6 +97,13 @@ def _autoencoder(
                 f"nfpf: {cfg.ae_checkpoint} has code_dim {model.cfg.code_dim}; latent_dim "
                 f"{cfg.latent_dim} needs {code_dim}"
             )
+        return model
+    if run.cache_dir is not None:  # a compare: the same model as the ae-kf row of this seed
+        model, _, _, _ = train_shared(
+            trainer_class, train.without_states(), val.without_states(), ae_config_of(cfg),
+            run.cache_dir, device=str(device),
+        )  # fmt: skip
+        assert isinstance(model, AEKF)
         return model
     trainer = train_with(
         trainer_class,
