@@ -151,6 +151,9 @@ def test_nfpf_shares_its_autoencoder_with_the_ae_kf_row_without_changing_a_numbe
     assert len(records) == 1  # trained once
     ae_s = json.loads(records[0].read_text())["fit_s"]
     assert both.loc["nfpf", "fit_s"] > ae_s
+    # ae-kf's row ran first (the grid's order) and trained it; NFPF's row loaded it
+    assert both.loc["ae-kf", "fit_reused_s"] == 0.0
+    assert both.loc["nfpf", "fit_reused_s"] == pytest.approx(ae_s, abs=1e-3)
     metrics = ["r2_x", "r2_x_dot", "r2_theta", "r2_theta_dot", "state_nll", "coverage90"]
     for m, row in alone.items():
         assert row.loc[m, "status"] == "ok", row.loc[m, "reason"]

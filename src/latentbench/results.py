@@ -79,6 +79,7 @@ LATER_COLUMNS = ["ctrl_steps_mean", "ctrl_steps_min", "ctrl_success", "ctrl_ms_p
 #: method-specific but common columns placed right after the schema
 EXTRA_COLUMNS = [
     "run_seed",
+    "fit_reused_s",
     # a task whose pole rotates (the swing-up task) scores these instead of r2_theta, rmse_theta
     "r2_cos_theta",
     "r2_sin_theta",

@@ -465,6 +465,8 @@ def _run_estimator(
     out.update(
         {
             "fit_s": fit_s,
+            # the part of fit_s another run of the compare spent (a shared model it loaded)
+            "fit_reused_s": est.reused_fit_s,
             # per trajectory-step: the test segments are filtered as one batch
             "filter_ms_per_step": 1000.0 * filter_s / (test_obs.n_traj * test_obs.n_steps),
             "peak_mem_mb": peak_mb,
