@@ -38,6 +38,7 @@ def assert_usage_error(res: subprocess.CompletedProcess[str], needle: str) -> No
         (["--epsilon", "1.5"], "--epsilon"),
         (["--view", "fisheye"], "unknown view"),
         (["--train-frac", "0.9"], "split fractions"),
+        (["--device", "tpu"], "--device must be cpu or cuda"),
     ],
 )
 def test_collect_bad_options(tmp_path: Path, args: list[str], needle: str) -> None:

@@ -247,3 +247,25 @@ def test_detached_draws_keep_the_same_density_and_give_the_score(defensive: floa
     for g, r in zip(got, ref, strict=True):
         torch.testing.assert_close(g, r)
     assert any(g.abs().max() > 1e-6 for g in got)
+
+
+def test_a_frame_after_a_missing_one_is_embedded_without_a_difference() -> None:
+    """The encoder sees frame t and y_t - y_{t-1}; a missing frame is a blank, so the next
+    frame's difference would be the whole scene: it is zero there, as at t = 0, and the
+    embedding of a fully observed sequence is the unmasked one."""
+    prop = FlowProposal((1, 8, 8), 2, 1, embed_dim=3, layers=0)
+    g = torch.Generator().manual_seed(3)
+    v = torch.rand(2, 5, 1, 8, 8, generator=g)
+    seen = torch.ones(2, 5, dtype=torch.bool)
+    seen[0, 2] = False
+    v[0, 2] = 0.0  # what the data layer leaves at a missing frame
+    with torch.no_grad():
+        plain, masked = prop.embed(v), prop.embed(v, seen)
+        alone = prop.embed(v[:, 3:4])[:, 0]  # frame 3 as a first frame: no difference
+    torch.testing.assert_close(masked[1], plain[1], rtol=0, atol=0)  # trajectory 1: no gap
+    torch.testing.assert_close(masked[0, :2], plain[0, :2], rtol=0, atol=0)
+    torch.testing.assert_close(masked[0, 3], alone[0], rtol=0, atol=0)
+    assert not torch.allclose(plain[0, 3], alone[0])  # unmasked, the blank leaks in
+    torch.testing.assert_close(masked[0, 4], plain[0, 4], rtol=0, atol=0)
+    full = prop.embed(v, torch.ones(2, 5, dtype=torch.bool))
+    torch.testing.assert_close(full, plain, rtol=0, atol=0)

@@ -102,6 +102,9 @@ def collect(
     val_frac: Annotated[float | None, typer.Option(help="Validation fraction.")] = None,
     test_frac: Annotated[float | None, typer.Option(help="Test fraction.")] = None,
     dqn_timesteps: Annotated[int | None, typer.Option(help="DQN training budget.")] = None,
+    device: Annotated[
+        str, typer.Option(help="Where the raster renderer draws: cpu (the reference) or cuda.")
+    ] = "cpu",
     force: Annotated[
         bool, typer.Option("--force", help="Replace an existing file, even the same dataset.")
     ] = False,
@@ -119,6 +122,7 @@ def collect(
     from latentbench.tasks import get_task
 
     get_preset(preset)  # an unknown preset is named before an unknown task
+    check_device(device)
     cfg = with_overrides(
         get_task(task).collect_config(preset),
         seed=seed,
@@ -150,7 +154,7 @@ def collect(
         named = "" if task == "standard" else f" --task {task}"
         _say_defaults("collect", f"--preset {preset}{named} --out {out}")
     with Stages() as stages:
-        res = collect_or_reuse(cfg, out, force=force, progress=stages.update)
+        res = collect_or_reuse(cfg, out, force=force, progress=stages.update, device=device)
     _say(describe_collect(res))
 
 

@@ -136,11 +136,17 @@ def assign_splits(n_episodes: int, cfg: CollectConfig) -> np.ndarray:
 
 
 def build(
-    cfg: CollectConfig, out: Path, *, progress: ProgressFn | None = None
+    cfg: CollectConfig,
+    out: Path,
+    *,
+    progress: ProgressFn | None = None,
+    device: str = "cpu",
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Collect and render the dataset of `cfg` in memory: its arrays and attributes.
 
-    `out` is where it will be written; the dqn policy's agent is cached beside it.
+    `out` is where it will be written; the dqn policy's agent is cached beside it. `device`
+    is where the raster renderer draws (the CPU's frames are the reference: another device's
+    float rounding may move a pixel by one grey level, and so the checksum).
     """
     import gymnasium
 
@@ -180,6 +186,7 @@ def build(
         view=cfg.view,
         renderer=cfg.renderer,
         progress=_tick,
+        device=device,
         discs=nuisance.get("distractors"),
     )
     if task.nuisance == "noise":
@@ -241,15 +248,22 @@ def _result(
     )
 
 
-def collect(cfg: CollectConfig, out: Path, *, progress: ProgressFn | None = None) -> CollectResult:
-    """Collect, render and write the dataset of `cfg` to `out` (atomically)."""
-    arrays, attrs = build(cfg, out, progress=progress)
+def collect(
+    cfg: CollectConfig, out: Path, *, progress: ProgressFn | None = None, device: str = "cpu"
+) -> CollectResult:
+    """Collect, render (on `device`) and write the dataset of `cfg` to `out` (atomically)."""
+    arrays, attrs = build(cfg, out, progress=progress, device=device)
     digest = write_dataset(out, arrays, attrs)
     return _result(out, digest, arrays, attrs["policy"], reused=False)
 
 
 def collect_or_reuse(
-    cfg: CollectConfig, out: Path, *, force: bool = False, progress: ProgressFn | None = None
+    cfg: CollectConfig,
+    out: Path,
+    *,
+    force: bool = False,
+    progress: ProgressFn | None = None,
+    device: str = "cpu",
 ) -> CollectResult:
     """`collect`, except that an existing `out` holding this very dataset is kept as it is.
 
@@ -265,7 +279,7 @@ def collect_or_reuse(
     from latentbench.errors import DatasetError, UsageError
 
     if force or not out.exists():
-        return collect(cfg, out, progress=progress)
+        return collect(cfg, out, progress=progress, device=device)
     hint = "pass --force to replace it"
     if not out.is_file():
         raise UsageError(f"{out} exists and is not a file; choose another --out")
@@ -281,7 +295,7 @@ def collect_or_reuse(
         raise UsageError(f"{out} exists and holds another dataset ({diff}); {hint}")
     policy, old_digest = old.attrs.get("policy"), old.checksum
     del old
-    arrays, _ = build(cfg, out, progress=progress)
+    arrays, _ = build(cfg, out, progress=progress, device=device)
     digest = checksum(arrays)
     if digest != old_digest:
         raise UsageError(

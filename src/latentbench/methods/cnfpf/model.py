@@ -156,9 +156,9 @@ class CNFPFModel(nn.Module):
         """The learned proposal: frame embeddings (`FlowProposal.embed`), then its objects
         (over the position p of the Rao-Blackwellized filter when `kf` is given)."""
 
-        def embed(y: Tensor) -> Tensor:
+        def embed(y: Tensor, observed: Tensor | None) -> Tensor:
             v, _ = self.nfpf.flow.prescale.inverse(y.flatten(0, 1))
-            feats = self.proposal.embed(v.reshape(y.shape))
+            feats = self.proposal.embed(v.reshape(y.shape), observed)
             if not self.code_dim:
                 return feats
             k = self.code_dim  # NFPF's codes: the mode a_t (k) and its covariance R_t (k, k)

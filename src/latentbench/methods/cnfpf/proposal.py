@@ -397,12 +397,17 @@ class FlowProposal(nn.Module):
         u = torch.rand(x.shape[:2], generator=generator, device=x.device)
         return u < self.defensive
 
-    def embed(self, v: Tensor) -> Tensor:
+    def embed(self, v: Tensor, observed: Tensor | None = None) -> Tensor:
         """Frame embeddings, once per frame: v (N, T, C, H, W) pre-scaled -> (N, T, E).
 
-        The encoder sees frame t and its difference to frame t - 1 (zero at t = 0).
+        The encoder sees frame t and its difference to frame t - 1: zero at t = 0, and where
+        frame t or t - 1 is missing (`observed` (N, T) bool False), since a missing frame's
+        image is a blank and its difference would be the whole scene.
         """
         diff = v - torch.cat([v[:, :1], v[:, :-1]], 1)
+        if observed is not None:
+            both = observed & torch.cat([observed[:, :1], observed[:, :-1]], 1)
+            diff = torch.where(both[:, :, None, None, None], diff, torch.zeros_like(diff))
         return self.encoder(torch.cat([v, diff], 2).flatten(0, 1)).reshape(*v.shape[:2], -1)
 
     def filtering(

@@ -62,13 +62,14 @@ class FlowProposals:
     """A flow filter's proposal in two parts, so that it can also run one frame at a time.
 
     Attributes:
-        embed: dequantized frames y (N, T, C, H, W) -> features (N, T, E), once per frame;
-            frame t's feature may use frames t and t - 1 only (y_{-1} stands for y_0).
+        embed: dequantized frames y (N, T, C, H, W) and the observed mask (N, T) bool or None
+            -> features (N, T, E), once per frame; frame t's feature may use frames t and t - 1
+            only (y_{-1} stands for y_0, and so does a missing y_{t-1} for y_t).
         make: (features (N, T', E), transition, initial) -> (proposal, initial proposal), the
             objects `particle_filter` takes; step t reads features[:, t].
     """
 
-    embed: Callable[[Tensor], Tensor]
+    embed: Callable[[Tensor, Tensor | None], Tensor]
     make: Callable[[Tensor, Any, Any], tuple[Any, Any]]
 
 
@@ -370,17 +371,16 @@ class NFPFModel(nn.Module):
                 RBCodeInitialProposal(kf, codes, cov, generator),
             )
 
-        embed = (
-            self.code_features
-            if self.cfg.proposal == "codes"
-            else self.proposal_parts(generator).embed
-        )
+        def codes(y: Tensor, _observed: Tensor | None) -> Tensor:
+            return self.code_features(y)
+
+        embed = codes if self.cfg.proposal == "codes" else self.proposal_parts(generator).embed
         return RBTransition(kf, generator), RBInitial(kf, generator), FlowProposals(embed, make)
 
     def proposal_parts(self, generator: torch.Generator) -> FlowProposals:
         """The training proposal: frame features, then its (step, initial) objects."""
 
-        def embed(y: Tensor) -> Tensor:
+        def embed(y: Tensor, _observed: Tensor | None) -> Tensor:
             v = self.flow.prescale.inverse(y.flatten(0, 1))[0].reshape(y.shape)
             return self.features(v.flatten(0, 1)).reshape(*y.shape[:2], -1)
 
@@ -389,7 +389,7 @@ class NFPFModel(nn.Module):
 
         if self.cfg.proposal == "codes":
 
-            def codes(y: Tensor) -> Tensor:
+            def codes(y: Tensor, _observed: Tensor | None) -> Tensor:
                 return self.code_features(y)
 
             def make_codes(feats: Tensor, _transition: Any, _initial: Any) -> tuple[Any, Any]:
@@ -448,7 +448,7 @@ class NFPFModel(nn.Module):
             initial = self.dynamics.initial(generator)
         prop = init = None
         if proposals is not None:
-            prop, init = proposals.make(proposals.embed(y), transition, initial)
+            prop, init = proposals.make(proposals.embed(y, obs.observed), transition, initial)
         return particle_filter(
             log_likelihood=log_lik,
             transition=transition,
@@ -534,7 +534,7 @@ class FlowOnline:
         self._z, self._log_det = z[:, 0], log_det[:, 0]
         if self._parts is not None:
             window = y if self._prev is None else torch.cat([self._prev, y], 1)
-            self._feats.append(self._parts.embed(window)[:, -1:])
+            self._feats.append(self._parts.embed(window, None)[:, -1:])
             prop, init = self._parts.make(torch.cat(self._feats, 1), self._trans, self._initial)
             self._pf.proposal, self._pf.initial_proposal = prop, init
         self._prev = y
