@@ -261,3 +261,20 @@ def test_training_never_reads_a_missing_frame(dots, finetune) -> None:
     assert all(torch.equal(a[k], b[k]) for k in a)
     clean = train_with(AEKFTrainer, dots[0].without_states(), val, cfg).model.state_dict()
     assert not torch.equal(a["ssm_A"], clean["ssm_A"])  # the mask changed what was fitted
+
+
+def test_the_q_floor_changes_the_final_model_only(dots) -> None:
+    """`q_floor` floors the trained model's process noise after training: the joint epochs
+    train under the model EM fits (floored there, they lose the angle: docs/ae_kf.md), so the
+    weights, codes and every other parameter are those of the run without the floor."""
+    from latentbench import kalman
+
+    cfg = replace(DOT_CFG, epochs=4, finetune_epochs=2, window=8, em_iters=5)
+    train, val = dots[0].without_states(), dots[1].without_states()
+    plain = train_with(AEKFTrainer, train, val, cfg).model
+    floored = train_with(AEKFTrainer, train, val, replace(cfg, q_floor=1e-2)).model
+    a, b = plain.state_dict(), floored.state_dict()
+    assert [k for k in a if not torch.equal(a[k], b[k])] == ["ssm_Q"]
+    want = kalman.with_q_floor(plain.lgssm(), 1e-2).Q
+    np.testing.assert_allclose(floored.lgssm().Q, want, rtol=0, atol=1e-15)
+    assert np.linalg.eigvalsh(floored.lgssm().Q).min() >= 1e-2 - 1e-12

@@ -221,8 +221,12 @@ class AutoencoderTrainer(Trainer):
         return out
 
     def finish(self, gens: Generators) -> None:
-        """Standardize the codes and fit the state-space model on the encoded train episodes."""
+        """Standardize the codes and fit the state-space model on the encoded train episodes;
+        the final model's process noise floored at `q_floor` (`kalman.with_q_floor`; the joint
+        epochs train under the model as EM fits it: docs/ae_kf.md)."""
         self._fit_ssm()
+        if self.config.q_floor > 0:
+            self.model.set_lgssm(kalman.with_q_floor(self.model.lgssm(), self.config.q_floor))
 
     @torch.no_grad()
     def _fit_ssm(

@@ -48,7 +48,7 @@ class AEKFConfig:
     )
     q_floor: float = option(
         0.0,
-        "floor of the process noise's eigenvalues after EM (0: none; see docs)",
+        "floor of the final model's process noise eigenvalues, after training (0: none; see docs)",
         stage="model of the codes",
         backfill=True,
     )

@@ -112,11 +112,9 @@ def fit_code_ssm(
     em_iters: int,
     r_floor: float,
     observed: list[np.ndarray] | None = None,
-    q_floor: float = 0.0,
 ) -> tuple[kalman.LGSSMParams, list[float]]:
     """The state-space model of the codes: `init_code_ssm` (on the runs of observed frames),
-    then `em_iters` EM iterations (on the full episodes, a missing frame's code unused), then
-    the process noise's eigenvalues floored at `q_floor` (`kalman.with_q_floor`; 0: none).
+    then `em_iters` EM iterations (on the full episodes, a missing frame's code unused).
 
     Arguments:
         codes, controls: per episode (T_e, p) and (T_e, 1). observed: per episode (T_e,) bool,
@@ -124,8 +122,7 @@ def fit_code_ssm(
 
     Returns:
         the parameters and the total log-likelihood of the observed codes (nats) under the
-        start and after each EM iteration (em_iters + 1 values, non-decreasing up to rounding;
-        before the Q floor).
+        start and after each EM iteration (em_iters + 1 values, non-decreasing up to rounding).
     """
     params = init_code_ssm(*observed_runs(codes, controls, observed), r_floor=r_floor)
     y = np.concatenate(codes)
@@ -134,7 +131,7 @@ def fit_code_ssm(
     params, history = kalman.em_fit(
         params, y, u, lengths, iters=em_iters, r_floor=r_floor, observed=_flat_observed(observed)
     )
-    return kalman.with_q_floor(params, q_floor), history
+    return params, history
 
 
 class KFTerms:

@@ -43,7 +43,6 @@ class AEKFTrainer(AutoencoderTrainer):
             em_iters=cfg.em_iters,
             r_floor=cfg.r_floor,
             observed=observed,
-            q_floor=cfg.q_floor,
         )
         return params
 

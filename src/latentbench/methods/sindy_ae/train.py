@@ -65,7 +65,7 @@ class SindyAETrainer(AutoencoderTrainer):
         )
         self.em_history, self.em_final = fitted.history, fitted.final
         self.model.set_sparse(fitted.xi, fitted.mask)
-        return kalman.with_q_floor(fitted.params, cfg.q_floor)
+        return fitted.params
 
     def summary(self) -> str:
         """The discovered equations, the noise and the EM log-likelihood."""
