@@ -423,5 +423,6 @@ def test_a_run_that_would_wait_for_a_model_in_training_starts_later(test_estimat
     queue = [by["nfpf", 0], by["cnfpf", 0], by["ae-kf", 1], by["pca", 0]]
     assert next_ready(queue, [by["ae-kf", 0]]) == 2
     assert next_ready(queue, [by["ae-kf", 1]]) == 0  # another replicate's model
-    assert next_ready(queue[:2], [by["ae-kf", 0]]) == 0  # every run would wait: the first
+    assert next_ready(queue[:2], [by["ae-kf", 0]]) is None  # every run would wait: none yet
+    assert next_ready(queue[:2], []) == 0
     assert next_ready([by["cnfpf", 0], by["pca", 0]], [by["nfpf", 0]]) == 1

@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from latentbench.model_cache import shared_checkpoint
+from latentbench.model_cache import shared_checkpoint, take_waited_s
 
 
 def _trainer(calls: list[Path], seconds: float = 0.0):
@@ -61,18 +61,51 @@ def test_a_checkpoint_without_its_record_is_trained_again(tmp_path: Path) -> Non
 
 
 def test_a_second_run_waits_for_the_first_instead_of_training(tmp_path: Path) -> None:
+    """The second run loads the model; the seconds it waited for it are not its own cost
+    (`take_waited_s`, which the harness takes out of fit_s), the first run waited for none."""
     calls: list[Path] = []
-    got: list[bool] = []
+    got: list[tuple[bool, float]] = []
 
     def run() -> None:
-        got.append(shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls, 0.3))[2] > 0)
+        take_waited_s()
+        reused = shared_checkpoint(tmp_path, "m", {"a": 1}, _trainer(calls, 0.3))[2]
+        got.append((reused > 0, take_waited_s()))
 
     threads = [threading.Thread(target=run) for _ in range(2)]
     for t in threads:
         t.start()
+        time.sleep(0.05)  # the first holds the lock
     for t in threads:
         t.join()
-    assert len(calls) == 1 and sorted(got) == [False, True]
+    assert len(calls) == 1
+    (first, first_wait), (second, second_wait) = sorted(got)
+    assert not first and second and first_wait < 0.05 and second_wait > 0.2
+
+
+def test_waiting_inside_a_shared_training_is_not_its_cost(tmp_path: Path) -> None:
+    """NFPF's training waits for the autoencoder another run is training: NFPF's recorded cost
+    is its own seconds plus the autoencoder's, not the wait."""
+    calls: list[Path] = []
+    done = threading.Event()
+
+    def ae_row() -> None:
+        shared_checkpoint(tmp_path, "ae", {"a": 1}, _trainer(calls, 0.4))
+        done.set()
+
+    def outer(path: Path) -> None:
+        shared_checkpoint(tmp_path, "ae", {"a": 1}, _trainer(calls))
+        _trainer(calls, 0.05)(path)
+
+    other = threading.Thread(target=ae_row)
+    other.start()
+    time.sleep(0.05)
+    take_waited_s()
+    _, fit_s, reused = shared_checkpoint(tmp_path, "nfpf", {"b": 1}, outer)
+    other.join()
+    ae_s = json.loads(next(tmp_path.glob("ae-*.json")).read_text())["fit_s"]
+    assert len(calls) == 2 and reused == ae_s
+    assert fit_s == pytest.approx(ae_s + 0.05, abs=0.04)  # not the 0.35 s waited as well
+    assert take_waited_s() > 0.25
 
 
 @pytest.mark.slow

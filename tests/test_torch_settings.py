@@ -56,7 +56,10 @@ def test_keep_freed_memory_takes_on_glibc_and_can_be_called_again() -> None:
 
     from latentbench.torch_settings import keep_freed_memory
 
+    from latentbench.torch_settings import release_freed_memory
+
     took = keep_freed_memory()
     assert keep_freed_memory() == took
+    release_freed_memory()  # what the harness calls before each run
     if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
         assert took

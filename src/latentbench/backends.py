@@ -142,7 +142,10 @@ def _loky_pool(
     try:
         while queue or futures:
             while queue and len(futures) < jobs and not broken:
-                spec = queue.pop(next_ready(queue, list(futures.values())))
+                k = next_ready(queue, list(futures.values()))
+                if k is None:  # every queued run would wait for an in-flight one
+                    break
+                spec = queue.pop(k)
                 on_start(spec)
                 futures[ex.submit(execute_run, spec, ctx)] = spec
             if not futures:

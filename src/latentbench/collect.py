@@ -300,7 +300,8 @@ def collect_or_reuse(
     if digest != old_digest:
         raise UsageError(
             f"{out} exists with the same settings but content checksum {old_digest[:12]}, and "
-            f"this collect gives {digest[:12]} (another latentbench or gymnasium version?); "
+            f"this collect gives {digest[:12]} (another latentbench or gymnasium version, or "
+            f"another --device?); "
             f"{hint}"
         )
     return _result(out, digest, arrays, policy, reused=True)

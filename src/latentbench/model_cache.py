@@ -22,7 +22,7 @@ import json
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -35,7 +35,7 @@ from latentbench.training import Trainer, load_with, train_with
 if TYPE_CHECKING:
     from latentbench.checkpoint import Checkpoint
 
-__all__ = ["shared_checkpoint", "split_digest", "train_shared"]
+__all__ = ["shared_checkpoint", "split_digest", "take_waited_s", "train_shared"]
 
 
 def split_digest(split: SplitData) -> str:
@@ -62,13 +62,30 @@ def _locked(path: Path) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-_LOCAL = threading.local()  # .open: per shared training running in this thread, seconds it reused
+_LOCAL = threading.local()  # per thread: .open, the shared trainings running; .waited
 
 
-def _open() -> list[float]:
+@dataclass
+class _Open:
+    """A shared training running in this thread: the seconds of the models it reused, and the
+    seconds it spent waiting for another run to finish one."""
+
+    reused: float = 0.0
+    waited: float = 0.0
+
+
+def _open() -> list[_Open]:
     if not hasattr(_LOCAL, "open"):
         _LOCAL.open = []
     return _LOCAL.open
+
+
+def take_waited_s() -> float:
+    """Seconds this thread's shared-model calls spent waiting for other runs since the last
+    call (outside any shared training), and reset: the harness takes them out of `fit_s`."""
+    waited = float(getattr(_LOCAL, "waited", 0.0))
+    _LOCAL.waited = 0.0
+    return waited
 
 
 def shared_checkpoint(
@@ -86,7 +103,8 @@ def shared_checkpoint(
     Returns:
         (checkpoint path, seconds its training cost in all, seconds of that not spent in this
         call: all of them where the model was loaded, else those of the shared models its
-        training reused).
+        training reused). Neither counts the time spent waiting for another run to finish a
+        model (`take_waited_s`).
     """
     full = {**key, "torch_threads": torch.get_num_threads()}
     digest = hashlib.sha256(json.dumps(full, sort_keys=True, default=str).encode()).hexdigest()
@@ -94,23 +112,38 @@ def shared_checkpoint(
     path = cache_dir / f"{name}-{digest[:16]}.pt"
     meta = path.with_suffix(".json")  # written last: its presence means the model is finished
     stack = _open()
+    asked = time.perf_counter()
     with _locked(path.with_suffix(".lock")):
+        waited = time.perf_counter() - asked
         if meta.exists():
             fit_s = float(json.loads(meta.read_text())["fit_s"])
             reused = fit_s
         else:
             t0 = time.perf_counter()
-            stack.append(0.0)
+            stack.append(_Open())
             try:
                 train(path)
             finally:
-                reused = stack.pop()
-            fit_s = time.perf_counter() - t0 + reused
+                inner = stack.pop()
+            reused, waited = inner.reused, waited + inner.waited
+            fit_s = time.perf_counter() - t0 - inner.waited + reused
             record = {"fit_s": fit_s, "reused_s": reused, "key": full}
             atomic_write_text(meta, json.dumps(record, indent=1, default=str))
     if stack:  # inside another shared training: its cost includes what this one reused
-        stack[-1] += reused
+        stack[-1].reused += reused
+        stack[-1].waited += waited
+    else:
+        _LOCAL.waited = float(getattr(_LOCAL, "waited", 0.0)) + waited
     return path, fit_s, reused
+
+
+def device_key(device: str | torch.device) -> str:
+    """The device a model is trained on, spelled one way: "cuda" and "cuda:0" (a parameter's
+    device) name the same GPU, and so the same shared model."""
+    dev = torch.device(device)
+    if dev.type == "cuda" and dev.index is None:
+        dev = torch.device("cuda", torch.cuda.current_device())
+    return str(dev)
 
 
 def train_shared(
@@ -134,7 +167,7 @@ def train_shared(
         "config": asdict(cfg),
         "train": split_digest(train),
         "val": split_digest(val),
-        "device": str(device),
+        "device": device_key(device),
     }
 
     def run(path: Path) -> None:

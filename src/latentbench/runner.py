@@ -32,8 +32,14 @@ from latentbench.datatypes import FilterOutput, Observations
 from latentbench.errors import LatentbenchError, UsageError
 from latentbench.estimators.base import Estimator
 from latentbench.io import atomic_path, atomic_write_text
+from latentbench.model_cache import take_waited_s
 from latentbench.registry import MethodSpec, format_value, get_class
-from latentbench.torch_settings import flush_denormal, isolated, keep_freed_memory
+from latentbench.torch_settings import (
+    flush_denormal,
+    isolated,
+    keep_freed_memory,
+    release_freed_memory,
+)
 
 __all__ = [
     "RunSpec",
@@ -255,13 +261,14 @@ def longest_first(runs: list[RunSpec]) -> list[RunSpec]:
     return out
 
 
-def next_ready(queue: list[RunSpec], in_flight: list[RunSpec]) -> int:
+def next_ready(queue: list[RunSpec], in_flight: list[RunSpec]) -> int | None:
     """Index in `queue` of the run to start next: the first that would not wait for a model an
-    in-flight run is still training (`prerequisites`), or the first of all if each would."""
+    in-flight run is still training (`prerequisites`); None if each would (start it when a
+    run ends). With nothing in flight, the first."""
     for k, spec in enumerate(queue):
         if not any(r in in_flight for r in prerequisites(spec, queue + in_flight)):
             return k
-    return 0
+    return None if in_flight else (0 if queue else None)
 
 
 def probe_indices(n: int, k: int, seed: int) -> torch.Tensor:
@@ -318,6 +325,7 @@ def execute_run(spec: RunSpec, ctx: CompareContext) -> tuple[dict[str, Any], dic
     """
 
     keep_freed_memory()  # every backend's worker is a process of its own; idempotent
+    release_freed_memory()  # so peak_mem_mb starts from this run's own memory
     with isolated(ctx.torch_threads):  # no run leaks a process-wide torch setting
         return _execute(spec, ctx)
 
@@ -417,6 +425,7 @@ def _run_estimator(
     _seed_all(spec.seed)
     mem = _PeakRSS()
     try:
+        take_waited_s()
         t0 = time.perf_counter()
         ckpt = ctx.checkpoints.get(spec.method)
         if ckpt:
@@ -425,7 +434,9 @@ def _run_estimator(
             est.cache_dir = Path(ctx.model_cache) if ctx.model_cache else None
             est.fit(train, val, seed=spec.seed, device=ctx.device)
         _sync(ctx.device)
-        fit_s = time.perf_counter() - t0 + est.reused_fit_s
+        # the run's own seconds (not those it waited for another run's shared model), plus the
+        # training seconds of the shared models it loaded
+        fit_s = time.perf_counter() - t0 - take_waited_s() + est.reused_fit_s
         probe_out = est.filter(probe_obs, seed=spec.seed + 1)
         _check_output(probe_out, probe_obs, "filter on train segments")
         _sync(ctx.device)
