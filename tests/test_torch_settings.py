@@ -54,9 +54,7 @@ def test_keep_freed_memory_takes_on_glibc_and_can_be_called_again() -> None:
     """The CLI and every run's worker call it; a second call (a worker's next run) is fine."""
     import platform
 
-    from latentbench.torch_settings import keep_freed_memory
-
-    from latentbench.torch_settings import release_freed_memory
+    from latentbench.torch_settings import keep_freed_memory, release_freed_memory
 
     took = keep_freed_memory()
     assert keep_freed_memory() == took

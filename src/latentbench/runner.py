@@ -110,9 +110,11 @@ def seed_label(method: str) -> str | None:
 def prerequisites(spec: RunSpec, runs: list[RunSpec]) -> list[RunSpec]:
     """The runs of `runs` whose models `spec`'s run may reuse: those of its replicate whose
     method is on its `seed_as` chain."""
-    chain, method = [], spec.method
-    while (method := get_class(method).seed_as) is not None and method not in chain:
-        chain.append(method)
+    chain: list[str] = []
+    nxt = get_class(spec.method).seed_as
+    while nxt is not None and nxt not in chain:
+        chain.append(nxt)
+        nxt = get_class(nxt).seed_as
     return [r for r in runs if r.method in chain and r.replicate == spec.replicate]
 
 
