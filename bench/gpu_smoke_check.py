@@ -18,6 +18,18 @@ EXACT_TOL = 1e-4  # the exact Kalman filter of one model on two devices
 PF_TOL = 0.03  # a particle filter's R^2 on two devices: other random streams
 
 
+def _runs(out: Path, step: str, device: str, failures: list[str]) -> dict[str, pd.DataFrame]:
+    """Each device's runs.csv of `step` (indexed by method); a run not ok is a failure."""
+    runs = {}
+    for d in ("cpu", device):
+        r = runs[d] = pd.read_csv(out / f"{step}-{d}" / "runs.csv").set_index("method")
+        bad = r[r["status"] != "ok"]
+        failures += [
+            f"{step} on {d}: {m} {row['status']}: {row['reason']}" for m, row in bad.iterrows()
+        ]
+    return runs
+
+
 def main() -> int:
     out, device = Path(sys.argv[1]), sys.argv[2]
     failures: list[str] = []
@@ -34,10 +46,7 @@ def main() -> int:
     if moved.max() > 1:
         failures.append(f"collect: a pixel differs by {int(moved.max())} grey levels")
 
-    runs = {
-        d: pd.read_csv(out / f"compare-{d}" / "runs.csv").set_index("method")
-        for d in ("cpu", device)
-    }
+    runs = _runs(out, "compare", device, failures)
     print(
         f"\n2. compare --preset quick, seed 0 (wall: cpu {float(times['compare-cpu']):.0f} s, "
         f"{device} {float(times[f'compare-{device}']):.0f} s)"
@@ -45,28 +54,15 @@ def main() -> int:
     cols = ["fit_s", "filter_ms_per_step", "ctrl_ms_per_step", *R2]
     table = pd.DataFrame({f"{c} {d}": runs[d][c] for c in cols for d in runs})
     print(table.round(3).to_string())
-    for d, r in runs.items():
-        bad = r[r["status"] != "ok"]
-        failures += [
-            f"compare on {d}: {m} {row['status']}: {row['reason']}" for m, row in bad.iterrows()
-        ]
     speed = runs["cpu"]["fit_s"] / runs[device]["fit_s"]
     print("fit speed-up on " + device + ": " + ", ".join(f"{m} {v:.2f}x" for m, v in speed.items()))
 
-    same = {
-        d: pd.read_csv(out / f"filter-{d}" / "runs.csv").set_index("method")
-        for d in ("cpu", device)
-    }
+    same = _runs(out, "filter", device, failures)
     print(
         f"\n3. one model filtered on both devices (models trained on {device}: ae-kf "
         f"{float(times[f'train-ae-kf-{device}']):.0f} s, nfpf "
         f"{float(times[f'train-nfpf-{device}']):.0f} s)"
     )
-    for d, r in same.items():
-        bad = r[r["status"] != "ok"]
-        failures += [
-            f"filter on {d}: {m} {row['status']}: {row['reason']}" for m, row in bad.iterrows()
-        ]
     for method, tol in (("ae-kf", EXACT_TOL), ("nfpf", PF_TOL)):
         x, y = same["cpu"].loc[method, R2], same[device].loc[method, R2]
         gap = float((x - y).abs().max(skipna=False))  # NaN (a failed run) fails the check

@@ -108,6 +108,18 @@ def test_waiting_inside_a_shared_training_is_not_its_cost(tmp_path: Path) -> Non
     assert take_waited_s() > 0.25
 
 
+def _compare(data: Path, preset, methods: str, out: Path) -> pd.DataFrame:
+    """One seed of `methods` on `data` at `preset`, no control: runs.csv indexed by method."""
+    from latentbench.compare import run_compare
+    from latentbench.registry import parse_methods
+
+    run_compare(
+        data=data, specs=parse_methods(methods), seeds=[0], out=out, preset=preset,
+        progress=False, control_episodes=0,
+    )  # fmt: skip
+    return pd.read_csv(out / "runs.csv").set_index("method")
+
+
 @pytest.mark.slow
 def test_cnfpf_reuses_the_nfpf_row_without_changing_a_number(
     tiny_dataset: Path, tmp_path: Path
@@ -115,9 +127,7 @@ def test_cnfpf_reuses_the_nfpf_row_without_changing_a_number(
     """In a compare, CNFPF's pre-training is the nfpf row of its replicate (same run seed, same
     config): it is trained once, and CNFPF's row is the one it gets alone, its fit_s the full
     cost (the NFPF pre-training's seconds included)."""
-    from latentbench.compare import run_compare
     from latentbench.presets import PRESETS
-    from latentbench.registry import parse_methods
 
     quick = PRESETS["quick"]
     tiny = {"ae_epochs": 1, "base_steps": 20, "flow_steps": 10}  # NFPF's stages, tiny
@@ -131,11 +141,7 @@ def test_cnfpf_reuses_the_nfpf_row_without_changing_a_number(
     preset = replace(quick, compare=replace(quick.compare, method_params=params))
 
     def compare(methods: str, out: Path) -> pd.DataFrame:
-        run_compare(
-            data=tiny_dataset, specs=parse_methods(methods), seeds=[0], out=out, preset=preset,
-            progress=False, control_episodes=0,
-        )  # fmt: skip
-        return pd.read_csv(out / "runs.csv").set_index("method")
+        return _compare(tiny_dataset, preset, methods, out)
 
     both, alone = compare("nfpf,cnfpf", tmp_path / "both"), compare("cnfpf", tmp_path / "alone")
     assert (both["status"] == "ok").all() and (alone["status"] == "ok").all(), both["reason"]
@@ -156,9 +162,7 @@ def test_nfpf_shares_its_autoencoder_with_the_ae_kf_row_without_changing_a_numbe
     """NFPF's staged start is ae-kf's autoencoder with ae-kf's settings: in a compare the ae-kf
     row's model, trained once. Both rows are the ones they get alone, and NFPF's fit_s is its
     full cost (the autoencoder's seconds included)."""
-    from latentbench.compare import run_compare
     from latentbench.presets import PRESETS
-    from latentbench.registry import parse_methods
 
     quick = PRESETS["quick"]
     params = {
@@ -171,11 +175,7 @@ def test_nfpf_shares_its_autoencoder_with_the_ae_kf_row_without_changing_a_numbe
     preset = replace(quick, compare=replace(quick.compare, method_params=params))
 
     def compare(methods: str, out: Path) -> pd.DataFrame:
-        run_compare(
-            data=tiny_dataset, specs=parse_methods(methods), seeds=[0], out=out, preset=preset,
-            progress=False, control_episodes=0,
-        )  # fmt: skip
-        return pd.read_csv(out / "runs.csv").set_index("method")
+        return _compare(tiny_dataset, preset, methods, out)
 
     both = compare("ae-kf,nfpf", tmp_path / "both")
     alone = {m: compare(m, tmp_path / m) for m in ("ae-kf", "nfpf")}

@@ -95,26 +95,29 @@ def run_seed(base_seed: int, label: str, checksum: str, replicate: int) -> int:
     return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
 
 
+def _seed_chain(method: str) -> list[str]:
+    """The methods along `method`'s `seed_as` chain, nearest first (CNFPF: nfpf, ae-kf)."""
+    chain: list[str] = []
+    nxt = get_class(method).seed_as
+    while nxt is not None:
+        if nxt in chain or nxt == method:
+            raise UsageError(f"method {method!r}: seed_as loops back to {nxt!r}")
+        chain.append(nxt)
+        nxt = get_class(nxt).seed_as
+    return chain
+
+
 def seed_label(method: str) -> str | None:
     """The method whose run seed a run of `method` takes: the end of its `seed_as` chain (CNFPF
     takes NFPF's, which takes ae-kf's), or None (its own label's)."""
-    label, seen = None, {method}
-    while (nxt := get_class(label or method).seed_as) is not None:
-        if nxt in seen:
-            raise UsageError(f"method {method!r}: seed_as loops back to {nxt!r}")
-        label = nxt
-        seen.add(nxt)
-    return label
+    chain = _seed_chain(method)
+    return chain[-1] if chain else None
 
 
 def prerequisites(spec: RunSpec, runs: list[RunSpec]) -> list[RunSpec]:
     """The runs of `runs` whose models `spec`'s run may reuse: those of its replicate whose
     method is on its `seed_as` chain."""
-    chain: list[str] = []
-    nxt = get_class(spec.method).seed_as
-    while nxt is not None and nxt not in chain:
-        chain.append(nxt)
-        nxt = get_class(nxt).seed_as
+    chain = _seed_chain(spec.method)
     return [r for r in runs if r.method in chain and r.replicate == spec.replicate]
 
 
