@@ -7,7 +7,7 @@ PIP := $(PY) -m pip
 TORCH_SPEC ?= torch==2.13.0
 EXTRAS ?= dev,dask
 
-.PHONY: install demo test lint format type bench results publish-quick particles clean
+.PHONY: install demo test lint format type bench results publish-quick particles suite clean
 
 $(VENV)/bin/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -55,6 +55,10 @@ results: install
 	$(VENV)/bin/latentbench collect --preset standard --out data/standard.h5
 	$(VENV)/bin/latentbench compare --data data/standard.h5 --preset standard --methods all \
 		--seeds 0,1,2 --jobs 2 --out results/published/standard --resume
+
+# every task at standard size (`latentbench suite`; resumable), untracked until it is published
+suite: install
+	$(VENV)/bin/latentbench suite --preset standard --seeds 0,1,2 --jobs 2 --out results/suite --resume
 
 publish-quick: install
 	$(VENV)/bin/latentbench collect --preset quick --out data/quick.h5

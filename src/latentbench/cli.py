@@ -475,6 +475,87 @@ def compare(
 
 
 @app.command()
+def suite(
+    out: Annotated[Path, typer.Option("--out", help="Suite folder (one folder per task).")] = Path(
+        "results/suite"
+    ),
+    tasks: Annotated[
+        str,
+        typer.Option(help="all, or comma-separated: standard,swingup,dropout,noise,distractors."),
+    ] = "all",
+    methods: Annotated[str, typer.Option(help="all, or run labels as for compare.")] = "all",
+    seeds: Annotated[str, typer.Option(help="Comma-separated replicate seeds.")] = "0,1,2",
+    preset: Annotated[str, typer.Option(help="quick or standard, for every task.")] = "standard",
+    data_dir: Annotated[
+        Path, typer.Option("--data-dir", help="Where each task's dataset is (or is collected).")
+    ] = Path("data"),
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    jobs: Annotated[int, typer.Option(help="Parallel local jobs.")] = 1,
+    threads: Annotated[
+        int | None,
+        typer.Option(help="Torch threads per run (default: cores / jobs; 1 on dask and ray)."),
+    ] = None,
+    backend: Annotated[str, typer.Option(help="auto, sequential, loky, dask or ray.")] = "auto",
+    address: Annotated[str | None, typer.Option(help="Cluster address for dask/ray.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Redo only missing runs.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Replace the folders' results.")] = False,
+    control: Annotated[
+        int | None,
+        typer.Option(
+            "--control",
+            help="Closed-loop control episodes per run (0: off).",
+            show_default="the preset's",
+        ),
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress display.")] = False,
+) -> None:
+    """Every task at one preset: collect its dataset, compare every method on it, one task
+    after the other; write OUT/<task>/ (a compare folder each), OUT/runs.csv (a task column
+    first), OUT/summary.md and OUT/run_info.json."""
+    from latentbench.presets import get_preset
+    from latentbench.registry import parse_methods
+    from latentbench.suite import parse_tasks, run_suite
+
+    p = get_preset(preset)
+    check_device(device)
+    task_list = parse_tasks(tasks)
+    specs = parse_methods(methods)
+    seed_list = _parse_seeds(seeds)
+    flags = [f"--methods '{methods}'", f"--seeds {seeds}", f"--jobs {jobs}"]
+    flags += [
+        f"--{k} {v}" for k, v in (("threads", threads), ("control", control)) if v is not None
+    ]
+    flags += [f"--{k} {v}" for k, v in (("backend", backend), ("address", address)) if v]
+    flags += [f"--device {device}"] if device != "cpu" else []
+    res = run_suite(
+        tasks=task_list,
+        specs=specs,
+        seeds=seed_list,
+        out=out,
+        preset=p,
+        data_dir=data_dir,
+        compare_flags=flags,
+        say=_say,
+        device=device,
+        jobs=jobs,
+        backend=backend,
+        address=address,
+        resume=resume,
+        force=force,
+        threads=threads,
+        progress=not quiet,
+        control_episodes=control,
+    )
+    for name, folder in res.folders.items():
+        console.print(f"[bold]{name}[/bold] ({folder})")
+        _print_summary(res.summaries[name], folder=folder)
+    console.print(f"wrote {out}/runs.csv, summary.md, run_info.json ({len(res.runs)} runs)")
+    if res.failed:
+        _error_line(f"{res.failed} runs failed; see each task's runs.csv")
+        raise typer.Exit(1)
+
+
+@app.command()
 def particles(
     checkpoint: Annotated[
         Path, typer.Option("--checkpoint", help="A CNFPF checkpoint (latentbench train cnfpf).")

@@ -1,0 +1,121 @@
+"""`latentbench suite`: each task's collect and compare, in turn, and their combined outputs."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pandas as pd
+import pytest
+
+from latentbench.collect import collect
+from latentbench.compare import run_compare
+from latentbench.errors import UsageError
+from latentbench.presets import PRESETS, CompareConfig, Preset
+from latentbench.registry import parse_methods
+from latentbench.suite import parse_tasks, run_suite
+from latentbench.tasks import TASKS, get_task
+
+VOLATILE = ("run_date", "fit_s", "filter_ms_per_step", "peak_mem_mb", "ctrl_ms_per_step")
+TASK_PAIR = ["standard", "dropout"]
+
+
+@pytest.fixture
+def tiny(monkeypatch):
+    """A preset small enough for a test: 9 episodes of up to 60 frames, 30-frame segments."""
+    preset = Preset(
+        name="tiny",
+        description="tests only",
+        collect=replace(PRESETS["quick"].collect, episodes=9, max_steps=60, epsilon=0.3),
+        compare=CompareConfig(eval_length=30, probe_segments=8, control_episodes=0),
+    )
+    monkeypatch.setitem(PRESETS, "tiny", preset)
+    return preset
+
+
+def _stable(df: pd.DataFrame) -> pd.DataFrame:
+    keep = [c for c in df.columns if c not in VOLATILE and c != "dataset_path"]
+    return df[keep].sort_values("run_id").reset_index(drop=True)
+
+
+def _suite(tmp_path, preset, **kw):
+    return run_suite(
+        tasks=kw.pop("tasks", TASK_PAIR),
+        specs=parse_methods("pca[components=4]"),
+        seeds=[0],
+        out=tmp_path / "suite",
+        preset=preset,
+        data_dir=tmp_path / "data",
+        say=lambda _: None,
+        progress=False,
+        **kw,
+    )
+
+
+def test_the_suite_is_each_tasks_collect_then_compare(tmp_path, tiny):
+    res = _suite(tmp_path, tiny)
+    assert list(res.folders) == TASK_PAIR
+    combined = pd.read_csv(tmp_path / "suite" / "runs.csv")
+    assert list(combined.columns[:1]) == ["task"]
+    assert sorted(combined["task"]) == sorted(TASK_PAIR)
+    info = json.loads((tmp_path / "suite" / "run_info.json").read_text())
+    summary = (tmp_path / "suite" / "summary.md").read_text()
+    for name in TASK_PAIR:
+        # the dataset is the one `collect --task NAME` writes, byte for byte
+        alone = collect(get_task(name).collect_config("tiny"), tmp_path / f"{name}-alone.h5")
+        assert info["tasks"][name]["dataset_checksum"] == alone.checksum
+        assert f"--task {name}" in info["tasks"][name]["collect"] or name == "standard"
+        # and the rows are those of a compare run by hand on it
+        run_compare(
+            data=alone.path,
+            specs=parse_methods("pca[components=4]"),
+            seeds=[0],
+            out=tmp_path / f"{name}-compare",
+            preset=tiny,
+            progress=False,
+        )
+        by_hand = pd.read_csv(tmp_path / f"{name}-compare" / "runs.csv")
+        rows = combined[combined["task"] == name][by_hand.columns]  # the other task's are NaN
+        others = combined[combined["task"] == name].drop(columns=[*by_hand.columns, "task"])
+        assert others.isna().all().all()
+        pd.testing.assert_frame_equal(_stable(rows), _stable(by_hand), check_dtype=False)
+        assert f"## {name}: {get_task(name).description}" in summary
+    assert (combined[combined["task"] == "dropout"]["r2_x_missing"].notna()).all()
+
+
+def test_a_second_suite_needs_resume_and_then_reuses_every_run(tmp_path, tiny):
+    _suite(tmp_path, tiny, tasks=["standard"])
+    with pytest.raises(UsageError, match="pass --resume"):
+        _suite(tmp_path, tiny, tasks=["standard"])
+    again = _suite(tmp_path, tiny, tasks=["standard"], resume=True)
+    info = json.loads((tmp_path / "suite" / "run_info.json").read_text())
+    assert info["tasks"]["standard"]["runs_computed"] == 0
+    assert len(again.runs) == 1
+
+
+def test_task_lists():
+    assert parse_tasks("all") == list(TASKS) == parse_tasks(None)
+    assert parse_tasks("noise, swingup") == ["noise", "swingup"]
+    with pytest.raises(UsageError, match="unknown task 'walk'"):
+        parse_tasks("standard,walk")
+    with pytest.raises(UsageError, match="twice"):
+        parse_tasks("noise,noise")
+
+
+def test_the_suite_on_a_local_dask_cluster_matches_the_local_run(tmp_path, tiny):
+    distributed = pytest.importorskip("distributed")
+    local = _suite(tmp_path / "local", tiny, tasks=["standard"], threads=1)
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        remote = _suite(
+            tmp_path / "dask",
+            tiny,
+            tasks=["standard"],
+            backend="dask",
+            address=cluster.scheduler_address,
+            threads=1,
+        )
+    pd.testing.assert_frame_equal(
+        _stable(local.runs), _stable(remote.runs), check_dtype=False, check_like=True
+    )
