@@ -81,6 +81,7 @@ def test_the_suite_is_each_tasks_collect_then_compare(tmp_path, tiny):
         pd.testing.assert_frame_equal(_stable(rows), _stable(by_hand), check_dtype=False)
         assert f"## {name}: {get_task(name).description}" in summary
     assert (combined[combined["task"] == "dropout"]["r2_x_missing"].notna()).all()
+    assert (tmp_path / "suite" / "plots" / "suite_grid.png").stat().st_size > 0
 
 
 def test_a_second_suite_needs_resume_and_then_reuses_every_run(tmp_path, tiny):
@@ -119,3 +120,29 @@ def test_the_suite_on_a_local_dask_cluster_matches_the_local_run(tmp_path, tiny)
     pd.testing.assert_frame_equal(
         _stable(local.runs), _stable(remote.runs), check_dtype=False, check_like=True
     )
+
+
+def test_the_grid_takes_the_angle_off_the_circle_where_a_task_scores_there(tmp_path):
+    from latentbench.plots import plot_suite_grid, suite_cells
+
+    nan = float("nan")
+    runs = pd.DataFrame(
+        {
+            "task": ["standard", "standard", "swingup", "standard"],
+            "method_label": ["a", "a", "a", "b"],
+            "status": ["ok", "ok", "ok", "error"],
+            "r2_theta": [0.5, 0.7, nan, 0.9],
+            "r2_cos_theta": [nan, nan, 0.2, nan],
+            "r2_sin_theta": [nan, nan, 0.4, nan],
+            "r2_theta_dot": [0.1, 0.3, 0.5, 0.9],
+            "coverage90": [0.8, 0.9, nan, 0.9],
+        }
+    )
+    cells = suite_cells(runs)
+    assert list(cells["r2_angle"].columns) == ["standard", "swingup"]
+    assert cells["r2_angle"].loc["a"].tolist() == pytest.approx([0.6, 0.3])
+    assert cells["r2_theta_dot"].loc["a"].tolist() == pytest.approx([0.2, 0.5])
+    assert cells["r2_angle"].loc["b"].isna().all()  # its only run failed
+    assert cells["coverage90"].loc["a", "swingup"] != cells["coverage90"].loc["a", "swingup"]
+    plot_suite_grid(runs, tmp_path / "grid.png")
+    assert (tmp_path / "grid.png").stat().st_size > 0

@@ -10,9 +10,10 @@ into `<out>/<task>/`, exactly as
 
 would, so any task's folder can be resumed or re-reported on its own. Then it writes, in `out`:
 `runs.csv` (every task's rows, a `task` column first), `summary.md` (each task's table under its
-name) and `run_info.json` (per task: the dataset, its checksum, the two commands, the wall time
-and the compare's own run info). A local run (`--jobs`) and a cluster (`--backend dask
---address ...`, workers that see the same files) give the same rows.
+name), `plots/suite_grid.png` (`plots.plot_suite_grid`: methods x tasks) and `run_info.json`
+(per task: the dataset, its checksum, the two commands, the wall time and the compare's own run
+info). A local run (`--jobs`) and a cluster (`--backend dask --address ...`, workers that see
+the same files) give the same rows.
 """
 
 from __future__ import annotations
@@ -96,6 +97,7 @@ def run_suite(
     from latentbench.collect import collect_or_reuse
     from latentbench.compare import run_compare
     from latentbench.defaults import default_data_path
+    from latentbench.plots import plot_suite_grid
     from latentbench.progress import Stages
     from latentbench.results import read_runs_csv, write_runs_csv
     from latentbench.tasks import get_task
@@ -146,6 +148,8 @@ def run_suite(
         say(f"  {folder}: {res.n_computed} runs computed, {res.n_reused} reused")
     runs = pd.concat(frames, ignore_index=True)
     write_runs_csv(runs, out / "runs.csv")
+    (out / "plots").mkdir(exist_ok=True)
+    plot_suite_grid(runs, out / "plots" / "suite_grid.png")
     parts = [f"# latentbench suite, preset {preset.name}\n"]
     for name in tasks:
         table = (out / name / "summary.md").read_text().strip()
