@@ -7,7 +7,7 @@ PIP := $(PY) -m pip
 TORCH_SPEC ?= torch==2.13.0
 EXTRAS ?= dev,dask
 
-.PHONY: install demo test lint format type bench results publish-quick particles suite clean
+.PHONY: install demo test lint format type bench results publish-quick particles suite robustness clean
 
 $(VENV)/bin/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -59,6 +59,10 @@ results: install
 # every task at standard size (`latentbench suite`; resumable), untracked until it is published
 suite: install
 	$(VENV)/bin/latentbench suite --preset standard --seeds 0,1,2 --jobs 2 --out results/suite --resume
+
+# the standard task with one appearance setting changed at a time (`latentbench robustness`)
+robustness: install
+	$(VENV)/bin/latentbench robustness --preset standard --seeds 0 --jobs 2 --out results/robustness --resume
 
 publish-quick: install
 	$(VENV)/bin/latentbench collect --preset quick --out data/quick.h5

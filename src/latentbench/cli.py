@@ -474,51 +474,30 @@ def compare(
         raise typer.Exit(1)
 
 
-@app.command()
-def suite(
-    out: Annotated[Path, typer.Option("--out", help="Suite folder (one folder per task).")] = Path(
-        "results/suite"
-    ),
-    tasks: Annotated[
-        str,
-        typer.Option(help="all, or comma-separated: standard,swingup,dropout,noise,distractors."),
-    ] = "all",
-    methods: Annotated[str, typer.Option(help="all, or run labels as for compare.")] = "all",
-    seeds: Annotated[str, typer.Option(help="Comma-separated replicate seeds.")] = "0,1,2",
-    preset: Annotated[str, typer.Option(help="quick or standard, for every task.")] = "standard",
-    data_dir: Annotated[
-        Path, typer.Option("--data-dir", help="Where each task's dataset is (or is collected).")
-    ] = Path("data"),
-    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
-    jobs: Annotated[int, typer.Option(help="Parallel local jobs.")] = 1,
-    threads: Annotated[
-        int | None,
-        typer.Option(help="Torch threads per run (default: cores / jobs; 1 on dask and ray)."),
-    ] = None,
-    backend: Annotated[str, typer.Option(help="auto, sequential, loky, dask or ray.")] = "auto",
-    address: Annotated[str | None, typer.Option(help="Cluster address for dask/ray.")] = None,
-    resume: Annotated[bool, typer.Option("--resume", help="Redo only missing runs.")] = False,
-    force: Annotated[bool, typer.Option("--force", help="Replace the folders' results.")] = False,
-    control: Annotated[
-        int | None,
-        typer.Option(
-            "--control",
-            help="Closed-loop control episodes per run (0: off).",
-            show_default="the preset's",
-        ),
-    ] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", help="No progress display.")] = False,
+def _run_study_cli(
+    datasets: Any,
+    *,
+    column: str,
+    title: str,
+    out: Path,
+    methods: str,
+    seeds: str,
+    preset: Any,
+    device: str,
+    jobs: int,
+    threads: int | None,
+    backend: str,
+    address: str | None,
+    resume: bool,
+    force: bool,
+    control: int | None,
+    quiet: bool,
 ) -> None:
-    """Every task at one preset: collect its dataset, compare every method on it, one task
-    after the other; write OUT/<task>/ (a compare folder each), OUT/runs.csv (a task column
-    first), OUT/summary.md and OUT/run_info.json."""
-    from latentbench.presets import get_preset
+    """What `suite` and `robustness` share: the grid, the compare flags, the run, the tables."""
     from latentbench.registry import parse_methods
-    from latentbench.suite import parse_tasks, run_suite
+    from latentbench.studies.suite import run_study
 
-    p = get_preset(preset)
     check_device(device)
-    task_list = parse_tasks(tasks)
     specs = parse_methods(methods)
     seed_list = _parse_seeds(seeds)
     flags = [f"--methods '{methods}'", f"--seeds {seeds}", f"--jobs {jobs}"]
@@ -527,13 +506,14 @@ def suite(
     ]
     flags += [f"--{k} {v}" for k, v in (("backend", backend), ("address", address)) if v]
     flags += [f"--device {device}"] if device != "cpu" else []
-    res = run_suite(
-        tasks=task_list,
+    res = run_study(
+        datasets,
+        column=column,
+        title=title,
         specs=specs,
         seeds=seed_list,
         out=out,
-        preset=p,
-        data_dir=data_dir,
+        preset=preset,
         compare_flags=flags,
         say=_say,
         device=device,
@@ -547,12 +527,153 @@ def suite(
         control_episodes=control,
     )
     for name, folder in res.folders.items():
-        console.print(f"[bold]{name}[/bold] ({folder})")
+        console.print(f"[bold]{column} {name}[/bold] ({folder})")
         _print_summary(res.summaries[name], folder=folder)
-    console.print(f"wrote {out}/runs.csv, summary.md, run_info.json ({len(res.runs)} runs)")
+    for name, why in res.unscored.items():
+        _say(f"{column} {name}: not scored: {why}")
+    console.print(
+        f"wrote {out}/runs.csv, summary.md, plots/grid.png, run_info.json ({len(res.runs)} runs)"
+    )
     if res.failed:
-        _error_line(f"{res.failed} runs failed; see each task's runs.csv")
+        _error_line(f"{res.failed} runs failed; see each folder's runs.csv")
         raise typer.Exit(1)
+
+
+StudyMethods = Annotated[str, typer.Option(help="all, or run labels as for compare.")]
+StudySeeds = Annotated[str, typer.Option(help="Comma-separated replicate seeds.")]
+StudyPreset = Annotated[str, typer.Option(help="quick or standard, for every dataset.")]
+StudyDataDir = Annotated[
+    Path, typer.Option("--data-dir", help="Where each dataset is (or is collected).")
+]
+StudyDevice = Annotated[str, typer.Option(help="cpu or cuda.")]
+StudyJobs = Annotated[int, typer.Option(help="Parallel local jobs.")]
+StudyThreads = Annotated[
+    int | None,
+    typer.Option(help="Torch threads per run (default: cores / jobs; 1 on dask and ray)."),
+]
+StudyBackend = Annotated[str, typer.Option(help="auto, sequential, loky, dask or ray.")]
+StudyAddress = Annotated[str | None, typer.Option(help="Cluster address for dask/ray.")]
+StudyResume = Annotated[bool, typer.Option("--resume", help="Redo only missing runs.")]
+StudyForce = Annotated[bool, typer.Option("--force", help="Replace the folders' results.")]
+StudyControl = Annotated[
+    int | None,
+    typer.Option(
+        "--control",
+        help="Closed-loop control episodes per run (0: off).",
+        show_default="the preset's",
+    ),
+]
+StudyQuiet = Annotated[bool, typer.Option("--quiet", help="No progress display.")]
+
+
+@app.command()
+def suite(
+    out: Annotated[Path, typer.Option("--out", help="Suite folder (one folder per task).")] = Path(
+        "results/suite"
+    ),
+    tasks: Annotated[
+        str,
+        typer.Option(help="all, or comma-separated: standard,swingup,dropout,noise,distractors."),
+    ] = "all",
+    methods: StudyMethods = "all",
+    seeds: StudySeeds = "0,1,2",
+    preset: StudyPreset = "standard",
+    data_dir: StudyDataDir = Path("data"),
+    device: StudyDevice = "cpu",
+    jobs: StudyJobs = 1,
+    threads: StudyThreads = None,
+    backend: StudyBackend = "auto",
+    address: StudyAddress = None,
+    resume: StudyResume = False,
+    force: StudyForce = False,
+    control: StudyControl = None,
+    quiet: StudyQuiet = False,
+) -> None:
+    """Every task at one preset: collect its dataset, compare every method on it, one task
+    after the other; write OUT/<task>/ (a compare folder each), OUT/runs.csv (a task column
+    first), OUT/summary.md, OUT/plots/grid.png and OUT/run_info.json."""
+    from latentbench.presets import get_preset
+    from latentbench.studies.suite import parse_names, task_datasets
+    from latentbench.tasks import TASKS
+
+    p = get_preset(preset)
+    names = parse_names(tasks, list(TASKS), "task")
+    _run_study_cli(
+        task_datasets(names, p.name, data_dir),
+        column="task",
+        title=f"latentbench suite, preset {p.name}",
+        out=out,
+        methods=methods,
+        seeds=seeds,
+        preset=p,
+        device=device,
+        jobs=jobs,
+        threads=threads,
+        backend=backend,
+        address=address,
+        resume=resume,
+        force=force,
+        control=control,
+        quiet=quiet,
+    )
+
+
+@app.command()
+def robustness(
+    out: Annotated[
+        Path, typer.Option("--out", help="Study folder (one folder per variant).")
+    ] = Path("results/robustness"),
+    variants: Annotated[
+        str,
+        typer.Option(
+            help="all, or comma-separated: standard, full-view, size24, size48, size64, rgb, "
+            "dqn, random, epsilon0.2."
+        ),
+    ] = "all",
+    methods: Annotated[
+        str, typer.Option(help="Run labels as for compare (default: the learned rows, readout).")
+    ] = "ae-kf,sindy-ae,nfpf,cnfpf,readout",
+    seeds: StudySeeds = "0",
+    preset: StudyPreset = "standard",
+    data_dir: StudyDataDir = Path("data"),
+    device: StudyDevice = "cpu",
+    jobs: StudyJobs = 1,
+    threads: StudyThreads = None,
+    backend: StudyBackend = "auto",
+    address: StudyAddress = None,
+    resume: StudyResume = False,
+    force: StudyForce = False,
+    control: StudyControl = None,
+    quiet: StudyQuiet = False,
+) -> None:
+    """The standard task with one appearance setting changed at a time (view, image size,
+    colour, policy, epsilon): collect each variant, compare the learned rows and the readout
+    ceiling on it; write OUT/<variant>/, OUT/runs.csv (a variant column first), OUT/summary.md
+    (one table of every method across the variants first), OUT/plots/grid.png and
+    OUT/run_info.json."""
+    from latentbench.presets import get_preset
+    from latentbench.studies.suite import ROBUSTNESS_VARIANTS, parse_names, robustness_datasets
+
+    p = get_preset(preset)
+    names = parse_names(variants, list(ROBUSTNESS_VARIANTS), "variant")
+    _run_study_cli(
+        robustness_datasets(names, p.name, data_dir),
+        column="variant",
+        title=f"latentbench robustness, preset {p.name}: the standard task, one setting changed",
+        out=out,
+        methods=methods,
+        seeds=seeds,
+        preset=p,
+        device=device,
+        jobs=jobs,
+        threads=threads,
+        backend=backend,
+        address=address,
+        resume=resume,
+        force=force,
+        control=control,
+        quiet=quiet,
+    )
 
 
 @app.command()

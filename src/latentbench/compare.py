@@ -19,7 +19,7 @@ from typing import Any
 import pandas as pd
 
 from latentbench.backends import check_backend, run_all, threads_per_job
-from latentbench.errors import UsageError
+from latentbench.errors import DatasetError, UsageError
 from latentbench.io import atomic_write_text
 from latentbench.presets import Preset
 from latentbench.progress import Bar
@@ -177,7 +177,7 @@ def run_compare(
     runs = build_grid(specs, seeds, ds.checksum, preset.compare.method_params)
     for split in ("train", "test"):
         if len(ds.split(split).window_starts(preset.compare.eval_length)) == 0:
-            raise UsageError(
+            raise DatasetError(
                 f"{data}: the {split} split has no episode of at least "
                 f"{preset.compare.eval_length} frames (the preset's eval_length)"
             )

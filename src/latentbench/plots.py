@@ -16,7 +16,7 @@ __all__ = [
     "plot_brackets",
     "plot_reliability",
     "plot_nonlinear_probe",
-    "plot_suite_grid",
+    "plot_study_grid",
     "write_plots",
     "BRACKETS",
 ]
@@ -249,21 +249,22 @@ def plot_nonlinear_probe(summary: pd.DataFrame, path: Path) -> bool:
     return True
 
 
-#: the suite grid's panels: (column of the runs, title); the angle is theta's R^2, or on a task
+#: a study grid's panels: (column of the runs, title); the angle is theta's R^2, or on a task
 #: scored on the circle the mean of cos theta's and sin theta's
-SUITE_PANELS = (
+STUDY_PANELS = (
     ("r2_angle", "R^2 angle (swing-up: mean of cos, sin)"),
     ("r2_theta_dot", "R^2 theta_dot"),
     ("coverage90", "coverage90 (nominal 0.9)"),
 )
 
 
-def suite_cells(runs: pd.DataFrame) -> dict[str, pd.DataFrame]:
-    """The suite grid's numbers: per `SUITE_PANELS` column, a (method label x task) frame of
-    the mean over a task's ok runs (NaN where a method has none or no such number).
+def study_cells(runs: pd.DataFrame, column: str = "task") -> dict[str, pd.DataFrame]:
+    """A study grid's numbers: per `STUDY_PANELS` column, a (method label x dataset) frame of
+    the mean over a dataset's ok runs (NaN where a method has none or no such number).
 
     Arguments:
-        runs: the suite's rows, a `task` column beside the runs.csv schema.
+        runs: the study's rows (`latentbench.studies.suite`): the runs.csv schema and `column`.
+        column: the study's column ("task", "variant"), in the order of first appearance.
     """
     ok = runs[runs["status"] == "ok"].copy()
     angle = pd.to_numeric(ok["r2_theta"], errors="coerce")
@@ -271,32 +272,33 @@ def suite_cells(runs: pd.DataFrame) -> dict[str, pd.DataFrame]:
         circle = ok[["r2_cos_theta", "r2_sin_theta"]].apply(pd.to_numeric, errors="coerce")
         angle = angle.fillna(circle.mean(axis=1, skipna=False))
     ok["r2_angle"] = angle
-    tasks = list(dict.fromkeys(runs["task"]))
+    names = list(dict.fromkeys(runs[column]))
     labels = sorted(dict.fromkeys(runs["method_label"].astype(str)))
     out = {}
-    for col, _ in SUITE_PANELS:
+    for col, _ in STUDY_PANELS:
         values = pd.to_numeric(ok[col], errors="coerce")
-        table = values.groupby([ok["method_label"].astype(str), ok["task"]]).mean().unstack()
-        out[col] = table.reindex(index=labels, columns=tasks)
+        table = values.groupby([ok["method_label"].astype(str), ok[column]]).mean().unstack()
+        out[col] = table.reindex(index=labels, columns=names)
     return out
 
 
-def plot_suite_grid(runs: pd.DataFrame, path: Path) -> None:
-    """The suite's first figure: one panel per `SUITE_PANELS` entry, rows method labels,
-    columns tasks, each cell coloured by its value (R^2 on 0..1, coverage by its distance from
-    0.9) with the number printed; an empty cell is a method without that number."""
+def plot_study_grid(runs: pd.DataFrame, path: Path, column: str = "task") -> None:
+    """A study's first figure: one panel per `STUDY_PANELS` entry, rows method labels, columns
+    the study's datasets (`column`), each cell coloured by its value (R^2 on 0..1, coverage by
+    its distance from 0.9) with the number printed; an empty cell is a method without that
+    number."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cells = suite_cells(runs)
-    first = cells[SUITE_PANELS[0][0]]
+    cells = study_cells(runs, column)
+    first = cells[STUDY_PANELS[0][0]]
     n_rows, n_cols = first.shape
     fig, axes = plt.subplots(
-        1, len(SUITE_PANELS), figsize=(1.2 * n_cols * len(SUITE_PANELS) + 2.4, 0.42 * n_rows + 1.6)
+        1, len(STUDY_PANELS), figsize=(1.2 * n_cols * len(STUDY_PANELS) + 2.4, 0.42 * n_rows + 1.6)
     )
-    for k, (ax, (col, title)) in enumerate(zip(axes, SUITE_PANELS, strict=True)):
+    for k, (ax, (col, title)) in enumerate(zip(axes, STUDY_PANELS, strict=True)):
         values = cells[col].to_numpy(float)
         shown = 1 - np.abs(values - 0.9) / 0.9 if col == "coverage90" else values
         ax.imshow(np.clip(shown, 0, 1), cmap="RdYlGn", vmin=0, vmax=1, aspect="auto")
@@ -307,7 +309,7 @@ def plot_suite_grid(runs: pd.DataFrame, path: Path) -> None:
         ax.set_xticks(range(n_cols), list(first.columns), rotation=30, ha="right", fontsize=7)
         ax.set_yticks(range(n_rows), list(first.index) if k == 0 else [], fontsize=7)
         ax.set_title(title, fontsize=9)
-    fig.suptitle("every task, every method: test split, mean over seeds", fontsize=10)
+    fig.suptitle(f"every {column}, every method: test split, mean over seeds", fontsize=10)
     fig.tight_layout()
     _savefig(fig, path)
     plt.close(fig)

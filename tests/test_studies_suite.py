@@ -1,4 +1,5 @@
-"""`latentbench suite`: each task's collect and compare, in turn, and their combined outputs."""
+"""Studies (`latentbench suite`, `latentbench robustness`): each dataset's collect and compare,
+in turn, and their combined outputs."""
 
 from __future__ import annotations
 
@@ -13,7 +14,13 @@ from latentbench.compare import run_compare
 from latentbench.errors import UsageError
 from latentbench.presets import PRESETS, CompareConfig, Preset
 from latentbench.registry import parse_methods
-from latentbench.suite import parse_tasks, run_suite
+from latentbench.studies.suite import (
+    ROBUSTNESS_VARIANTS,
+    parse_names,
+    robustness_datasets,
+    run_study,
+    task_datasets,
+)
 from latentbench.tasks import TASKS, get_task
 
 VOLATILE = ("run_date", "fit_s", "filter_ms_per_step", "peak_mem_mb", "ctrl_ms_per_step")
@@ -39,13 +46,14 @@ def _stable(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def _suite(tmp_path, preset, **kw):
-    return run_suite(
-        tasks=kw.pop("tasks", TASK_PAIR),
+    return run_study(
+        task_datasets(kw.pop("tasks", TASK_PAIR), preset.name, tmp_path / "data"),
+        column="task",
+        title="suite",
         specs=parse_methods("pca[components=4]"),
         seeds=[0],
         out=tmp_path / "suite",
         preset=preset,
-        data_dir=tmp_path / "data",
         say=lambda _: None,
         progress=False,
         **kw,
@@ -63,8 +71,8 @@ def test_the_suite_is_each_tasks_collect_then_compare(tmp_path, tiny):
     for name in TASK_PAIR:
         # the dataset is the one `collect --task NAME` writes, byte for byte
         alone = collect(get_task(name).collect_config("tiny"), tmp_path / f"{name}-alone.h5")
-        assert info["tasks"][name]["dataset_checksum"] == alone.checksum
-        assert f"--task {name}" in info["tasks"][name]["collect"] or name == "standard"
+        assert info["datasets"][name]["dataset_checksum"] == alone.checksum
+        assert f"--task {name}" in info["datasets"][name]["collect"] or name == "standard"
         # and the rows are those of a compare run by hand on it
         run_compare(
             data=alone.path,
@@ -81,7 +89,7 @@ def test_the_suite_is_each_tasks_collect_then_compare(tmp_path, tiny):
         pd.testing.assert_frame_equal(_stable(rows), _stable(by_hand), check_dtype=False)
         assert f"## {name}: {get_task(name).description}" in summary
     assert (combined[combined["task"] == "dropout"]["r2_x_missing"].notna()).all()
-    assert (tmp_path / "suite" / "plots" / "suite_grid.png").stat().st_size > 0
+    assert (tmp_path / "suite" / "plots" / "grid.png").stat().st_size > 0
 
 
 def test_a_second_suite_needs_resume_and_then_reuses_every_run(tmp_path, tiny):
@@ -90,17 +98,55 @@ def test_a_second_suite_needs_resume_and_then_reuses_every_run(tmp_path, tiny):
         _suite(tmp_path, tiny, tasks=["standard"])
     again = _suite(tmp_path, tiny, tasks=["standard"], resume=True)
     info = json.loads((tmp_path / "suite" / "run_info.json").read_text())
-    assert info["tasks"]["standard"]["runs_computed"] == 0
+    assert info["datasets"]["standard"]["runs_computed"] == 0
     assert len(again.runs) == 1
 
 
-def test_task_lists():
-    assert parse_tasks("all") == list(TASKS) == parse_tasks(None)
-    assert parse_tasks("noise, swingup") == ["noise", "swingup"]
+def test_name_lists():
+    tasks = list(TASKS)
+    assert parse_names("all", tasks, "task") == tasks == parse_names(None, tasks, "task")
+    assert parse_names("noise, swingup", tasks, "task") == ["noise", "swingup"]
     with pytest.raises(UsageError, match="unknown task 'walk'"):
-        parse_tasks("standard,walk")
+        parse_names("standard,walk", tasks, "task")
     with pytest.raises(UsageError, match="twice"):
-        parse_tasks("noise,noise")
+        parse_names("noise,noise", tasks, "task")
+    with pytest.raises(UsageError, match="unknown variant 'tiny'"):
+        parse_names("tiny", list(ROBUSTNESS_VARIANTS), "variant")
+
+
+def test_each_robustness_variant_changes_one_setting_of_the_standard_task(tmp_path):
+    base = get_task("standard").collect_config("standard")
+    for ds in robustness_datasets(list(ROBUSTNESS_VARIANTS), "standard", tmp_path):
+        changed = {k for k, v in vars(ds.config).items() if getattr(base, k) != v}
+        want = set(ROBUSTNESS_VARIANTS[ds.name][0])
+        assert changed == want, ds.name
+        assert len(want - {"epsilon"}) <= 1  # the DQN's epsilon goes with its policy
+        ds.config.validate()
+        for key, value in ROBUSTNESS_VARIANTS[ds.name][0].items():
+            assert f"--{key.replace('_', '-')} {value}" in ds.collect_command
+
+
+def test_a_variant_too_short_to_score_is_reported_and_the_study_goes_on(tmp_path, tiny):
+    # random actions: episodes of about 22 frames, none as long as the 30-frame segments
+    res = run_study(
+        robustness_datasets(["random", "epsilon0.2"], "tiny", tmp_path / "data"),
+        column="variant",
+        title="robustness",
+        specs=parse_methods("pca[components=4]"),
+        seeds=[0],
+        out=tmp_path / "study",
+        preset=tiny,
+        say=lambda _: None,
+        progress=False,
+    )
+    assert "no episode of at least 30 frames" in res.unscored["random"]
+    assert list(res.folders) == ["epsilon0.2"]
+    assert set(res.runs["variant"]) == {"epsilon0.2"}
+    summary = (tmp_path / "study" / "summary.md").read_text()
+    assert "not scored: " in summary and "| pca[components=4] |" in summary
+    info = json.loads((tmp_path / "study" / "run_info.json").read_text())
+    assert "unscored" in info["datasets"]["random"]
+    assert not (tmp_path / "study" / "random").exists()
 
 
 def test_the_suite_on_a_local_dask_cluster_matches_the_local_run(tmp_path, tiny):
@@ -123,7 +169,7 @@ def test_the_suite_on_a_local_dask_cluster_matches_the_local_run(tmp_path, tiny)
 
 
 def test_the_grid_takes_the_angle_off_the_circle_where_a_task_scores_there(tmp_path):
-    from latentbench.plots import plot_suite_grid, suite_cells
+    from latentbench.plots import plot_study_grid, study_cells
 
     nan = float("nan")
     runs = pd.DataFrame(
@@ -138,11 +184,11 @@ def test_the_grid_takes_the_angle_off_the_circle_where_a_task_scores_there(tmp_p
             "coverage90": [0.8, 0.9, nan, 0.9],
         }
     )
-    cells = suite_cells(runs)
+    cells = study_cells(runs)
     assert list(cells["r2_angle"].columns) == ["standard", "swingup"]
     assert cells["r2_angle"].loc["a"].tolist() == pytest.approx([0.6, 0.3])
     assert cells["r2_theta_dot"].loc["a"].tolist() == pytest.approx([0.2, 0.5])
     assert cells["r2_angle"].loc["b"].isna().all()  # its only run failed
     assert cells["coverage90"].loc["a", "swingup"] != cells["coverage90"].loc["a", "swingup"]
-    plot_suite_grid(runs, tmp_path / "grid.png")
+    plot_study_grid(runs, tmp_path / "grid.png")
     assert (tmp_path / "grid.png").stat().st_size > 0
