@@ -203,7 +203,9 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         chol = torch.tril(self.position_chol)
         return chol @ chol.T
 
-    def hidden_and_jacobian(self, p: Tensor) -> tuple[Tensor, Tensor]:
+    def hidden_and_jacobian(
+        self, p: Tensor, directions: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         """mu_phi's last hidden layer as a function of the position, and its exact Jacobian by
         forward-mode differentiation through the layers (mu = last(hidden), so d mu / d p =
         last.weight @ that Jacobian): one pass for the value and one matrix product per layer
@@ -211,13 +213,18 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
 
         Arguments:
             p: (..., k) positions (the output of the input map `decoder[0]`).
+            directions: (j, k) the directions to differentiate along, one per row (None: the
+                k axes, the Jacobian itself); the result is then the Jacobian times
+                directions^T, at no more cost than the Jacobian.
 
         Returns:
-            (hidden (..., H), its Jacobian (..., H, k)).
+            (hidden (..., H), its Jacobian (..., H, k), or (..., H, j) with `directions`), the
+            latter a transposed view of a contiguous (..., j, H) tensor.
         """
         k = p.shape[-1]
         v = p
-        tan = torch.eye(k, device=p.device, dtype=p.dtype).expand(*p.shape[:-1], k, k)
+        seed = torch.eye(k, device=p.device, dtype=p.dtype) if directions is None else directions
+        tan = seed.expand(*p.shape[:-1], *seed.shape)
         for layer in list(self.decoder.children())[1:-1]:  # tan: (..., k directions, width)
             if isinstance(layer, nn.Linear):
                 v, tan = layer(v), tan @ layer.weight.T
@@ -276,9 +283,12 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
             return -0.5 * (r.square().sum(-1) + const)
         last = self.decoder[-1]
         assert isinstance(last, nn.Linear)
-        hidden, dh = self.hidden_and_jacobian(self.decoder[0](x))  # (N, M, H), (N, M, H, k)
+        # dl = J_h C (C = tril(position_chol)) directly: its columns are h's derivatives along
+        # C's columns, so the tangents are seeded with C^T instead of multiplied afterwards
+        s_half = torch.tril(self.position_chol)
+        hidden, dl = self.hidden_and_jacobian(self.decoder[0](x), s_half.T)  # (N, M, H), (.., H, k)
         n, m, width = hidden.shape
-        k = dh.shape[-1]
+        k = dl.shape[-1]
         f64, dtype = torch.float64, hidden.dtype
         W, inv_var, L, eps = self._hidden_metric(last.weight, sigma)
         centred = z.to(f64) - last.bias.to(f64)  # (N, D)
@@ -287,8 +297,7 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         r_best = (centred.square() * inv_var).sum(-1) - (c * best).sum(-1)  # (N,)
         L32 = L.to(dtype)
         v = ((hidden - best[:, None].to(dtype)).reshape(-1, width) @ L32).reshape(n, m, width)
-        dl = dh @ torch.tril(self.position_chol)  # (N, M, H, k)
-        a = (dl.transpose(-1, -2).reshape(-1, width) @ L32).reshape(n, m, k, width)
+        a = (dl.transpose(-1, -2).reshape(-1, width) @ L32).reshape(n, m, k, width)  # no copy
         r2 = (
             r_best[:, None].to(dtype) + v.square().sum(-1) - eps.to(dtype) * hidden.square().sum(-1)
         )
