@@ -9,8 +9,9 @@ hidden-space form (the one in
 `StateGaussianBase.log_prob`) takes every quadratic form in the 256-d hidden layer. Both run in
 the same process, alternating, best of `--repeats`. A third form, `multiplied_log_prob`, is the
 hidden-space form before the session of 2026-12-22: the k tangents along the axes, multiplied
-by S^1/2 afterwards (a (H, k) x (k, k) product and a transposed copy per particle), where the
-model now seeds the tangents with S^1/2's columns.
+by S^1/2 afterwards (a (H, k) x (k, k) product and a transposed copy per particle), and SiLU's
+derivative in five elementwise passes, where the model now seeds the tangents with S^1/2's
+columns and takes the derivative in one (`silu_backward`).
 
     python bench/position_noise.py --particles 1000 --threads 1
 """
@@ -47,12 +48,36 @@ def direct_log_prob(base: StateGaussianBase, z: Tensor, x: Tensor) -> Tensor:
     return -0.5 * (quad + log_det + const)
 
 
+def _axes_hidden_and_jacobian(base: StateGaussianBase, p: Tensor) -> tuple[Tensor, Tensor]:
+    """`hidden_and_jacobian` before 2026-12-22: tangents along the axes, SiLU's derivative in
+    five passes."""
+    k = p.shape[-1]
+    v, tan = p, torch.eye(k, dtype=p.dtype).expand(*p.shape[:-1], k, k)
+    for layer in list(base.decoder.children())[1:-1]:
+        if isinstance(layer, torch.nn.Linear):
+            v, tan = layer(v), tan @ layer.weight.T
+        elif isinstance(layer, torch.nn.SiLU):
+            sig = torch.sigmoid(v)
+            tan = tan * (sig * (1 + v * (1 - sig)))[..., None, :]
+            v = v * sig
+        else:  # the Fourier features
+            arg = (v[..., :, None] * layer.freqs).flatten(-2)
+            d_arg = (tan[..., :, :, None] * layer.freqs).flatten(-2)
+            tan = torch.cat(
+                [tan, torch.cos(arg)[..., None, :] * d_arg, -torch.sin(arg)[..., None, :] * d_arg],
+                -1,
+            )
+            v = layer(v)
+    return v, tan.transpose(-1, -2)
+
+
 def multiplied_log_prob(base: StateGaussianBase, z: Tensor, x: Tensor) -> Tensor:
-    """The hidden-space form with the Jacobian along the axes, times S^1/2 afterwards."""
+    """The hidden-space form before 2026-12-22: the Jacobian along the axes, times S^1/2
+    afterwards."""
     sigma = base.sigma()
     const = base.n_dims * LOG2PI + 2.0 * torch.log(sigma).expand(base.n_dims).sum()
     last = base.decoder[-1]
-    hidden, dh = base.hidden_and_jacobian(base.decoder[0](x))
+    hidden, dh = _axes_hidden_and_jacobian(base, base.decoder[0](x))
     n, m, width = hidden.shape
     k = dh.shape[-1]
     W, inv_var, L, eps = base._hidden_metric(last.weight, sigma)
@@ -111,8 +136,8 @@ def main() -> None:
         f"{fast * 1e3:.2f} ms, speed-up {slow / fast:.2f}x; max |difference| {err:.2e} nats"
     )
     print(
-        f"  tangents multiplied by S^1/2 afterwards {mult * 1e3:.2f} ms: seeding them is "
-        f"{mult / fast:.2f}x faster; max |difference| {err_mult:.2e} nats"
+        f"  before 2026-12-22 (tangents times S^1/2 afterwards) {mult * 1e3:.2f} ms: "
+        f"{mult / fast:.2f}x the time of today's; max |difference| {err_mult:.2e} nats"
     )
 
 

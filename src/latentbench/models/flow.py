@@ -228,10 +228,9 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         for layer in list(self.decoder.children())[1:-1]:  # tan: (..., k directions, width)
             if isinstance(layer, nn.Linear):
                 v, tan = layer(v), tan @ layer.weight.T
-            elif isinstance(layer, nn.SiLU):
-                sig = torch.sigmoid(v)
-                tan = tan * (sig * (1 + v * (1 - sig)))[..., None, :]
-                v = v * sig
+            elif isinstance(layer, nn.SiLU):  # silu'(v) = sig (1 + v (1 - sig)), in one pass
+                tan = tan * torch.ops.aten.silu_backward(torch.ones_like(v), v)[..., None, :]
+                v = nn.functional.silu(v)
             elif isinstance(layer, FourierFeatures):
                 arg = (v[..., :, None] * layer.freqs).flatten(-2)  # (..., k * J)
                 d_arg = (tan[..., :, :, None] * layer.freqs).flatten(-2)  # (..., k, k * J)
