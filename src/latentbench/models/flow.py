@@ -203,9 +203,7 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         chol = torch.tril(self.position_chol)
         return chol @ chol.T
 
-    def hidden_and_jacobian(
-        self, p: Tensor, directions: Tensor | None = None
-    ) -> tuple[Tensor, Tensor]:
+    def hidden_and_jacobian(self, p: Tensor) -> tuple[Tensor, Tensor]:
         """mu_phi's last hidden layer as a function of the position, and its exact Jacobian by
         forward-mode differentiation through the layers (mu = last(hidden), so d mu / d p =
         last.weight @ that Jacobian): one pass for the value and one matrix product per layer
@@ -213,24 +211,20 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
 
         Arguments:
             p: (..., k) positions (the output of the input map `decoder[0]`).
-            directions: (j, k) the directions to differentiate along, one per row (None: the
-                k axes, the Jacobian itself); the result is then the Jacobian times
-                directions^T, at no more cost than the Jacobian.
 
         Returns:
-            (hidden (..., H), its Jacobian (..., H, k), or (..., H, j) with `directions`), the
-            latter a transposed view of a contiguous (..., j, H) tensor.
+            (hidden (..., H), its Jacobian (..., H, k)).
         """
         k = p.shape[-1]
         v = p
-        seed = torch.eye(k, device=p.device, dtype=p.dtype) if directions is None else directions
-        tan = seed.expand(*p.shape[:-1], *seed.shape)
+        tan = torch.eye(k, device=p.device, dtype=p.dtype).expand(*p.shape[:-1], k, k)
         for layer in list(self.decoder.children())[1:-1]:  # tan: (..., k directions, width)
             if isinstance(layer, nn.Linear):
                 v, tan = layer(v), tan @ layer.weight.T
-            elif isinstance(layer, nn.SiLU):  # silu'(v) = sig (1 + v (1 - sig)), in one pass
-                tan = tan * torch.ops.aten.silu_backward(torch.ones_like(v), v)[..., None, :]
-                v = nn.functional.silu(v)
+            elif isinstance(layer, nn.SiLU):
+                sig = torch.sigmoid(v)
+                tan = tan * (sig * (1 + v * (1 - sig)))[..., None, :]
+                v = v * sig
             elif isinstance(layer, FourierFeatures):
                 arg = (v[..., :, None] * layer.freqs).flatten(-2)  # (..., k * J)
                 d_arg = (tan[..., :, :, None] * layer.freqs).flatten(-2)  # (..., k, k * J)
@@ -282,12 +276,9 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
             return -0.5 * (r.square().sum(-1) + const)
         last = self.decoder[-1]
         assert isinstance(last, nn.Linear)
-        # dl = J_h C (C = tril(position_chol)) directly: its columns are h's derivatives along
-        # C's columns, so the tangents are seeded with C^T instead of multiplied afterwards
-        s_half = torch.tril(self.position_chol)
-        hidden, dl = self.hidden_and_jacobian(self.decoder[0](x), s_half.T)  # (N, M, H), (.., H, k)
+        hidden, dh = self.hidden_and_jacobian(self.decoder[0](x))  # (N, M, H), (N, M, H, k)
         n, m, width = hidden.shape
-        k = dl.shape[-1]
+        k = dh.shape[-1]
         f64, dtype = torch.float64, hidden.dtype
         W, inv_var, L, eps = self._hidden_metric(last.weight, sigma)
         centred = z.to(f64) - last.bias.to(f64)  # (N, D)
@@ -296,7 +287,8 @@ class StateGaussianBase(nf.distributions.BaseDistribution):
         r_best = (centred.square() * inv_var).sum(-1) - (c * best).sum(-1)  # (N,)
         L32 = L.to(dtype)
         v = ((hidden - best[:, None].to(dtype)).reshape(-1, width) @ L32).reshape(n, m, width)
-        a = (dl.transpose(-1, -2).reshape(-1, width) @ L32).reshape(n, m, k, width)  # no copy
+        dl = dh @ torch.tril(self.position_chol)  # (N, M, H, k)
+        a = (dl.transpose(-1, -2).reshape(-1, width) @ L32).reshape(n, m, k, width)
         r2 = (
             r_best[:, None].to(dtype) + v.square().sum(-1) - eps.to(dtype) * hidden.square().sum(-1)
         )
