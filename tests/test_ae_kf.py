@@ -21,8 +21,17 @@ from latentbench.methods.ae_kf.train import AEKFTrainer
 from latentbench.models.broadcast import SpatialBroadcastDecoder
 from latentbench.training import load_with, train_with
 
+# q_floor 0: the dot's tests check the model as EM fits it (the default floor, 1e-4, is sized
+# for CartPole's codes: docs/ae_kf.md; test_the_q_floor_changes_the_final_model_only tests it)
 DOT_CFG = AEKFConfig(
-    enc_width=8, dec_channels=16, dec_layers=2, batch=32, epochs=15, lr=3e-3, em_iters=40
+    enc_width=8,
+    dec_channels=16,
+    dec_layers=2,
+    batch=32,
+    epochs=15,
+    lr=3e-3,
+    em_iters=40,
+    q_floor=0.0,
 )
 
 
@@ -278,3 +287,29 @@ def test_the_q_floor_changes_the_final_model_only(dots) -> None:
     want = kalman.with_q_floor(plain.lgssm(), 1e-2).Q
     np.testing.assert_allclose(floored.lgssm().Q, want, rtol=0, atol=1e-15)
     assert np.linalg.eigvalsh(floored.lgssm().Q).min() >= 1e-2 - 1e-12
+
+
+def test_a_floored_row_shares_the_unfloored_model_and_is_training_alone(dots, tmp_path) -> None:
+    """In a compare the ae-kf row trains (or loads) the unfloored model, the one NFPF's staged
+    start shares, and floors its Q itself: its model is bit for bit the one it trains alone
+    with the floor, and the shared folder holds the unfloored one."""
+    cfg = {"enc_width": 8, "dec_channels": 16, "dec_layers": 2, "batch": 32, "epochs": 3,
+           "finetune_epochs": 1, "window": 8, "em_iters": 5, "q_floor": 1e-2}  # fmt: skip
+    train, val = dots[0], dots[1]
+    alone, shared = AEKFEstimator(**cfg), AEKFEstimator(**cfg)
+    alone.fit(train, val, seed=3, device="cpu")
+    shared.cache_dir = tmp_path
+    shared.fit(train, val, seed=3, device="cpu")
+    a, b = alone.model.state_dict(), shared.model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    (ckpt,) = tmp_path.glob("ae-kf-*.pt")
+    cached, _ = load_with(AEKFTrainer, ckpt, "cpu")
+    c = cached.state_dict()
+    assert [k for k in a if not torch.equal(a[k], c[k])] == ["ssm_Q"]
+    want = kalman.with_q_floor(cached.lgssm(), 1e-2).Q
+    np.testing.assert_array_equal(shared.model.lgssm().Q, want)
+    assert AEKFEstimator().config(0).q_floor == 1e-4  # the default, since docs/ae_kf.md's rerun
+    from latentbench.methods.nfpf.config import NFPFConfig
+    from latentbench.methods.nfpf.pretrain import ae_config_of
+
+    assert ae_config_of(NFPFConfig()).q_floor == 0.0  # NFPF starts from the unfloored model

@@ -99,12 +99,15 @@ def test_config_from_dict_needs_exactly_the_fields() -> None:
         config_from_dict(_Cfg, [1, 2], source="m.pt")
 
 
-def test_a_backfilled_field_missing_from_an_older_checkpoint_takes_its_default() -> None:
+def test_a_backfilled_field_missing_from_an_older_checkpoint_takes_what_they_did() -> None:
+    """ae-kf's q_floor came after checkpoints without it, which floored nothing: they load
+    with 0, not with today's default (1e-4)."""
     from dataclasses import asdict
 
     from latentbench.methods.ae_kf.config import AEKFConfig
 
     old = {k: v for k, v in asdict(AEKFConfig(epochs=3)).items() if k != "q_floor"}
-    assert config_from_dict(AEKFConfig, old, source="m.pt") == AEKFConfig(epochs=3)
+    assert AEKFConfig().q_floor == 1e-4
+    assert config_from_dict(AEKFConfig, old, source="m.pt") == AEKFConfig(epochs=3, q_floor=0.0)
     with pytest.raises(UsageError, match="lacks lr"):
         config_from_dict(AEKFConfig, {k: v for k, v in old.items() if k != "lr"}, source="m.pt")

@@ -169,7 +169,8 @@ def config_from_dict(cls: type[C], data: Any, *, source: str | Path) -> C:
     default would silently build another architecture (and then fail on the tensor shapes with
     an obscure message), so a config written by another latentbench version is refused with a
     message that names the fields that differ; the one exception is a field declared with
-    `option(..., backfill=True)`, added later with the default every older checkpoint had.
+    `option(..., backfill=(value,))`, added later, which an older checkpoint lacks: it loads with
+    the value every older checkpoint had.
 
     Arguments:
         cls: a dataclass type such as `NFPFConfig`.
@@ -181,7 +182,11 @@ def config_from_dict(cls: type[C], data: Any, *, source: str | Path) -> C:
     if not isinstance(data, dict):
         raise UsageError(f"{source}: checkpoint config for {cls.__name__} is not a dict")
     names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
-    backfill = {f.name: f.default for f in fields(cls) if f.metadata.get("backfill")}  # type: ignore[arg-type]
+    backfill = {
+        f.name: f.metadata["backfill"][0]
+        for f in fields(cls)  # type: ignore[arg-type]
+        if f.metadata.get("backfill") is not None
+    }
     data = {**{k: v for k, v in backfill.items() if k not in data}, **data}
     missing, extra = sorted(names - data.keys()), sorted(set(data) - names)
     if missing or extra:

@@ -52,12 +52,12 @@ def option(
     choices: tuple[ParamValue, ...] | None = None,
     *,
     stage: str = "",
-    backfill: bool = False,
+    backfill: tuple[ParamValue] | None = None,
 ) -> Any:
     """A config field with its one default, one help text, (optionally) allowed values and the
     stage of training it belongs to. `backfill`: the field was added after checkpoints were
-    written and its default is exactly what they did, so a checkpoint without it loads with the
-    default (`checkpoint.config_from_dict`)."""
+    written, and `(value,)` is what every one of them did, so a checkpoint without the field
+    loads with that value (`checkpoint.config_from_dict`; it may differ from today's default)."""
     meta = {"help": help, "choices": choices, "stage": stage, "backfill": backfill}
     return dataclasses.field(default=default, metadata=meta)
 

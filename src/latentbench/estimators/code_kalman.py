@@ -59,15 +59,19 @@ class CodeKalmanEstimator(Estimator):
         self.device = torch.device(device)
         assert self.trainer_class is not None
         # val keeps its states: the per-epoch diagnostic probe
+        cfg = self.config(seed)
         if self.shares_training and self.cache_dir is not None:
-            self.model, _, _, self.reused_fit_s = train_shared(  # type: ignore[assignment]
-                self.trainer_class, train.without_states(), val, self.config(seed),
+            # the shared model is the unfloored one (NFPF's start); the floor is `finish`'s
+            # last step and changes Q only, so flooring here gives training alone's model
+            model, _, _, self.reused_fit_s = train_shared(
+                self.trainer_class, train.without_states(), val, cfg.unfloored(),
                 self.cache_dir, device=device,
             )  # fmt: skip
+            if cfg.q_floor > 0:
+                model.set_lgssm(kalman.with_q_floor(model.lgssm(), cfg.q_floor))
+            self.model = model
             return
-        trainer = train_with(
-            self.trainer_class, train.without_states(), val, self.config(seed), device=device
-        )
+        trainer = train_with(self.trainer_class, train.without_states(), val, cfg, device=device)
         self.model = trainer.model  # type: ignore[assignment]
 
     def load_checkpoint(self, path: Path, *, device: str) -> None:

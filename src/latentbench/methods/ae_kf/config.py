@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import ClassVar
 
 from latentbench.config import check_choices, option
@@ -47,10 +47,11 @@ class AEKFConfig:
         stage="model of the codes",
     )
     q_floor: float = option(
-        0.0,
-        "floor of the final model's process noise eigenvalues, after training (0: none; see docs)",
+        1e-4,
+        "floor of the final model's process noise eigenvalues, after training (0: none; "
+        "docs/ae_kf.md)",
         stage="model of the codes",
-        backfill=True,
+        backfill=(0.0,),
     )
     finetune_epochs: int = option(
         0,
@@ -59,6 +60,12 @@ class AEKFConfig:
     )
     window: int = option(16, "frames per window in joint fine-tuning", stage="autoencoder training")
     seed: int = option(0, "seed of the initialization and batch order")
+
+    def unfloored(self) -> AEKFConfig:
+        """These settings without the final floor on Q: the model they train before `finish`
+        floors it, which is the model a compare shares (NFPF's staged start uses it unfloored;
+        the floor changes only Q, `CodeKalmanEstimator.fit`)."""
+        return replace(self, q_floor=0.0)
 
     def validate(self) -> None:
         """Raise UsageError naming the first impossible setting."""

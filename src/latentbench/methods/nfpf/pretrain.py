@@ -68,7 +68,8 @@ STAGE_CHUNK = 500  # steps of a staged fit between two checkpoints
 
 def ae_config_of(cfg: NFPFConfig) -> AEKFConfig:
     """The autoencoder the staged recipe uses: `ae_checkpoint`'s, or ae-kf's defaults with
-    code_dim = latent_dim / 2, `ae_epochs`, `ae_finetune_epochs` and the seed."""
+    code_dim = latent_dim / 2, `ae_epochs`, `ae_finetune_epochs` and the seed, unfloored (its
+    dynamics start from the codes' model as EM fits it; the ae-kf row shares this model)."""
     if cfg.ae_checkpoint:
         path = Path(cfg.ae_checkpoint)
         ckpt = load_checkpoint(path, kind="ae-kf")
@@ -78,7 +79,7 @@ def ae_config_of(cfg: NFPFConfig) -> AEKFConfig:
         epochs=cfg.ae_epochs,
         finetune_epochs=cfg.ae_finetune_epochs,
         seed=cfg.seed,
-    )
+    ).unfloored()
 
 
 def _autoencoder(

@@ -30,6 +30,13 @@ class SindyAEConfig(AEKFConfig):
         "sparse model's filter off codes that are far more precise: docs/sindy_ae.md)",
         stage="sparse model of the codes",
     )
+    q_floor: float = option(
+        0.0,
+        "floor of the final model's process noise eigenvalues, after training (0: none; ae-kf's "
+        "1e-4 is unmeasured on the sparse model)",
+        stage="sparse model of the codes",
+        backfill=(0.0,),
+    )
     dt: float = option(
         0.02,
         "seconds between frames (Xi is in code units per second squared)",
