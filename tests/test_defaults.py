@@ -148,9 +148,13 @@ def check_table(text: str, summary: pd.DataFrame, width: int) -> list[str]:
 
 def test_compare_table_at_80_columns_prints_whole_numbers(tmp_path: Path) -> None:
     """Through the CLI, as `make demo` prints to a log: COLUMNS=80."""
+    from latentbench.results import aggregate
+
     res = bare(tmp_path, "report", str(PUBLISHED / "standard" / "runs.csv"), "--out", "rep")
     assert res.returncode == 0, res.stderr
-    summary = pd.read_csv(tmp_path / "rep" / "summary.csv")
+    # the means at full precision, as the table rounds them (summary.csv keeps 6 digits, and
+    # 1045.25 from it rounds to 1045.2 where the mean 1045.2533 prints 1045.3)
+    summary = aggregate(pd.read_csv(PUBLISHED / "standard" / "runs.csv"))
     assert all(len(line) <= 80 for line in table_lines(res.stdout)), res.stdout
     header = check_table(res.stdout, summary, 80)
     left = [h for h in ("bits/dim", "pred k10", "ESS") if h not in header]
