@@ -1,7 +1,7 @@
 """The C heap setting's speed-up: autoencoder training steps and distractor frames, both heaps.
 
 Run: `.venv/bin/python bench/heap.py [--data data/quick.h5] [--rounds 2] [--steps 30]`.
-`torch_settings.keep_freed_memory()` changes a process-wide malloc setting that cannot be put
+`heap.keep_freed_memory()` changes a process-wide malloc setting that cannot be put
 back within a process (glibc adapts its own thresholds as blocks are freed, so the second half
 of a process is not the first's baseline). So each measurement runs in a child process of its
 own, with glibc's default heap or the kept one, alternated over `--rounds` rounds in one run of
@@ -28,7 +28,7 @@ def child(heap: str, data: Path, steps: int) -> dict[str, float]:
     import numpy as np
     import torch
 
-    from latentbench.torch_settings import keep_freed_memory
+    from latentbench.heap import keep_freed_memory
 
     if heap == "kept":
         keep_freed_memory()

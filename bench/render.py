@@ -29,7 +29,7 @@ import torch  # noqa: E402
 
 from latentbench import render as R  # noqa: E402
 from latentbench.envs.cartpole import make_env  # noqa: E402
-from latentbench.torch_settings import keep_freed_memory  # noqa: E402
+from latentbench.heap import keep_freed_memory  # noqa: E402
 
 
 def plausible_states(n: int, seed: int) -> np.ndarray:

@@ -9,7 +9,7 @@ stages 5 and 6), and NFPF's particle-filter bound (the optional PF epochs). The 
 step (forward and backward) are counted by torch's FlopCounterMode (matmuls and
 convolutions), and the core's peak is a large float32 matmul timed in the same process, so
 the distance to the physical limit is on the page. The first `--warmup` steps are not timed.
-The C heap is set as the CLI sets it (`torch_settings.keep_freed_memory`).
+The C heap is set as the CLI sets it (`heap.keep_freed_memory`).
 """
 
 from __future__ import annotations
@@ -26,9 +26,10 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from latentbench.config import config_from_params
 from latentbench.data import load_dataset
+from latentbench.heap import keep_freed_memory
 from latentbench.presets import get_preset
 from latentbench.registry import get_class
-from latentbench.torch_settings import flush_denormal, keep_freed_memory
+from latentbench.torch_settings import flush_denormal
 from latentbench.training import Generators, Trainer
 
 

@@ -171,6 +171,18 @@ def test_parser_errors_are_one_line_with_status_2(args: list[str], needle: str) 
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr
 
 
+def test_the_command_line_is_built_without_torch() -> None:
+    """Help and parser errors answer without importing torch (about 3 s of the CLI's start):
+    the app with its train commands (built at import) and the heap setting are torch-free."""
+    code = (
+        "import sys; import latentbench.cli; from latentbench.heap import keep_freed_memory; "
+        "keep_freed_memory(); print('torch' in sys.modules)"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip() == "False"
+
+
 def test_debug_flag_is_accepted_after_the_command(tmp_path: Path) -> None:
     res = run("info", str(tmp_path / "missing.h5"), "--debug")
     assert res.returncode == 1 and "DatasetError" in res.stderr and "Traceback" in res.stderr

@@ -48,16 +48,3 @@ def test_seeded_gives_the_same_draws_and_leaves_the_global_stream_alone() -> Non
         b = torch.rand(2)
     assert torch.equal(a, b)
     assert torch.equal(torch.rand(3), expected_next)
-
-
-def test_keep_freed_memory_takes_on_glibc_and_can_be_called_again() -> None:
-    """The CLI and every run's worker call it; a second call (a worker's next run) is fine."""
-    import platform
-
-    from latentbench.torch_settings import keep_freed_memory, release_freed_memory
-
-    took = keep_freed_memory()
-    assert keep_freed_memory() == took
-    release_freed_memory()  # what the harness calls before each run
-    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
-        assert took

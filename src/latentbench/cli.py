@@ -873,7 +873,7 @@ def main() -> None:
 
     from typer import Abort, Exit
 
-    from latentbench.torch_settings import keep_freed_memory
+    from latentbench.heap import keep_freed_memory
 
     keep_freed_memory()  # process-wide, before any tensor: see its docstring
     warnings.formatwarning = _warning_line  # type: ignore[assignment]

@@ -24,11 +24,13 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from latentbench.config import ParamSpec, ParamValue
 from latentbench.errors import UsageError
-from latentbench.estimators.base import Estimator
+
+if TYPE_CHECKING:  # the base imports torch; the command line is built without it
+    from latentbench.estimators.base import Estimator
 
 __all__ = [
     "ENTRY_POINT_GROUP",
@@ -130,6 +132,8 @@ def record(name: str) -> MethodRecord:
 
 def get_class(name: str) -> type[Estimator]:
     """The estimator class registered as `name` (UsageError listing known names)."""
+    from latentbench.estimators.base import Estimator
+
     path = record(name).estimator
     try:
         cls = _import_path(path)

@@ -31,15 +31,11 @@ from latentbench.config import ParamValue
 from latentbench.datatypes import FilterOutput, Observations
 from latentbench.errors import LatentbenchError, UsageError
 from latentbench.estimators.base import Estimator
+from latentbench.heap import keep_freed_memory, release_freed_memory
 from latentbench.io import atomic_path, atomic_write_text
 from latentbench.model_cache import take_waited_s
 from latentbench.registry import MethodSpec, format_value, get_class
-from latentbench.torch_settings import (
-    flush_denormal,
-    isolated,
-    keep_freed_memory,
-    release_freed_memory,
-)
+from latentbench.torch_settings import flush_denormal, isolated
 
 __all__ = [
     "RunSpec",
