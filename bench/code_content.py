@@ -1,0 +1,95 @@
+"""What a trained autoencoder's codes hold, before any filter: probes of the codes themselves.
+
+Run: `.venv/bin/python bench/code_content.py CHECKPOINT DATASET [--figure out.png]` with an
+ae-kf checkpoint (`latentbench train ae-kf`, or a compare's `cache/ae-kf-*.pt`). Encodes every
+frame of the train and test splits (`encode_split`, no Kalman filter), fits the affine probe
+(`metrics.fit_probe`) and the cubic one (`nonlinear_probe.fit_nonlinear_probe`, one group per
+episode) on the train frames' codes and prints their test R^2 for the position targets: x, and
+cos / sin / abs(sin) of the angle (abs(sin) says whether a code sees how far the pole leans
+but not to which side). `--figure` draws eight test frames at angles from -2.5 to 3.1 rad
+above the decoder's image of their codes. docs/ae_kf.md holds the numbers (swing-up).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from latentbench.data import load_dataset
+from latentbench.methods.ae_kf.model import encode_split
+from latentbench.metrics import fit_probe, r2_per_dim
+from latentbench.nonlinear_probe import fit_nonlinear_probe
+from latentbench.registry import get_class
+from latentbench.training import load_with
+
+NAMES = ("x", "cos", "sin", "abs_sin")
+ANGLES = (-2.5, -1.6, -0.8, 0.0, 0.8, 1.6, 2.5, 3.1)
+
+
+def _targets(states: np.ndarray) -> np.ndarray:
+    """(n, 4) states -> (n, 4) x, cos theta, sin theta, |sin theta|."""
+    th = states[:, 2]
+    return np.stack([states[:, 0], np.cos(th), np.sin(th), np.abs(np.sin(th))], 1)
+
+
+def _codes(model: torch.nn.Module, split) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Codes (n, p), targets (n, 4) and episode index (n,) of a split's frames."""
+    codes = encode_split(model, split)
+    groups = np.concatenate([np.full(len(c), i) for i, c in enumerate(codes)])
+    return np.concatenate(codes), _targets(split.states.numpy().astype(np.float64)), groups
+
+
+def _figure(model: torch.nn.Module, split, path: Path) -> None:
+    """Eight test frames (top) and the decoder's image of their codes (bottom)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    st = split.states.numpy()
+    th = np.arctan2(np.sin(st[:, 2]), np.cos(st[:, 2]))
+    picks = [int(np.argmin(np.abs(th - a) + 5 * np.abs(st[:, 0]))) for a in ANGLES]
+    frames = split.images[picks].float() / 255.0  # (8, C, H, W)
+    with torch.no_grad():
+        codes = model.encode(frames[:, None])[:, 0]
+        drawn = model.decode(codes) * model.pix_scale + model.pix_mean
+    fig, ax = plt.subplots(2, len(picks), figsize=(1.6 * len(picks), 3.6))
+    for j, i in enumerate(picks):
+        ax[0, j].imshow(frames[j, 0], cmap="gray", vmin=0, vmax=1)
+        ax[0, j].set_title(f"theta {th[i]:.2f}", fontsize=8)
+        ax[1, j].imshow(drawn[j, 0].clamp(0, 1), cmap="gray", vmin=0, vmax=1)
+        for a in ax[:, j]:
+            a.axis("off")
+    ax[1, 0].set_title("decoded code", fontsize=8, loc="left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--figure", type=Path, default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    ds = load_dataset(args.dataset)
+    model, _ = load_with(get_class("ae-kf").trainer_class, args.checkpoint)
+    z_tr, y_tr, g_tr = _codes(model, ds.split("train"))
+    z_te, y_te, _ = _codes(model, ds.split("test"))
+    affine = r2_per_dim(fit_probe(z_tr, y_tr).apply(z_te), y_te)
+    cubic = r2_per_dim(fit_nonlinear_probe(z_tr, y_tr, g_tr).apply(z_te), y_te)
+    print(f"{args.checkpoint.name}: code_dim {z_tr.shape[1]}, test R^2 of the codes")
+    for name, probe in (("affine", affine), ("cubic", cubic)):
+        print(
+            f"  {name:6s} " + "  ".join(f"{n} {v:.3f}" for n, v in zip(NAMES, probe, strict=True))
+        )
+    if args.figure is not None:
+        _figure(model, ds.split("test"), args.figure)
+        print(f"wrote {args.figure}")
+
+
+if __name__ == "__main__":
+    main()
