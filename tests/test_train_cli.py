@@ -31,13 +31,11 @@ TINY = {
 }
 
 
-@pytest.mark.parametrize("method", sorted(TINY))
-def test_train_writes_a_loadable_checkpoint(
-    method: str, tiny_dataset: Path, tmp_path: Path
-) -> None:
-    out = tmp_path / f"{method}.pt"
+def _train_and_check(method: str, data: Path, out: Path) -> None:
+    """Train `method` with its tiny budget: the checkpoint is written, loadable, tied to the
+    dataset, and a second run without --resume refuses to overwrite it."""
     res = subprocess.run(
-        [*CLI, method, "--data", str(tiny_dataset), "--out", str(out), *TINY[method]],
+        [*CLI, method, "--data", str(data), "--out", str(out), *TINY[method]],
         capture_output=True,
         text=True,
         timeout=600,
@@ -52,14 +50,22 @@ def test_train_writes_a_loadable_checkpoint(
     ckpt = load_checkpoint(out)
     from latentbench.data import load_dataset
 
-    assert ckpt.dataset_checksum == load_dataset(tiny_dataset).checksum
+    assert ckpt.dataset_checksum == load_dataset(data).checksum
     again = subprocess.run(
-        [*CLI, method, "--data", str(tiny_dataset), "--out", str(out)],
+        [*CLI, method, "--data", str(data), "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=120,
     )
     assert again.returncode == 2 and "pass --resume" in again.stderr
+
+
+# nfpf's run is the first step of test_cnfpf_starts_from_an_nfpf_checkpoint
+@pytest.mark.parametrize("method", sorted(set(TINY) - {"nfpf"}))
+def test_train_writes_a_loadable_checkpoint(
+    method: str, tiny_dataset: Path, tmp_path: Path
+) -> None:
+    _train_and_check(method, tiny_dataset, tmp_path / f"{method}.pt")
 
 
 def test_train_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
@@ -90,13 +96,11 @@ def test_train_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
 
 
 def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path) -> None:
-    """--init-checkpoint replaces NFPF pre-training: no side checkpoint, the same NFPF weights."""
+    """`train nfpf` writes a loadable checkpoint; `train cnfpf --init-checkpoint` then replaces
+    NFPF pre-training: no side checkpoint, the same NFPF weights."""
     init, out = tmp_path / "nfpf.pt", tmp_path / "cnfpf.pt"
     data = ["--data", str(tiny_dataset)]
-    res = subprocess.run(
-        [*CLI, "nfpf", *data, "--out", str(init), *TINY["nfpf"]], capture_output=True, text=True
-    )
-    assert res.returncode == 0, res.stderr[-2000:]
+    _train_and_check("nfpf", tiny_dataset, init)
     missing = subprocess.run(
         [*CLI, "cnfpf", *data, "--out", str(out), "--init-checkpoint", str(tmp_path / "no.pt")],
         capture_output=True,
