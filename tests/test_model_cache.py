@@ -121,17 +121,19 @@ def _compare(data: Path, preset, methods: str, out: Path) -> pd.DataFrame:
 
 
 @pytest.mark.slow
-def test_cnfpf_reuses_the_nfpf_row_without_changing_a_number(
+def test_the_chain_ae_kf_nfpf_cnfpf_trains_each_model_once_without_changing_a_number(
     tiny_dataset: Path, tmp_path: Path
 ) -> None:
-    """In a compare, CNFPF's pre-training is the nfpf row of its replicate (same run seed, same
-    config): it is trained once, and CNFPF's row is the one it gets alone, its fit_s the full
-    cost (the NFPF pre-training's seconds included)."""
+    """NFPF's staged start is ae-kf's autoencoder with ae-kf's settings, and CNFPF's
+    pre-training is NFPF's model: in one compare each is trained once, by the row that owns it
+    (same run seed along the chain). Every row is the one it gets alone, and each fit_s is the
+    row's full cost (the reused models' seconds included)."""
     from latentbench.presets import PRESETS
 
     quick = PRESETS["quick"]
-    tiny = {"ae_epochs": 1, "base_steps": 20, "flow_steps": 10}  # NFPF's stages, tiny
+    tiny = {"ae_epochs": 2, "ae_finetune_epochs": 1, "base_steps": 20, "flow_steps": 10}
     params = {
+        "ae-kf": {"epochs": 2, "finetune_epochs": 1},
         "nfpf": {"particles": 16, **tiny},
         "cnfpf": {
             "particles": 64, **{f"nfpf.{k}": v for k, v in tiny.items()}, "epochs": 1,
@@ -143,52 +145,25 @@ def test_cnfpf_reuses_the_nfpf_row_without_changing_a_number(
     def compare(methods: str, out: Path) -> pd.DataFrame:
         return _compare(tiny_dataset, preset, methods, out)
 
-    both, alone = compare("nfpf,cnfpf", tmp_path / "both"), compare("cnfpf", tmp_path / "alone")
-    assert (both["status"] == "ok").all() and (alone["status"] == "ok").all(), both["reason"]
-    assert both.loc["nfpf", "run_seed"] == both.loc["cnfpf", "run_seed"]
-    records = sorted((tmp_path / "both" / "cache").glob("nfpf-*.json"))
-    assert len(records) == 1  # trained once, by the nfpf row
-    nfpf_s = json.loads(records[0].read_text())["fit_s"]
-    assert both.loc["cnfpf", "cnfpf_nfpf_fit_s"] == pytest.approx(nfpf_s, abs=1e-3)  # CSV: 3 digits
-    assert both.loc["cnfpf", "fit_s"] > nfpf_s
-    metrics = ["r2_x", "r2_x_dot", "r2_theta", "r2_theta_dot", "bpd", "state_nll", "cnfpf_val_bpd"]
-    pd.testing.assert_series_equal(both.loc["cnfpf", metrics], alone.loc["cnfpf", metrics])
-
-
-@pytest.mark.slow
-def test_nfpf_shares_its_autoencoder_with_the_ae_kf_row_without_changing_a_number(
-    tiny_dataset: Path, tmp_path: Path
-) -> None:
-    """NFPF's staged start is ae-kf's autoencoder with ae-kf's settings: in a compare the ae-kf
-    row's model, trained once. Both rows are the ones they get alone, and NFPF's fit_s is its
-    full cost (the autoencoder's seconds included)."""
-    from latentbench.presets import PRESETS
-
-    quick = PRESETS["quick"]
-    params = {
-        "ae-kf": {"epochs": 2, "finetune_epochs": 1},
-        "nfpf": {
-            "particles": 16, "ae_epochs": 2, "ae_finetune_epochs": 1, "base_steps": 20,
-            "flow_steps": 10,
-        },
-    }  # fmt: skip
-    preset = replace(quick, compare=replace(quick.compare, method_params=params))
-
-    def compare(methods: str, out: Path) -> pd.DataFrame:
-        return _compare(tiny_dataset, preset, methods, out)
-
-    both = compare("ae-kf,nfpf", tmp_path / "both")
-    alone = {m: compare(m, tmp_path / m) for m in ("ae-kf", "nfpf")}
+    both = compare("ae-kf,nfpf,cnfpf", tmp_path / "both")
+    alone = {m: compare(m, tmp_path / m) for m in ("ae-kf", "nfpf", "cnfpf")}
     assert (both["status"] == "ok").all(), both["reason"]
-    records = sorted((tmp_path / "both" / "cache").glob("ae-kf-*.json"))
-    assert len(records) == 1  # trained once
-    ae_s = json.loads(records[0].read_text())["fit_s"]
-    assert both.loc["nfpf", "fit_s"] > ae_s
+    assert both.loc["nfpf", "run_seed"] == both.loc["cnfpf", "run_seed"]
+    cache = tmp_path / "both" / "cache"
+    ae_records, nfpf_records = sorted(cache.glob("ae-kf-*.json")), sorted(cache.glob("nfpf-*.json"))
+    assert len(ae_records) == 1 and len(nfpf_records) == 1  # each trained once
+    ae_s = json.loads(ae_records[0].read_text())["fit_s"]
+    nfpf_s = json.loads(nfpf_records[0].read_text())["fit_s"]
     # ae-kf's row ran first (the grid's order) and trained it; NFPF's row loaded it
     assert both.loc["ae-kf", "fit_reused_s"] == 0.0
-    assert both.loc["nfpf", "fit_reused_s"] == pytest.approx(ae_s, abs=1e-3)
+    assert both.loc["nfpf", "fit_reused_s"] == pytest.approx(ae_s, rel=1e-5, abs=1e-3)
+    assert both.loc["nfpf", "fit_s"] > ae_s
+    # runs.csv keeps 6 significant digits (%.6g): 1e-3 s holds below 1000 s, 1e-5 relative beyond
+    assert both.loc["cnfpf", "cnfpf_nfpf_fit_s"] == pytest.approx(nfpf_s, rel=1e-5, abs=1e-3)
+    assert both.loc["cnfpf", "fit_s"] > nfpf_s
     metrics = ["r2_x", "r2_x_dot", "r2_theta", "r2_theta_dot", "state_nll", "coverage90"]
+    extra = {"ae-kf": [], "nfpf": ["bpd"], "cnfpf": ["bpd", "cnfpf_val_bpd"]}
     for m, row in alone.items():
         assert row.loc[m, "status"] == "ok", row.loc[m, "reason"]
-        pd.testing.assert_series_equal(both.loc[m, metrics], row.loc[m, metrics])
-    assert both.loc["nfpf", "bpd"] == alone["nfpf"].loc["nfpf", "bpd"]
+        cols = metrics + extra[m]
+        pd.testing.assert_series_equal(both.loc[m, cols], row.loc[m, cols])
