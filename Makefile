@@ -27,7 +27,8 @@ demo: install
 	$(VENV)/bin/latentbench info data/quick.h5
 	$(VENV)/bin/latentbench compare --methods all --jobs 2 --force
 
-# two pytest-xdist workers, one torch thread each (tests/conftest.py): the two cores, ~6 min
+# two pytest-xdist workers, one torch thread each (tests/conftest.py): the two cores, about
+# 11 min on the 2-core development machine (2026-12-22)
 test: install
 	$(VENV)/bin/pytest -n 2
 
