@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from latentbench.circular import COS, SIN, circular_targets, wrap_angle
 from latentbench.data import load_dataset
 from latentbench.methods.ae_kf.model import encode_split
 from latentbench.metrics import fit_probe, r2_per_dim
@@ -31,15 +32,15 @@ ANGLES = (-2.5, -1.6, -0.8, 0.0, 0.8, 1.6, 2.5, 3.1)
 
 def _targets(states: np.ndarray) -> np.ndarray:
     """(n, 4) states -> (n, 4) x, cos theta, sin theta, |sin theta|."""
-    th = states[:, 2]
-    return np.stack([states[:, 0], np.cos(th), np.sin(th), np.abs(np.sin(th))], 1)
+    c = circular_targets(states)
+    return np.stack([c[:, 0], c[:, COS], c[:, SIN], np.abs(c[:, SIN])], 1)
 
 
 def _codes(model: torch.nn.Module, split) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Codes (n, p), targets (n, 4) and episode index (n,) of a split's frames."""
     codes = encode_split(model, split)
     groups = np.concatenate([np.full(len(c), i) for i, c in enumerate(codes)])
-    return np.concatenate(codes), _targets(split.states.numpy().astype(np.float64)), groups
+    return np.concatenate(codes), _targets(split.states.numpy()), groups
 
 
 def _figure(model: torch.nn.Module, split, path: Path) -> None:
@@ -50,7 +51,7 @@ def _figure(model: torch.nn.Module, split, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     st = split.states.numpy()
-    th = np.arctan2(np.sin(st[:, 2]), np.cos(st[:, 2]))
+    th = wrap_angle(st[:, 2])
     picks = [int(np.argmin(np.abs(th - a) + 5 * np.abs(st[:, 0]))) for a in ANGLES]
     frames = split.images[picks].float() / 255.0  # (8, C, H, W)
     with torch.no_grad():
