@@ -187,6 +187,40 @@ def test_kill_then_resume_equals_uninterrupted(tmp_path, tiny_dataset, test_esti
     )
 
 
+def test_sigterm_stops_the_worker_processes(tmp_path, tiny_dataset, test_estimators):
+    """`kill` (a scheduler's time limit) on a compare with --jobs 2: exit status 130 with the
+    interrupt's line, and no loky worker left training without its parent."""
+    import psutil
+
+    cli = [sys.executable, "-m", "latentbench", "compare", "--data", str(tiny_dataset)]
+    cli += ["--methods", "slowcentroid[sleep=60]", "--seeds", "0,1", "--jobs", "2", "--quiet"]
+    proc = subprocess.Popen(
+        [*cli, "--out", str(tmp_path / "r")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    parent = psutil.Process(proc.pid)
+    deadline = time.time() + 120
+    workers: list[psutil.Process] = []
+    while time.time() < deadline and len(workers) < 2:
+        kids = parent.children(recursive=True)
+        workers = [p for p in kids if "popen_loky_posix" in " ".join(p.cmdline())]
+        time.sleep(0.2)
+    try:
+        assert len(workers) == 2, "the two loky workers never started"
+        proc.send_signal(signal.SIGTERM)
+        _, alive = psutil.wait_procs(workers, timeout=30)
+        assert alive == [], [p.pid for p in alive]
+        _, err = proc.communicate(timeout=60)  # the workers held stderr open
+        assert proc.returncode == 130, err
+        assert "interrupted: finished runs are stored" in err and "Traceback" not in err
+    finally:
+        for p in [parent, *workers]:
+            if p.is_running():
+                p.kill()
+
+
 def test_cli_exit_status_when_runs_fail(tmp_path, tiny_dataset, test_estimators):
     res = subprocess.run(
         [

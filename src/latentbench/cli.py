@@ -1,7 +1,7 @@
 """The `latentbench` command line: a thin Typer layer over the library.
 
 Errors become one line on stderr and an exit status (2 bad usage or input, 1 a failure during
-work, 130 interrupted); tracebacks only with --debug.
+work, 130 interrupted by Ctrl-C or SIGTERM); tracebacks only with --debug.
 """
 
 from __future__ import annotations
@@ -862,6 +862,12 @@ def _warning_line(message: Warning | str, category: type[Warning], *_: Any, **__
     return f"warning: {' '.join(str(message).split())}\n"
 
 
+def _terminate_as_interrupt(signum: int, frame: Any) -> None:
+    """SIGTERM (`kill`, a scheduler's time limit) unwinds as Ctrl-C does, so a compare stops
+    its worker processes (`backends`) instead of leaving them training without a parent."""
+    raise KeyboardInterrupt
+
+
 def _interrupted() -> None:
     _error_line("interrupted: finished runs are stored; rerun compare with --resume to continue")
     sys.exit(130)
@@ -869,6 +875,7 @@ def _interrupted() -> None:
 
 def main() -> None:
     """Console-script entry point: run the app and map errors to exit statuses."""
+    import signal
     import warnings
 
     from typer import Abort, Exit
@@ -876,6 +883,7 @@ def main() -> None:
     from latentbench.heap import keep_freed_memory
 
     keep_freed_memory()  # process-wide, before any tensor: see its docstring
+    signal.signal(signal.SIGTERM, _terminate_as_interrupt)
     warnings.formatwarning = _warning_line  # type: ignore[assignment]
     click_exception = _click_exception_type()
     args = [a for a in sys.argv[1:] if a != "--debug"]  # --debug works before or after the command
