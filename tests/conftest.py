@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,40 @@ def synthetic_arrays(n_episodes: int = 4, length: int = 12, size: int = 8) -> di
 
 
 SUPPORT = Path(__file__).resolve().parent / "support"
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    """`latentbench ARGS` through the console script's own `main`, in this process: its exit
+    status and both streams, as `subprocess.run` returns them, without a fresh interpreter and
+    torch import per call (about 4 s each on the 2-core machine). For commands that stop early
+    (bad input, parser errors); a test of the process itself (tracebacks under --debug, what
+    starts without torch, signals, the terminal's width) runs the real `python -m latentbench`.
+    """
+    import contextlib
+    import io
+    import signal
+    import sys
+    import warnings
+
+    from latentbench.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    argv, formatwarning, environ = sys.argv, warnings.formatwarning, dict(os.environ)
+    sigterm = signal.getsignal(signal.SIGTERM)
+    sys.argv = ["latentbench", *args]
+    code: int = 0
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                main()
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
+    finally:
+        sys.argv, warnings.formatwarning = argv, formatwarning
+        signal.signal(signal.SIGTERM, sigterm)
+        os.environ.clear()
+        os.environ.update(environ)
+    return subprocess.CompletedProcess(["latentbench", *args], code, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture(scope="session")

@@ -9,12 +9,16 @@ from pathlib import Path
 
 import pytest
 
+from conftest import run_cli
+
 CLI = [sys.executable, "-m", "latentbench"]
 
 
 def run(
     *args: str, timeout: int = 120, env_extra: dict[str, str] | None = None
 ) -> subprocess.CompletedProcess[str]:
+    """The real `python -m latentbench ARGS` (a test of the process or of the terminal width;
+    `run_cli` for the rest)."""
     env = {**os.environ, **(env_extra or {})}
     return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, env=env)
 
@@ -43,7 +47,7 @@ def assert_usage_error(res: subprocess.CompletedProcess[str], needle: str) -> No
 )
 def test_collect_bad_options(tmp_path: Path, args: list[str], needle: str) -> None:
     out = tmp_path / "d.h5"
-    res = run("collect", "--out", str(out), "--episodes", "3", "--max-steps", "5", *args)
+    res = run_cli("collect", "--out", str(out), "--episodes", "3", "--max-steps", "5", *args)
     assert_usage_error(res, needle)
     assert list(tmp_path.iterdir()) == []
 
@@ -51,20 +55,20 @@ def test_collect_bad_options(tmp_path: Path, args: list[str], needle: str) -> No
 def test_collect_refuses_to_overwrite(tmp_path: Path) -> None:
     out = tmp_path / "d.h5"
     out.write_text("precious")
-    res = run("collect", "--out", str(out), "--episodes", "3", "--max-steps", "5")
+    res = run_cli("collect", "--out", str(out), "--episodes", "3", "--max-steps", "5")
     assert_usage_error(res, "exists")
     assert out.read_text() == "precious"
 
 
 def test_info_on_bad_files(tmp_path: Path) -> None:
-    assert_usage_error(run("info", str(tmp_path / "missing.h5")), "no such dataset file")
+    assert_usage_error(run_cli("info", str(tmp_path / "missing.h5")), "no such dataset file")
     junk = tmp_path / "junk.h5"
     junk.write_bytes(b"\x00" * 100)
-    assert_usage_error(run("info", str(junk)), "not a readable HDF5")
+    assert_usage_error(run_cli("info", str(junk)), "not a readable HDF5")
 
 
 def test_info_reports(tiny_dataset: Path) -> None:
-    res = run("info", str(tiny_dataset))
+    res = run_cli("info", str(tiny_dataset))
     assert res.returncode == 0, res.stderr
     for word in ("checksum OK", "train", "theta_dot", "image px per std", "episode length"):
         assert word in res.stdout
@@ -73,19 +77,19 @@ def test_info_reports(tiny_dataset: Path) -> None:
 def test_compare_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
     out = str(tmp_path / "r")
     assert_usage_error(
-        run("compare", "--data", str(tiny_dataset), "--methods", "nope", "--out", out),
+        run_cli("compare", "--data", str(tiny_dataset), "--methods", "nope", "--out", out),
         "unknown method",
     )
     assert_usage_error(
-        run("compare", "--data", str(tiny_dataset), "--methods", "pca[zz=1]", "--out", out),
+        run_cli("compare", "--data", str(tiny_dataset), "--methods", "pca[zz=1]", "--out", out),
         "known parameters",
     )
     assert_usage_error(
-        run("compare", "--data", str(tmp_path / "x.h5"), "--methods", "pca", "--out", out),
+        run_cli("compare", "--data", str(tmp_path / "x.h5"), "--methods", "pca", "--out", out),
         "no such dataset file",
     )
     assert_usage_error(
-        run(
+        run_cli(
             "compare",
             "--data",
             str(tiny_dataset),
@@ -99,14 +103,14 @@ def test_compare_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
         "--seeds",
     )
     assert_usage_error(
-        run(
+        run_cli(
             "compare", "--data", str(tiny_dataset), "--methods", "pca", "--jobs", "0", "--out", out
         ),
         "--jobs",
     )
-    assert_usage_error(run("report", str(tmp_path / "none.csv")), "no such results file")
+    assert_usage_error(run_cli("report", str(tmp_path / "none.csv")), "no such results file")
     assert_usage_error(
-        run(
+        run_cli(
             "compare",
             "--data",
             str(tiny_dataset),
@@ -120,7 +124,7 @@ def test_compare_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
         "no such method in the grid",
     )
     assert_usage_error(
-        run(
+        run_cli(
             "compare",
             "--data",
             str(tiny_dataset),
@@ -152,7 +156,7 @@ def test_list_method_shows_its_parameters_by_stage() -> None:
         assert word in res.stdout
     cn = run("list", "cnfpf", env_extra={"COLUMNS": "120"})
     assert "nfpf.flow_steps" in cn.stdout and "preset quick sets" in cn.stdout
-    bad = run("list", "nosuch")
+    bad = run_cli("list", "nosuch")
     assert bad.returncode == 2 and "unknown method" in bad.stderr
 
 
@@ -166,7 +170,7 @@ def test_list_method_shows_its_parameters_by_stage() -> None:
     ],
 )
 def test_parser_errors_are_one_line_with_status_2(args: list[str], needle: str) -> None:
-    res = run(*args)
+    res = run_cli(*args)
     assert_usage_error(res, needle)
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr
 

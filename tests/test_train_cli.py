@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import run_cli
 from latentbench.checkpoint import load_checkpoint
 
 CLI = [sys.executable, "-m", "latentbench", "train"]
@@ -51,12 +52,7 @@ def _train_and_check(method: str, data: Path, out: Path) -> None:
     from latentbench.data import load_dataset
 
     assert ckpt.dataset_checksum == load_dataset(data).checksum
-    again = subprocess.run(
-        [*CLI, method, "--data", str(data), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    again = run_cli("train", method, "--data", str(data), "--out", str(out))
     assert again.returncode == 2 and "pass --resume" in again.stderr
 
 
@@ -69,29 +65,13 @@ def test_train_writes_a_loadable_checkpoint(
 
 
 def test_train_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
-    res = subprocess.run(
-        [*CLI, "nfpf", "--data", str(tmp_path / "none.h5"), "--out", str(tmp_path / "m.pt")],
-        capture_output=True,
-        text=True,
-        timeout=120,
+    res = run_cli(
+        "train", "nfpf", "--data", str(tmp_path / "none.h5"), "--out", str(tmp_path / "m.pt")
     )
     assert res.returncode == 2 and "no such dataset file" in res.stderr
     assert "Traceback" not in res.stderr
-    res = subprocess.run(
-        [
-            *CLI,
-            "nfpf",
-            "--data",
-            str(tiny_dataset),
-            "--out",
-            str(tmp_path / "m.pt"),
-            "--device",
-            "tpu",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    out = str(tmp_path / "m.pt")
+    res = run_cli("train", "nfpf", "--data", str(tiny_dataset), "--out", out, "--device", "tpu")
     assert res.returncode == 2 and "--device" in res.stderr
 
 
@@ -101,10 +81,8 @@ def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path
     init, out = tmp_path / "nfpf.pt", tmp_path / "cnfpf.pt"
     data = ["--data", str(tiny_dataset)]
     _train_and_check("nfpf", tiny_dataset, init)
-    missing = subprocess.run(
-        [*CLI, "cnfpf", *data, "--out", str(out), "--init-checkpoint", str(tmp_path / "no.pt")],
-        capture_output=True,
-        text=True,
+    missing = run_cli(
+        "train", "cnfpf", *data, "--out", str(out), "--init-checkpoint", str(tmp_path / "no.pt")
     )
     assert missing.returncode == 2 and "no such checkpoint file" in missing.stderr
     args = ["--out", str(out), "--init-checkpoint", str(init), "--epochs", "1"]
@@ -142,9 +120,7 @@ def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path
     assert res.returncode == 0, res.stderr[-2000:]
     for name in ("runs.csv", "log_evidence.csv", "summary.csv", "summary.md", "particles.png"):
         assert (sweep / name).is_file(), name
-    again = subprocess.run(
-        [sys.executable, "-m", "latentbench", "particles", *args], capture_output=True, text=True
-    )
+    again = run_cli("particles", *args)
     assert again.returncode == 2 and "--force" in again.stderr and "Traceback" not in again.stderr
     from latentbench.studies.particles import SweepSettings, run_sweep
 
