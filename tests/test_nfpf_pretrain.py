@@ -11,7 +11,7 @@ import torch
 
 from conftest import dot_split, with_gaps
 from latentbench import kalman
-from latentbench.datatypes import Observations
+from latentbench.datatypes import Observations, SplitData
 from latentbench.dequant import dequantize
 from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
@@ -425,3 +425,69 @@ def test_training_never_reads_a_missing_frame(dots, ae_path) -> None:
     ]
     a, b = (m.state_dict() for m in models)
     assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])]
+
+
+def _pendulum_split(
+    n_ep: int = 6, steps: int = 120, dt: float = 0.05
+) -> tuple[SplitData, torch.Tensor]:
+    """A swinging pendulum driven by +-1 (p' = p + dt v, v' = v - dt (9.8 sin p - u)) beside a
+    damped linear pair: SplitData with blank 16x16 frames, and its states (F, 4) float32 in
+    the order (p, v, a, b)."""
+    rng = np.random.default_rng(0)
+    states, us = [], []
+    for _ in range(n_ep):
+        p, v, a, b = rng.uniform(-2.5, 2.5), rng.normal(), rng.normal(), rng.normal()
+        for t in range(steps):
+            u = rng.choice([-1.0, 1.0]) if t < steps - 1 else 0.0
+            states.append([p, v, a, b])
+            us.append(u)
+            p, v = p + dt * v, v - dt * (9.8 * math.sin(p) - u)
+            a, b = 0.95 * a + 0.1 * b, 0.95 * b - 0.1 * a
+    split = SplitData(
+        torch.zeros(len(states), 1, 16, 16, dtype=torch.uint8),
+        torch.tensor(us, dtype=torch.float32)[:, None],
+        torch.full((n_ep,), steps),
+    )
+    return split, torch.tensor(states, dtype=torch.float32)
+
+
+def test_the_state_network_fits_the_steps_a_linear_model_cannot() -> None:
+    """Stage 5 of `dynamics=state`: on a pendulum swinging up to 2.5 rad (sin p far from p),
+    the fitted A_psi(x), B_psi(x) explain the steps far better than the best linear model
+    they start from (its least-squares fit), and only the state network moves."""
+    from latentbench.training import Generators, RunFiles
+
+    split, states = _pendulum_split()
+    torch.manual_seed(0)
+    model = NFPFModel(replace(CFG, dynamics="state"), (1, 16, 16), replace(AE_CFG, code_dim=2))
+    dyn = model.dynamics
+    last = split.starts + split.lengths - 1
+    t = torch.tensor([i for i in range(split.n_frames) if i not in set(last.tolist())])
+    design = torch.cat([states[t], split.controls[t], torch.ones(len(t), 1)], 1).double()
+    w = torch.linalg.lstsq(design, states[t + 1].double()).solution.T.float()  # best linear
+    with torch.no_grad():
+        dyn.A_raw.copy_(w[:, :4])
+        dyn.B_raw.copy_(w[:, 4:5])
+        dyn.drift.copy_(w[:, 5])
+        dyn.q_raw.fill_(math.log(math.expm1(1e-4)))
+    frozen = {k: v.clone() for k, v in dyn.state_dict().items() if not k.startswith("net.")}
+    stage = pretrain.DynamicsFit(
+        model, split, states, pretrain.StageConfig(400, 256, 1e-2, 0.0, parent="test")
+    )
+    gen = torch.Generator().manual_seed(0)
+    pretrain._run_stage(stage, RunFiles(), Generators(gen, gen))
+    # 400 steps: 0.24 of the linear model's (1500 steps: 0.07); the linear start itself is 1
+    assert stage.step_nll < 0.35 * stage.linear_step_nll, (stage.step_nll, stage.linear_step_nll)
+    for k, v in dyn.state_dict().items():
+        if k in frozen:
+            assert torch.equal(v, frozen[k]), k
+
+
+def test_dynamics_steps_needs_the_state_network() -> None:
+    model = NFPFModel(CFG, (1, 16, 16), replace(AE_CFG, code_dim=2))  # dynamics=global
+    split, states = _pendulum_split(n_ep=1, steps=10)
+    stage = pretrain.DynamicsFit(model, split, states, pretrain.StageConfig(5, 4, 1e-3, 0.0, "t"))
+    with pytest.raises(UsageError, match="dynamics=state"):
+        stage.stage_parameters()
+    with pytest.raises(UsageError, match="dynamics_steps"):
+        replace(CFG, dynamics_steps=-1).validate()

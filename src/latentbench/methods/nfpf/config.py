@@ -140,6 +140,14 @@ class NFPFConfig:
     flow_batch: int = option(
         64, "recipe=staged: frames per step of the flow fit", stage="staged pre-training"
     )
+    dynamics_steps: int = option(
+        2000,
+        "recipe=staged, dynamics=state: Adam steps fitting the state network of A_psi(x), "
+        "B_psi(x) to the smoothed codes' steps (x_t -> x_{t+1}, weighted by 1/Q), after the "
+        "linear start and before any PF training (0: the network stays at zero)",
+        stage="staged pre-training",
+        backfill=(0,),  # checkpoints from before it had no such fit
+    )
     flow_steps: int = option(
         2000,
         "recipe=staged: Adam steps of maximum likelihood of the Glow blocks and "
@@ -202,7 +210,7 @@ class NFPFConfig:
                 "nfpf: recipe=staged needs an even latent_dim (codes and their velocities), "
                 "ae_epochs >= 1 and flow_warmup >= 1 (Glow blocks at identity until the flow fit)"
             )
-        if self.base_steps < 0 or self.flow_steps < 0:
-            raise UsageError("nfpf: base_steps and flow_steps must be >= 0")
+        if self.base_steps < 0 or self.flow_steps < 0 or self.dynamics_steps < 0:
+            raise UsageError("nfpf: base_steps, dynamics_steps and flow_steps must be >= 0")
         if self.lr <= 0 or self.pretrain_lr <= 0 or self.base_batch < 1 or self.flow_batch < 1:
             raise UsageError("nfpf: need lr, pretrain_lr > 0 and base_batch, flow_batch >= 1")

@@ -15,6 +15,11 @@ The Kalman VAE / NF-DPF recipe (issue 14, idea 3), before the particle-filter tr
    identity: the pre-scaled pixels) on x_hat'_t, `base_steps` steps of Adam, and the base
    sigma <- the per-dimension residual standard deviation (its maximum-likelihood value);
    with `code_noise=modes`, the position error S from the Laplace modes' scatter;
+   with `dynamics="state"` and `dynamics_steps` > 0, the state network of A_psi(x), B_psi(x)
+   (whose correction starts at zero, i.e. at the linear model of step 4) <- maximum likelihood
+   of the smoothed latents' steps x_hat'_t -> x_hat'_{t+1} under step 4's diagonal Q,
+   `dynamics_steps` steps of Adam (the report's state-dependent dynamics, fitted where the
+   codes put the state rather than on the PF bound, which wrecked the staged start: docs/nfpf.md);
 6. with `flow_steps` > 0, the Glow blocks are released and trained with mu_phi (but its input
    map), sigma and S by maximum likelihood of the train frames given their smoothed latents,
    log p(y_t | x_hat'_t): a conditional density fit with the latent held where the codes put
@@ -300,6 +305,70 @@ class BaseFit(StageTrainer):
         self.mse = float(state.get("mse", math.nan))
 
 
+class DynamicsFit(StageTrainer):
+    """Stage 5, `dynamics="state"`: the state network of A_psi(x), B_psi(x) by maximum likelihood
+    of the smoothed latents' steps, sum_j (x_{t+1,j} - f(x_t, u_t)_j)^2 / q_j over random pairs
+    of consecutive train frames (missing ones too: the smoother filled their latents); Q, the
+    global matrices and the drift stay at the codes' model. `finish` sets `step_nll` (the mean
+    of that sum over every pair) and `linear_step_nll` (the same with the network off)."""
+
+    kind = "nfpf-dynamics"
+    step_nll = math.nan
+    linear_step_nll = math.nan
+
+    def __init__(
+        self, model: NFPFModel, train: SplitData, states: Tensor, cfg: StageConfig
+    ) -> None:
+        super().__init__(model, train, states, cfg)
+        last = train.starts + train.lengths - 1
+        keep = torch.ones(train.n_frames, dtype=torch.bool)
+        keep[last[train.lengths > 0]] = False
+        self.pairs = torch.nonzero(keep)[:, 0]  # t with a successor t + 1 in its episode
+
+    def stage_parameters(self) -> list[Tensor]:
+        net = self.model.dynamics.net
+        if net is None:
+            raise UsageError("nfpf: dynamics_steps fits the state network of dynamics=state")
+        return list(net.parameters())
+
+    def batches(self, epoch: int, gens: Generators) -> Iterator[Tensor]:
+        """Indices (batch,) of random frames t with a successor, a fresh draw per step."""
+        for _ in range(min(STAGE_CHUNK, self.config.steps - epoch * STAGE_CHUNK)):
+            pick = torch.randint(len(self.pairs), (self.config.batch,), generator=gens.data)
+            yield self.pairs[pick]
+
+    def _step_nll(self, t: Tensor, *, linear: bool = False) -> Tensor:
+        """(len(t),) sum_j (x_{t+1,j} - f(x_t, u_t)_j)^2 / q_j (f linear: the global model)."""
+        dyn = self.model.dynamics
+        x, nxt = self.states[t], self.states[t + 1]
+        u = self.train.controls[t].to(self.device, x.dtype)
+        if linear:
+            A, B = dyn.matrices()
+            mean = x @ A.T + u @ B.T + (0 if dyn.drift is None else dyn.drift)
+        else:
+            mean = dyn.mean(x[:, None], u)[:, 0]
+        return ((nxt - mean).square() / dyn.q_var().detach()).sum(-1)
+
+    def loss(
+        self, batch: Tensor, *, epoch: int, frac: float, gens: Generators
+    ) -> tuple[Tensor, dict[str, float]]:
+        return self._step_nll(batch).mean(), {}
+
+    @torch.no_grad()
+    def finish(self, gens: Generators) -> None:
+        n = len(self.pairs)
+        chunks = [self.pairs[a : a + _BATCH] for a in range(0, n, _BATCH)]
+        self.step_nll = float(sum(self._step_nll(c).sum() for c in chunks) / n)
+        self.linear_step_nll = float(sum(self._step_nll(c, linear=True).sum() for c in chunks) / n)
+
+    def extra_state(self) -> dict[str, Any]:
+        return {"step_nll": self.step_nll, "linear_step_nll": self.linear_step_nll}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        self.step_nll = float(state.get("step_nll", math.nan))
+        self.linear_step_nll = float(state.get("linear_step_nll", math.nan))
+
+
 class FlowFit(StageTrainer):
     """Stage 6: the Glow blocks released, maximum likelihood of the train frames given their
     smoothed latents over the blocks, mu_phi after its input map, sigma and the position noise;
@@ -411,8 +480,9 @@ def pretrain_from_ae_kf(
             checkpoint and resume with it.
 
     Returns:
-        numbers to log: the mu_phi regression's residual mean square (`base_mse`), the position
-        noise's mean std and the flow fit's first and last 50 steps' bits/dim, where they ran.
+        numbers to log: the mu_phi regression's residual mean square (`base_mse`), the state
+        dynamics' step NLL against the linear model's, the position noise's mean std and the
+        flow fit's first and last 50 steps' bits/dim, where they ran.
     """
     if model.flow.active:
         raise UsageError("nfpf: recipe=staged needs flow_warmup >= 1 (Glow blocks at identity)")
@@ -440,6 +510,14 @@ def pretrain_from_ae_kf(
     _run_stage(base, run, gens)
     LOG.info("nfpf: staged: mu_phi regression residual %.4f per dimension", base.mse)
     out = {"base_mse": base.mse}
+    if cfg.dynamics == "state" and cfg.dynamics_steps > 0:
+        dyn = DynamicsFit(model, train, states, stage(cfg.dynamics_steps, cfg.base_batch, 0.0))
+        _run_stage(dyn, run, gens)
+        LOG.info(
+            "nfpf: staged: state dynamics step NLL %.3f (linear %.3f) per pair",
+            dyn.step_nll, dyn.linear_step_nll,
+        )  # fmt: skip
+        out["dynamics_step_nll"], out["linear_step_nll"] = dyn.step_nll, dyn.linear_step_nll
     if cfg.position_noise:
         s = _fit_position_noise(model, train, states, generator, data_generator)
         LOG.info("nfpf: staged: position noise std %s", np.sqrt(np.diag(s)))
