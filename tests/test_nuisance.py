@@ -3,8 +3,6 @@ standard task's states kept byte for byte, the data layer's blanking, and their 
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import ClassVar
@@ -13,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import run_cli
 from latentbench.collect import collect
 from latentbench.data import load_dataset
 from latentbench.datatypes import Observations
@@ -204,9 +203,9 @@ def test_severity_is_checked(tmp_path: Path) -> None:
         get_task("standard").check_severity(0.2)
     with pytest.raises(UsageError, match=r"--severity of the noise task .* must be in \[0, 1\]"):
         get_task("noise").check_severity(1.5)
-    cmd = [sys.executable, "-m", "latentbench", "collect", "--task", "dropout", "--severity",
-           "1", "--out", str(tmp_path / "d.h5")]  # fmt: skip
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    res = run_cli(
+        "collect", "--task", "dropout", "--severity", "1", "--out", str(tmp_path / "d.h5")
+    )
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
     assert "--severity of the dropout task" in res.stderr and not list(tmp_path.iterdir())
 

@@ -4,8 +4,6 @@ the issue asks for on the standard dataset, the standard task unchanged byte for
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -13,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import run_cli
 from latentbench.circular import wrap_angle
 from latentbench.collect import build, collect, collect_or_reuse, rollout
 from latentbench.data import load_dataset
@@ -153,13 +152,8 @@ def test_collecting_the_standard_swingup_dataset_takes_under_two_minutes(tmp_pat
     assert res.n_frames > 50_000
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-m", "latentbench", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-
-
 def test_cli_unknown_task_is_one_line_status_2(tmp_path: Path) -> None:
-    res = _cli("collect", "--task", "swing", "--out", str(tmp_path / "d.h5"))
+    res = run_cli("collect", "--task", "swing", "--out", str(tmp_path / "d.h5"))
     assert res.returncode == 2
     assert res.stderr.strip() == (
         "error: unknown task 'swing'; known tasks: standard, swingup, dropout, noise, distractors"
@@ -169,14 +163,14 @@ def test_cli_unknown_task_is_one_line_status_2(tmp_path: Path) -> None:
 
 def test_cli_collect_task_and_info(tmp_path: Path) -> None:
     out = tmp_path / "s.h5"
-    res = _cli("collect", "--task", "swingup", "--episodes", "3", "--max-steps", "40", "--out",
+    res = run_cli("collect", "--task", "swingup", "--episodes", "3", "--max-steps", "40", "--out",
                str(out))  # fmt: skip
     assert res.returncode == 0, res.stderr
-    info = _cli("info", str(out))
+    info = run_cli("info", str(out))
     assert info.returncode == 0, info.stderr
     for word in ("task swingup", "start=hanging", "terminate=False", "cos_theta", "view swingup",
                  "policy=swingup", "swingup_catch=0.4", "frac_rotation_episodes"):  # fmt: skip
         assert word in info.stdout, (word, info.stdout)
-    res = _cli("collect", "--task", "swingup", "--renderer", "gymnasium", "--episodes", "3",
+    res = run_cli("collect", "--task", "swingup", "--renderer", "gymnasium", "--episodes", "3",
                "--out", str(tmp_path / "g.h5"))  # fmt: skip
     assert res.returncode == 2 and "use --renderer raster" in res.stderr
