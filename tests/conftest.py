@@ -1,4 +1,5 @@
-"""Shared fixtures: tiny datasets collected once per test session."""
+"""Shared fixtures (tiny datasets collected once per test session) and `run_cli`, the CLI in
+the test process."""
 
 from __future__ import annotations
 
