@@ -40,6 +40,15 @@ def synthetic_arrays(n_episodes: int = 4, length: int = 12, size: int = 8) -> di
 
 
 SUPPORT = Path(__file__).resolve().parent / "support"
+#: PYTHONPATH before `test_estimators` adds the test plug-ins to it (for a test of the built-ins)
+PYTHONPATH = os.environ.get("PYTHONPATH", "")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The `slow` tests first, the rest in their order: xdist hands tests out in collection
+    order, so a long test collected last (tests/test_train_cli.py) runs while the other worker
+    sits idle."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_cli
+from conftest import PYTHONPATH, run_cli
 
 CLI = [sys.executable, "-m", "latentbench"]
 
@@ -140,7 +140,7 @@ def test_compare_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
 
 
 def test_list_shows_one_line_per_method_and_the_presets() -> None:
-    res = run("list", env_extra={"COLUMNS": "80"})
+    res = run("list", env_extra={"COLUMNS": "80", "PYTHONPATH": PYTHONPATH})  # built-ins only
     assert res.returncode == 0, res.stderr
     for word in ("ekf", "pca", "quick", "standard"):
         assert word in res.stdout

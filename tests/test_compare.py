@@ -143,6 +143,7 @@ def test_report_reproduces_summary(tmp_path, tiny_dataset, test_estimators):
     assert (out / "summary.md").read_text() == md
 
 
+@pytest.mark.slow
 def test_kill_then_resume_equals_uninterrupted(tmp_path, tiny_dataset, test_estimators):
     methods = "slowcentroid[noise=0.2,sleep=1.5]"
     seeds = "0,1,2,3,4"
@@ -247,6 +248,7 @@ def test_cli_exit_status_when_runs_fail(tmp_path, tiny_dataset, test_estimators)
     assert len(manifest["runs"]) == 2
 
 
+@pytest.mark.slow
 def test_loky_matches_sequential_and_survives_a_dead_worker(
     tmp_path, tiny_dataset, test_estimators
 ):
@@ -265,6 +267,7 @@ def test_loky_matches_sequential_and_survives_a_dead_worker(
     assert (par.runs[par.runs["method"] != "failing"]["status"] == "ok").all()
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_matches_sequential(tmp_path, tiny_dataset, test_estimators):
     distributed = pytest.importorskip("distributed")
     methods = "slowcentroid[noise=0.2],pca[components=4]"
@@ -394,6 +397,7 @@ def test_the_bracket_figure_needs_a_reference_row(tmp_path: Path) -> None:
     assert not (tmp_path / "none.png").exists()
 
 
+@pytest.mark.slow
 def test_calibration_columns_and_reliability_plot(tmp_path: Path, tiny_dataset: Path) -> None:
     """A method with a posterior (the EKF's covariances) gets the calibration columns, the
     summary's calibration table and plots/reliability.png; one without (pca) gets NaN there.

@@ -59,6 +59,7 @@ def test_bare_collect_writes_the_default_and_reuses_it(tmp_path: Path) -> None:
     assert sorted(p.name for p in path.parent.iterdir()) == ["quick.h5"]  # no temp left
 
 
+@pytest.mark.slow
 def test_bare_compare_collects_the_default_dataset_first(tmp_path: Path) -> None:
     res = bare(tmp_path, "compare", "--methods", "pca", "--quiet")
     assert res.returncode == 0, res.stderr
@@ -194,6 +195,7 @@ def test_summary_table_never_cuts_a_number(name: str, width: int) -> None:
         assert all(len(line) <= width for line in table_lines(text)), text
 
 
+@pytest.mark.slow
 def test_bare_train_collects_the_default_dataset_and_writes_models(tmp_path: Path) -> None:
     tiny = ["--epochs", "1", "--batch", "32", "--em-iters", "3"]
     res = bare(tmp_path, "train", "sindy-ae", *tiny)

@@ -75,6 +75,7 @@ def test_train_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
     assert res.returncode == 2 and "--device" in res.stderr
 
 
+@pytest.mark.slow
 def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path) -> None:
     """`train nfpf` writes a loadable checkpoint; `train cnfpf --init-checkpoint` then replaces
     NFPF pre-training: no side checkpoint, the same NFPF weights."""
