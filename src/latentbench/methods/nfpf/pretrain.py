@@ -230,6 +230,7 @@ class StageTrainer(Trainer):
         self.device = states.device
         self.grad_clip = cfg.grad_clip
         self.seen = train.observed_frames()
+        self.pool = self.seen  # the frames `batches` draws from
         self.params: list[Tensor] = []
 
     def build(self, checkpoint: Checkpoint | None) -> None:
@@ -245,10 +246,11 @@ class StageTrainer(Trainer):
         return min(self.config.steps, STAGE_CHUNK)
 
     def batches(self, epoch: int, gens: Generators) -> Iterator[Tensor]:
-        """Indices (batch,) of random observed train frames, a fresh draw per step."""
+        """Indices (batch,) of random frames of `pool` (observed train frames unless a stage
+        sets another), a fresh draw per step."""
         for _ in range(min(STAGE_CHUNK, self.config.steps - epoch * STAGE_CHUNK)):
-            pick = torch.randint(len(self.seen), (self.config.batch,), generator=gens.data)
-            yield self.seen[pick]
+            pick = torch.randint(len(self.pool), (self.config.batch,), generator=gens.data)
+            yield self.pool[pick]
 
     def to_device(self, batch: Tensor) -> Tensor:
         return batch  # indices into the CPU frames; `loss` moves the frames it reads
@@ -323,19 +325,13 @@ class DynamicsFit(StageTrainer):
         last = train.starts + train.lengths - 1
         keep = torch.ones(train.n_frames, dtype=torch.bool)
         keep[last[train.lengths > 0]] = False
-        self.pairs = torch.nonzero(keep)[:, 0]  # t with a successor t + 1 in its episode
+        self.pool = torch.nonzero(keep)[:, 0]  # t with a successor t + 1 in its episode
 
     def stage_parameters(self) -> list[Tensor]:
         net = self.model.dynamics.net
         if net is None:
             raise UsageError("nfpf: dynamics_steps fits the state network of dynamics=state")
         return list(net.parameters())
-
-    def batches(self, epoch: int, gens: Generators) -> Iterator[Tensor]:
-        """Indices (batch,) of random frames t with a successor, a fresh draw per step."""
-        for _ in range(min(STAGE_CHUNK, self.config.steps - epoch * STAGE_CHUNK)):
-            pick = torch.randint(len(self.pairs), (self.config.batch,), generator=gens.data)
-            yield self.pairs[pick]
 
     def _step_nll(self, t: Tensor, *, linear: bool = False) -> Tensor:
         """(len(t),) sum_j (x_{t+1,j} - f(x_t, u_t)_j)^2 / q_j (f linear: the global model)."""
@@ -356,8 +352,8 @@ class DynamicsFit(StageTrainer):
 
     @torch.no_grad()
     def finish(self, gens: Generators) -> None:
-        n = len(self.pairs)
-        chunks = [self.pairs[a : a + _BATCH] for a in range(0, n, _BATCH)]
+        n = len(self.pool)
+        chunks = [self.pool[a : a + _BATCH] for a in range(0, n, _BATCH)]
         self.step_nll = float(sum(self._step_nll(c).sum() for c in chunks) / n)
         self.linear_step_nll = float(sum(self._step_nll(c, linear=True).sum() for c in chunks) / n)
 
