@@ -19,6 +19,7 @@ from latentbench.methods.ae_kf.model import circle_code, encode_split
 from latentbench.methods.ae_kf.ssm import KFTerms, code_nll, fit_code_ssm, init_code_ssm
 from latentbench.methods.ae_kf.train import AEKFTrainer
 from latentbench.models.broadcast import SpatialBroadcastDecoder
+from latentbench.runner import checkpoint_params
 from latentbench.training import load_with, train_with
 
 # q_floor 0: the dot's tests check the model as EM fits it (the default floor, 1e-4, is sized
@@ -210,6 +211,17 @@ def test_checkpoint_round_trip(trained, dots) -> None:
     assert ckpt.state["em_log_lik"] == trainer.em_history
     assert "A =" in trainer.summary() and "EM: 40 iterations" in trainer.summary()
     np.testing.assert_array_equal(est.dynamics_matrices()[0], trainer.model.lgssm().A)
+
+
+def test_a_compare_row_reports_the_checkpoints_settings(trained, tmp_path) -> None:
+    _, path = trained
+    params = checkpoint_params("ae-kf", path)
+    assert params["enc_width"] == DOT_CFG.enc_width and params["q_floor"] == 0.0
+    assert params["epochs"] == 15 and "seed" not in params
+    assert params.keys() == AEKFEstimator.params.keys()
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    assert checkpoint_params("ae-kf", junk) == {}  # the run's own load reports it
 
 
 def test_bad_input_is_a_usage_error(dots) -> None:

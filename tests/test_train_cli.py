@@ -109,6 +109,12 @@ def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path
 
     rows = pd.read_csv(results / "runs.csv")
     assert list(rows["status"]) == ["ok", "ok"], rows["reason"].tolist()
+    # the rows report the settings the checkpoints were trained with, not the labels' defaults
+    assert "--checkpoint nfpf: the model was trained with" in res.stderr
+    assert "flow_steps=10" in res.stderr
+    by = rows.set_index("method")
+    assert by.loc["nfpf", "p_flow_steps"] == 10 and by.loc["cnfpf", "p_nfpf.flow_steps"] == 10
+    assert by.loc["cnfpf", "p_epochs"] == 1
     assert (rows["device"] == "cpu").all() and rows["r2_x"].notna().all()
     assert (rows["fit_s"] < 30).all()  # a load, not a training run
     # the particle sweep on the same trained CNFPF (proposal at its one-epoch state)

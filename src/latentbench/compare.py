@@ -29,6 +29,7 @@ from latentbench.runner import (
     CompareContext,
     RunSpec,
     build_grid,
+    checkpoint_params,
     load_run,
     longest_first,
     store_run,
@@ -49,6 +50,23 @@ class CompareOutcome:
     summary: pd.DataFrame
     n_computed: int
     n_reused: int
+
+
+def _warn_checkpoint_params(runs: list[RunSpec], trained: dict[str, dict[str, Any]]) -> None:
+    """Warn once per label whose parameters differ from those its checkpoint was trained with
+    (the rows report the checkpoint's, `base_row`)."""
+    seen: set[str] = set()
+    for r in runs:
+        ckpt = trained.get(r.method, {})
+        diff = [f"{k}={ckpt[k]}" for k in sorted(ckpt) if k in r.params and r.params[k] != ckpt[k]]
+        if diff and r.label not in seen:
+            seen.add(r.label)
+            warnings.warn(
+                f"--checkpoint {r.method}: the model was trained with {', '.join(diff)}, not as "
+                f"the label {r.label!r} says; its rows report the checkpoint's settings",
+                UserWarning,
+                stacklevel=3,
+            )
 
 
 def _manifest(
@@ -181,6 +199,8 @@ def run_compare(
                 f"{data}: the {split} split has no episode of at least "
                 f"{preset.compare.eval_length} frames (the preset's eval_length)"
             )
+    trained = {m: checkpoint_params(m, Path(p)) for m, p in (checkpoints or {}).items()}
+    _warn_checkpoint_params(runs, trained)
     manifest = _manifest(ds.checksum, runs, preset, device, dict(checkpoints or {}), control)
     _prepare_out(out, manifest, resume=resume, force=force)
     stored: dict[str, dict[str, Any]] = {}
@@ -201,6 +221,7 @@ def run_compare(
         # remote workers: one thread per task unless told, the local core count means nothing
         torch_threads=threads or (1 if remote else threads_per_job(jobs)),
         checkpoints=dict(checkpoints or {}),
+        checkpoint_params=trained,
         control_episodes=control,
         # local runs share the models one method trains as another's first stage
         model_cache="" if remote else str(Path(out) / CACHE),

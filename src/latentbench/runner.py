@@ -81,8 +81,36 @@ class CompareContext:
     device: str = "cpu"
     torch_threads: int = 0  # torch threads in each run; 0 = leave torch's setting
     checkpoints: dict[str, str] = field(default_factory=dict)
+    #: method -> the training settings its checkpoint was written with (`checkpoint_params`),
+    #: which a row that loads it reports in its p_ columns
+    checkpoint_params: dict[str, dict[str, Any]] = field(default_factory=dict)
     control_episodes: int = 0  # closed-loop control episodes per run after scoring; 0 = off
     model_cache: str = ""  # folder of models shared between runs (`model_cache`); "" = none
+
+
+def checkpoint_params(method: str, path: Path) -> dict[str, Any]:
+    """The training settings a built-in method's checkpoint was written with, by parameter
+    name (nested ones dotted, the seed left out): what a row loading it reports. {} for a
+    method without a config class or a file `load_checkpoint` cannot read (the run's own load
+    then reports it)."""
+    from latentbench.checkpoint import config_from_dict, load_checkpoint
+    from latentbench.config import config_params
+
+    cls = get_class(method)
+    if cls.config_class is None:
+        return {}
+    try:
+        ckpt = load_checkpoint(path)
+        cfg = asdict(config_from_dict(cls.config_class, ckpt.config["method"], source=path))
+    except (LatentbenchError, KeyError, TypeError):
+        return {}
+    out: dict[str, Any] = {}
+    for name in config_params(cls.config_class):
+        value: Any = cfg
+        for part in name.split("."):
+            value = value[part]
+        out[name] = value
+    return out
 
 
 def run_seed(base_seed: int, label: str, checksum: str, replicate: int) -> int:
@@ -310,8 +338,9 @@ def base_row(spec: RunSpec, ctx: CompareContext) -> dict[str, Any]:
         "method": spec.method,
         "method_label": spec.label,
     }
+    trained = ctx.checkpoint_params.get(spec.method, {})
     for k, v in sorted(spec.params.items()):
-        row[f"p_{k}"] = v
+        row[f"p_{k}"] = trained.get(k, v)
     row.update({"seed": spec.replicate, "run_seed": spec.seed, "status": "ok", "reason": ""})
     return row
 
