@@ -15,7 +15,7 @@ from latentbench.datatypes import SplitData
 from latentbench.errors import UsageError
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.estimator import AEKFEstimator
-from latentbench.methods.ae_kf.model import circle_code, encode_split
+from latentbench.methods.ae_kf.model import encode_split
 from latentbench.methods.ae_kf.ssm import KFTerms, code_nll, fit_code_ssm, init_code_ssm
 from latentbench.methods.ae_kf.train import AEKFTrainer
 from latentbench.models.broadcast import SpatialBroadcastDecoder
@@ -325,70 +325,3 @@ def test_a_floored_row_shares_the_unfloored_model_and_is_training_alone(dots, tm
     from latentbench.methods.nfpf.pretrain import ae_config_of
 
     assert ae_config_of(NFPFConfig()).q_floor == 0.0  # NFPF starts from the unfloored model
-
-
-def _spinner_split(n_ep: int, steps: int, seed: int, size: int = 16) -> SplitData:
-    """A dot on a circle of radius 5 px about the frame's centre, turning through whole turns
-    at a speed the +-1 control pushes: states CartPole's (0, 0, theta, omega), theta unwrapped."""
-    rng = np.random.default_rng(seed)
-    grid = np.arange(size)
-    imgs, us, states = [], [], []
-    for _ in range(n_ep):
-        th, om, u = rng.uniform(-np.pi, np.pi), rng.uniform(-0.3, 0.3), rng.choice([-1.0, 1.0])
-        for t in range(steps):
-            u = -u if rng.random() < 0.15 else u
-            states.append([0.0, 0.0, th, om])
-            us.append(u if t < steps - 1 else 0.0)
-            cx, cy = (size - 1) / 2 + 5 * np.cos(th), (size - 1) / 2 + 5 * np.sin(th)
-            d2 = (grid[None] - cx) ** 2 + (grid[:, None] - cy) ** 2
-            imgs.append(255 * np.exp(-0.5 * d2 / 1.5**2))
-            om = float(np.clip(0.95 * om + 0.03 * u, -0.4, 0.4))
-            th = th + om
-    return SplitData(
-        torch.from_numpy(np.stack(imgs).astype(np.uint8))[:, None],
-        torch.tensor(us, dtype=torch.float32)[:, None],
-        torch.full((n_ep,), steps),
-        torch.tensor(states),
-        name="spinner",
-    )
-
-
-def test_circle_code_is_on_the_unit_circle() -> None:
-    raw = torch.tensor([[3.0, 0.0, 4.0], [-1.0, 1e-9, 0.0]], requires_grad=True)
-    out = circle_code(raw)
-    torch.testing.assert_close(out[:, 0], raw[:, 0])  # the rest of the code is kept
-    torch.testing.assert_close(out[0, 1:], torch.tensor([0.0, 1.0]))
-    out[0, 1:].sum().backward()
-    assert torch.isfinite(raw.grad).all()
-    with pytest.raises(UsageError, match="code-geometry circle needs --code-dim >= 2"):
-        AEKFConfig(code_dim=1, code_geometry="circle").validate()
-    with pytest.raises(UsageError, match="code-geometry circle needs --epochs >= 2"):
-        AEKFConfig(epochs=1, code_geometry="circle").validate()
-
-
-def test_a_circle_code_holds_an_object_turning_all_the_way_round(tmp_path) -> None:
-    # A dot spinning through whole turns: the encoder's (cos, sin) pair must follow its angle
-    # one to one (the affine probe reads cos and sin from the code at R^2 >= 0.95: the lower
-    # of the two is 0.997-1.000 over seeds 0-7 of this setting; on the circle from the first
-    # step it was 0.32-0.39 on seeds 1, 5 and 7, an arc), and every code pair lies on the unit
-    # circle, through a checkpoint too.
-    torch.manual_seed(0)
-    train, val, test = (_spinner_split(n, 60, s) for n, s in ((20, 0), (3, 1), (6, 2)))
-    cfg = replace(DOT_CFG, code_geometry="circle", em_iters=5, seed=5)
-    path = tmp_path / "circle.pt"
-    trainer = train_with(AEKFTrainer, train.without_states(), val.without_states(), cfg, out=path)
-    model = trainer.model
-    assert model.circle_on
-
-    def codes_and_targets(split: SplitData) -> tuple[np.ndarray, np.ndarray]:
-        th = split.states.numpy()[:, 2]
-        return np.concatenate(encode_split(model, split)), np.stack([np.cos(th), np.sin(th)], 1)
-
-    codes, targets = codes_and_targets(test)
-    raw = codes * model.code_scale.numpy() + model.code_shift.numpy()
-    np.testing.assert_allclose(np.linalg.norm(raw, axis=1), 1.0, atol=1e-5)
-    probe = M.fit_probe(*codes_and_targets(train))
-    r2 = M.r2_per_dim(probe.apply(codes), torch.from_numpy(targets))
-    assert (r2 >= 0.95).all(), r2
-    loaded, _ = load_with(AEKFTrainer, path)
-    np.testing.assert_array_equal(np.concatenate(encode_split(loaded, test)), codes)

@@ -54,7 +54,6 @@ _LR_FLOOR = 0.02  # the cosine schedule ends at this fraction of lr
 PIXEL_EPS = 0.05  #: pixels are standardized by (x - mean) / (std + PIXEL_EPS)
 #: joint fine-tuning's weights of the codes' Kalman NLL and of the code mean/variance penalty
 W_KF, W_NORM = 0.3, 0.1
-_CIRCLE_FRAMES = 4096  # train frames whose mean code is the circle's centre
 
 
 def _frames(split: SplitData, idx: Tensor, prev: Tensor, frames: int) -> Observations:
@@ -74,15 +73,6 @@ def _window_starts(split: SplitData, window: int) -> Tensor:
         if n > window
     ]
     return torch.cat(out) if out else torch.zeros(0, dtype=torch.long)
-
-
-def circle_start(cfg: AEKFConfig) -> int:
-    """The epoch from which a circle code is on the circle: after the first quarter of the
-    epochs (rounded up), and no later than the first joint epoch. The flat codes before it
-    unwrap the pole's circle; on the spinning dot of the tests, starting on the circle from the
-    first step wrapped it onto an arc (winding number 0) on 3 of 8 seeds, after 1 flat epoch of
-    15 on 1 of 8, after 2 or 4 (this rule) on none (docs/ae_kf.md, "A circle code")."""
-    return min(math.ceil(cfg.epochs / 4), cfg.epochs - cfg.finetune_epochs)
 
 
 def _recon_loss(model: AEKF, images: Tensor) -> tuple[Tensor, Tensor]:
@@ -170,28 +160,12 @@ class AutoencoderTrainer(Trainer):
 
     def start_epoch(self, epoch: int) -> None:
         """The first joint epoch fits the model of the codes that fine-tuning holds fixed."""
-        cfg = self.config
-        circle = cfg.code_geometry == "circle" and epoch >= circle_start(cfg)
-        if circle and not self.model.circle_on:
-            self._start_circle()
-        self.joint = epoch >= cfg.epochs - cfg.finetune_epochs
+        self.joint = epoch >= self.config.epochs - self.config.finetune_epochs
         if self.joint and self._kf is None:
             codes, controls, observed = self._fit_ssm()
             prior = window_prior(self.model.lgssm(), codes, controls, observed)
             self._kf = KFTerms(self.model.lgssm(), *prior).to(self.device)
             self.model.train()
-
-    @torch.no_grad()
-    def _start_circle(self) -> None:
-        """The circle's centre: the mean flat code pair of frames spread over the train split."""
-        seen = self._seen
-        idx = seen[torch.linspace(0, len(seen) - 1, min(len(seen), _CIRCLE_FRAMES)).long()]
-        raw = []
-        for a in range(0, len(idx), 256):
-            obs = _frames(self.train, idx[a : a + 256], self._prev, self.config.frames)
-            raw.append(_recon_loss(self.model, obs.float_images(self.device))[1])
-        codes = torch.cat(raw) * self.model.code_scale + self.model.code_shift
-        self.model.start_circle_(codes[:, -2:].mean(0))
 
     def batches(self, epoch: int, gens: Generators) -> Iterator[Observations]:
         order = self._seen[torch.randperm(len(self._seen), generator=gens.data)]

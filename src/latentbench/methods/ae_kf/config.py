@@ -21,14 +21,6 @@ class AEKFConfig:
     code_dim: int = option(
         2, "size of the code a_t (the latent state is 2 * code_dim)", stage="autoencoder"
     )
-    code_geometry: str = option(
-        "flat",
-        "flat: the encoder's output is the code; circle: after a quarter of the epochs its last "
-        "two numbers are put on the unit circle, an angle-like code (code_dim >= 2, epochs >= 2)",
-        ("flat", "circle"),
-        stage="autoencoder",
-        backfill=("flat",),
-    )
     frames: int = option(
         1, "encoder input: 1 frame, or 2 (frame t and its difference)", (1, 2), stage="autoencoder"
     )
@@ -91,15 +83,6 @@ class AEKFConfig:
                 raise UsageError(
                     f"{self.method}: --{flag} must be positive, got {getattr(self, name)}"
                 )
-        if self.code_geometry == "circle" and self.code_dim < 2:
-            raise UsageError(
-                f"{self.method}: --code-geometry circle needs --code-dim >= 2, got {self.code_dim}"
-            )
-        if self.code_geometry == "circle" and self.epochs < 2:
-            raise UsageError(
-                f"{self.method}: --code-geometry circle needs --epochs >= 2 (the first is flat), "
-                f"got {self.epochs}"
-            )
         if self.em_iters < 0:
             raise UsageError(f"{self.method}: --em-iters must be >= 0, got {self.em_iters}")
         if not self.q_floor >= 0:

@@ -7,13 +7,6 @@ Pixels are standardized by fixed per-pixel statistics of the train frames, (x - 
 standardizing makes those pixels count in the MSE as much as the cart. The codes are
 standardized after training (buffers `code_shift`, `code_scale`, folded into `encode` and
 undone in `decode`), so the state-space model sees codes of mean 0 and variance 1.
-
-With ``code_geometry="circle"`` the encoder's last two numbers become a point on the unit
-circle (`circle_code`), an angle-like code for a pole that turns all the way round. The
-projection is off (`circle_active` 0) until the trainer turns it on, after a quarter of its
-epochs, about the centre `circle_center` of the flat codes learned by then
-(`autoencoder.circle_start`): a circle code from the first step can wrap the pole's circle onto
-an arc of its own (winding number 0) and never unwrap it.
 """
 
 from __future__ import annotations
@@ -31,22 +24,11 @@ from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.models.broadcast import SpatialBroadcastDecoder
 from latentbench.models.encoders import FrameEncoder, stack_frames
 
-__all__ = ["AEKF", "SSM_FIELDS", "encode_split", "circle_code"]
+__all__ = ["AEKF", "SSM_FIELDS", "encode_split"]
 
 #: the LGSSMParams fields stored as buffers `ssm_<name>`
 SSM_FIELDS = ("A", "B", "Q", "C", "c", "R_diag", "mu0", "P0", "drift")
 _CHUNK = 512  # frames encoded at a time outside training
-_CIRCLE_EPS = 1e-6  # the smallest norm `circle_code` divides by
-
-
-def circle_code(raw: Tensor, center: Tensor | None = None) -> Tensor:
-    """The encoder's output with its last two numbers, less `center` (2,), scaled onto the unit
-    circle: (..., p) -> (..., p), the rest of the code unchanged."""
-    head, pair = raw[..., :-2], raw[..., -2:]
-    if center is not None:
-        pair = pair - center
-    norm = pair.norm(dim=-1, keepdim=True).clamp(min=_CIRCLE_EPS)
-    return torch.cat([head, pair / norm], -1)
 
 
 class AEKF(nn.Module):
@@ -85,9 +67,6 @@ class AEKF(nn.Module):
         self.register_buffer("pix_scale", torch.ones(c, h, w))
         self.register_buffer("code_shift", torch.zeros(cfg.code_dim))
         self.register_buffer("code_scale", torch.ones(cfg.code_dim))
-        if cfg.code_geometry == "circle":
-            self.register_buffer("circle_center", torch.zeros(2))
-            self.register_buffer("circle_active", torch.zeros(()))
         p, d = cfg.code_dim, 2 * cfg.code_dim
         shapes = {"A": (d, d), "B": (d, 1), "Q": (d, d), "C": (p, d), "c": (p,)}
         shapes.update({"R_diag": (p,), "mu0": (d,), "P0": (d, d), "drift": (d,)})
@@ -119,24 +98,11 @@ class AEKF(nn.Module):
         inp = stack_frames(x, self.cfg.frames, prev)
         b, k = inp.shape[:2]
         raw = self.encoder(inp.flatten(0, 1)).view(b, k, -1)
-        if self.circle_on:
-            raw = circle_code(raw, self.circle_center)
         return (raw - self.code_shift) / self.code_scale
 
     def decode(self, codes: Tensor) -> Tensor:
         """(..., code_dim) standardized codes -> (..., C, H, W) standardized pixels."""
         return self.decoder(codes * self.code_scale + self.code_shift)
-
-    @property
-    def circle_on(self) -> bool:
-        """Whether `encode` puts the code's last two numbers on the unit circle."""
-        return self.cfg.code_geometry == "circle" and bool(self.circle_active)
-
-    @torch.no_grad()
-    def start_circle_(self, center: Tensor) -> None:
-        """Turn the circle projection on, about `center` (2,) in the encoder's raw units."""
-        self.circle_center.copy_(center)
-        self.circle_active.fill_(1.0)
 
     @torch.no_grad()
     def standardize_codes_(self, mean: Tensor, std: Tensor) -> None:
