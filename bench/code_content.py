@@ -1,13 +1,14 @@
 """What a trained autoencoder's codes hold, before any filter: probes of the codes themselves.
 
-Run: `.venv/bin/python bench/code_content.py CHECKPOINT DATASET [--figure out.png]` with an
-ae-kf checkpoint (`latentbench train ae-kf`, or a compare's `cache/ae-kf-*.pt`). Encodes every
-frame of the train and test splits (`encode_split`, no Kalman filter), fits the affine probe
-(`metrics.fit_probe`) and the cubic one (`nonlinear_probe.fit_nonlinear_probe`, one group per
-episode) on the train frames' codes and prints their test R^2 for the position targets: x, and
-cos / sin / abs(sin) of the angle (abs(sin) says whether a code sees how far the pole leans
-but not to which side). `--figure` draws eight test frames at angles from -2.5 to 3.1 rad
-above the decoder's image of their codes. docs/ae_kf.md holds the numbers (swing-up).
+Run: `.venv/bin/python bench/code_content.py CHECKPOINT DATASET [--figure out.png] [--method
+sindy-ae]` with an ae-kf checkpoint (`latentbench train ae-kf`, or a compare's
+`cache/ae-kf-*.pt`) or, with `--method sindy-ae`, a SINDy-AE one (the same autoencoder).
+Encodes every frame of the train and test splits (`encode_split`, no Kalman filter), fits the
+affine probe (`metrics.fit_probe`) and the cubic one (`nonlinear_probe.fit_nonlinear_probe`,
+one group per episode) on the train frames' codes and prints their test R^2 for the position
+targets: x, and cos / sin / abs(sin) of the angle (abs(sin) says whether a code sees how far
+the pole leans but not to which side). `--figure` draws eight test frames at angles from -2.5
+to 3.1 rad above the decoder's image of their codes. docs/ae_kf.md holds the numbers (swing-up).
 """
 
 from __future__ import annotations
@@ -74,10 +75,11 @@ def main() -> None:
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("dataset", type=Path)
     ap.add_argument("--figure", type=Path, default=None)
+    ap.add_argument("--method", choices=("ae-kf", "sindy-ae"), default="ae-kf")
     args = ap.parse_args()
     torch.set_num_threads(1)
     ds = load_dataset(args.dataset)
-    model, _ = load_with(get_class("ae-kf").trainer_class, args.checkpoint)
+    model, _ = load_with(get_class(args.method).trainer_class, args.checkpoint)
     z_tr, y_tr, g_tr = _codes(model, ds.split("train"))
     z_te, y_te, _ = _codes(model, ds.split("test"))
     affine = r2_per_dim(fit_probe(z_tr, y_tr).apply(z_te), y_te)
