@@ -20,7 +20,7 @@ from latentbench.methods.ae_kf.ssm import KFTerms, code_nll, fit_code_ssm, init_
 from latentbench.methods.ae_kf.train import AEKFTrainer
 from latentbench.models.broadcast import SpatialBroadcastDecoder
 from latentbench.runner import checkpoint_params
-from latentbench.training import Generators, load_with, train_with
+from latentbench.training import load_with, train_with
 
 # q_floor 0: the dot's tests check the model as EM fits it (the default floor, 1e-4, is sized
 # for CartPole's codes: docs/ae_kf.md; test_the_q_floor_changes_the_final_model_only tests it)
@@ -224,26 +224,11 @@ def test_a_compare_row_reports_the_checkpoints_settings(trained, tmp_path) -> No
     assert checkpoint_params("ae-kf", junk) == {}  # the run's own load reports it
 
 
-def test_pixel_eps_is_what_the_pixel_scale_adds_to_the_std(dots) -> None:
-    scales = []
-    for eps in (0.05, 0.01):
-        trainer = AEKFTrainer(
-            dots[0].without_states(), dots[1], replace(DOT_CFG, pixel_eps=eps), "cpu"
-        )
-        trainer.build(None)
-        g = torch.Generator().manual_seed(0)
-        trainer.initialize(Generators(noise=g, data=g))
-        scales.append(trainer.model.pix_scale)
-    torch.testing.assert_close(scales[0] - scales[1], torch.full_like(scales[0], 0.04))
-
-
 def test_bad_input_is_a_usage_error(dots) -> None:
     with pytest.raises(UsageError, match="code-dim"):
         AEKFConfig(code_dim=0).validate()
     with pytest.raises(UsageError, match="r-floor"):
         AEKFConfig(r_floor=0.0).validate()
-    with pytest.raises(UsageError, match="pixel-eps"):
-        AEKFConfig(pixel_eps=0.0).validate()
     with pytest.raises(UsageError, match="frames"):
         AEKFEstimator(frames=3)
     with pytest.raises(UsageError, match="finetune-epochs"):

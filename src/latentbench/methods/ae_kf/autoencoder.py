@@ -51,6 +51,7 @@ __all__ = ["AutoencoderTrainer"]
 
 _VAL_FRAMES = 1024  # val frames of the per-epoch reconstruction error
 _LR_FLOOR = 0.02  # the cosine schedule ends at this fraction of lr
+PIXEL_EPS = 0.05  #: pixels are standardized by (x - mean) / (std + PIXEL_EPS)
 #: joint fine-tuning's weights of the codes' Kalman NLL and of the code mean/variance penalty
 W_KF, W_NORM = 0.3, 0.1
 
@@ -149,7 +150,7 @@ class AutoencoderTrainer(Trainer):
         idx = self._seen[torch.randperm(len(self._seen), generator=gens.data)[:8192]]
         x = self.train.images[idx].float().div(255.0)
         self.model.pix_mean.copy_(x.mean(0))
-        self.model.pix_scale.copy_(x.std(0) + self.config.pixel_eps)
+        self.model.pix_scale.copy_(x.std(0) + PIXEL_EPS)
 
     def steps_per_epoch(self) -> int:
         return math.ceil(len(self._seen) / self.config.batch)

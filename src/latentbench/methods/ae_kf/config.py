@@ -21,13 +21,6 @@ class AEKFConfig:
     code_dim: int = option(
         2, "size of the code a_t (the latent state is 2 * code_dim)", stage="autoencoder"
     )
-    pixel_eps: float = option(
-        0.05,
-        "pixels are standardized by (x - mean) / (std + pixel_eps) over the train frames; "
-        "smaller weighs rarely lit pixels (the pole's) more (docs/ae_kf.md)",
-        stage="autoencoder",
-        backfill=(0.05,),
-    )
     frames: int = option(
         1, "encoder input: 1 frame, or 2 (frame t and its difference)", (1, 2), stage="autoencoder"
     )
@@ -94,7 +87,7 @@ class AEKFConfig:
             raise UsageError(f"{self.method}: --em-iters must be >= 0, got {self.em_iters}")
         if not self.q_floor >= 0:
             raise UsageError(f"{self.method}: --q-floor must be >= 0, got {self.q_floor}")
-        for name in ("lr", "r_floor", "pixel_eps"):
+        for name in ("lr", "r_floor"):
             if not getattr(self, name) > 0:
                 flag = name.replace("_", "-")
                 raise UsageError(

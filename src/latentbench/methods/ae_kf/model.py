@@ -3,7 +3,7 @@ the linear-Gaussian state-space model of the codes (its parameters are float64 b
 travel in the checkpoint's tensors with the weights).
 
 Pixels are standardized by fixed per-pixel statistics of the train frames, (x - mean) /
-(std + pixel_eps) (buffers `pix_mean`, `pix_scale`): CartPole's pole changes few pixels, and
+(std + PIXEL_EPS) (buffers `pix_mean`, `pix_scale`): CartPole's pole changes few pixels, and
 standardizing makes those pixels count in the MSE as much as the cart. The codes are
 standardized after training (buffers `code_shift`, `code_scale`, folded into `encode` and
 undone in `decode`), so the state-space model sees codes of mean 0 and variance 1.
