@@ -19,7 +19,7 @@ import subprocess
 import threading
 import time
 import traceback
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -90,7 +90,8 @@ class CompareContext:
 
 def checkpoint_params(method: str, path: Path) -> dict[str, Any]:
     """The training settings a built-in method's checkpoint was written with, by parameter
-    name (nested ones dotted, the seed left out): what a row loading it reports. {} for a
+    name (nested ones dotted, the seed left out; a nested config from the checkpoint's own key
+    of that name where it has one, as CNFPF's "nfpf"): what a row loading it reports. {} for a
     method without a config class or a file `load_checkpoint` cannot read (the run's own load
     then reports it)."""
     from latentbench.checkpoint import config_from_dict, load_checkpoint
@@ -102,6 +103,11 @@ def checkpoint_params(method: str, path: Path) -> dict[str, Any]:
     try:
         ckpt = load_checkpoint(path)
         cfg = asdict(config_from_dict(cls.config_class, ckpt.config["method"], source=path))
+        for f in fields(cls.config_class):
+            inner = f.metadata.get("nested")
+            if isinstance(inner, type) and isinstance(ckpt.config.get(f.name), dict):
+                # the model's own copy (CNFPF's NFPF, which --init-checkpoint may replace)
+                cfg[f.name] = asdict(config_from_dict(inner, ckpt.config[f.name], source=path))
     except (LatentbenchError, KeyError, TypeError):
         return {}
     out: dict[str, Any] = {}
