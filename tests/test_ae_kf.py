@@ -325,3 +325,42 @@ def test_a_floored_row_shares_the_unfloored_model_and_is_training_alone(dots, tm
     from latentbench.methods.nfpf.pretrain import ae_config_of
 
     assert ae_config_of(NFPFConfig()).q_floor == 0.0  # NFPF starts from the unfloored model
+
+
+@pytest.mark.parametrize("frames", [1, 2])
+def test_mirror_codes_change_sign_on_the_odd_coordinates_only(dots, frames) -> None:
+    """With `mirror`, encoding the left-right mirror image of a sequence negates the first two
+    codes (before their standardization's shift) and keeps the third, after training too (the
+    pixel statistics are then the frames' and their mirror images')."""
+    from latentbench.methods.ae_kf.model import AEKF
+
+    cfg = replace(DOT_CFG, code_dim=3, frames=frames, mirror=True, epochs=1, em_iters=2)
+    trained = train_with(AEKFTrainer, dots[0].without_states(), dots[1].without_states(), cfg)
+    fresh = AEKF(cfg, (1, 16, 16))
+    x = dots[2].images[:40].float().div(255.0)[None]  # (1, 40, C, H, W)
+    for model in (fresh, trained.model):
+        assert torch.equal(model.pix_mean, model.pix_mean.flip(-1))
+        raw = model.encode(x) * model.code_scale + model.code_shift
+        mirrored = model.encode(x.flip(-1)) * model.code_scale + model.code_shift
+        torch.testing.assert_close(mirrored[..., :2], -raw[..., :2], rtol=0, atol=1e-5)
+        torch.testing.assert_close(mirrored[..., 2], raw[..., 2], rtol=0, atol=1e-5)
+        assert raw[..., :2].abs().max() > 1e-4  # not zero (which would be odd too)
+    plain = AEKF(replace(cfg, mirror=False), (1, 16, 16))
+    raw = plain.encode(x)
+    assert not torch.allclose(plain.encode(x.flip(-1))[..., :2], -raw[..., :2], atol=1e-3)
+
+
+def test_the_renderer_is_mirror_symmetric() -> None:
+    """What `mirror` assumes of CartPole's frames: the left-right mirror image of the frame of
+    (x, x_dot, theta, theta_dot) is the frame of their negation, in every view, up to one grey
+    level of rounding."""
+    from latentbench.render import VIEWS, render
+
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(64, 4)) * [0.5, 1.0, 1.0, 1.0]
+    states[:, 2] = rng.uniform(-np.pi, np.pi, 64)
+    for view in VIEWS:
+        a = render(states, view=view, image_size=32, channels=3).astype(int)
+        b = render(-states, view=view, image_size=32, channels=3).astype(int)
+        diff = np.abs(a[:, :, ::-1] - b)  # (N, H, W, C): mirror W
+        assert diff.max() <= 1 and (diff > 0).mean() < 1e-4, view

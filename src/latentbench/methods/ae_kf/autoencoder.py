@@ -146,11 +146,17 @@ class AutoencoderTrainer(Trainer):
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.config.lr)
 
     def initialize(self, gens: Generators) -> None:
-        """Per-pixel mean and std of (at most 8192) observed train frames."""
+        """Per-pixel mean and std of (at most 8192) observed train frames (with `mirror`, of
+        them and their mirror images, so that standardizing commutes with the mirror)."""
         idx = self._seen[torch.randperm(len(self._seen), generator=gens.data)[:8192]]
         x = self.train.images[idx].float().div(255.0)
-        self.model.pix_mean.copy_(x.mean(0))
-        self.model.pix_scale.copy_(x.std(0) + PIXEL_EPS)
+        if self.config.mirror:  # the statistics of the frames and their mirror images
+            x = torch.cat([x, x.flip(-1)])
+        mean, std = x.mean(0), x.std(0)
+        if self.config.mirror:  # symmetric to the last bit (a + b is b + a; sums over x are not)
+            mean, std = (mean + mean.flip(-1)) / 2, (std + std.flip(-1)) / 2
+        self.model.pix_mean.copy_(mean)
+        self.model.pix_scale.copy_(std + PIXEL_EPS)
 
     def steps_per_epoch(self) -> int:
         return math.ceil(len(self._seen) / self.config.batch)

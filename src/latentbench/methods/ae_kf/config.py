@@ -24,6 +24,14 @@ class AEKFConfig:
     frames: int = option(
         1, "encoder input: 1 frame, or 2 (frame t and its difference)", (1, 2), stage="autoencoder"
     )
+    mirror: bool = option(
+        False,
+        "mirror-equivariant codes: the encoder reads each frame and its left-right mirror "
+        "image; the first min(2, code_dim) coordinates change sign under the mirror (the "
+        "cart's x and the pole's side), the others do not (docs/ae_kf.md)",
+        stage="autoencoder",
+        backfill=(False,),
+    )
     enc_width: int = option(
         32, "channels of the encoder's stride-2 convolutions (x1, x1, x2)", stage="autoencoder"
     )

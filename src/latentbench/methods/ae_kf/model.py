@@ -97,8 +97,26 @@ class AEKF(nn.Module):
         prev = None if previous is None else self.standardize(previous)
         inp = stack_frames(x, self.cfg.frames, prev)
         b, k = inp.shape[:2]
-        raw = self.encoder(inp.flatten(0, 1)).view(b, k, -1)
+        raw = self.raw_codes(inp.flatten(0, 1)).view(b, k, -1)
         return (raw - self.code_shift) / self.code_scale
+
+    def raw_codes(self, inp: Tensor) -> Tensor:
+        """(N, C * frames, H, W) standardized encoder inputs -> (N, code_dim) unstandardized
+        codes. With `mirror` the encoder e also reads the left-right mirror image m(inp), and
+        the codes are (e(inp) - e(m(inp))) / 2 on the first `n_odd` coordinates and
+        (e(inp) + e(m(inp))) / 2 on the rest, so mirroring a frame flips the sign of exactly
+        those (`AutoencoderTrainer.initialize` makes the pixel statistics mirror-symmetric)."""
+        if not self.cfg.mirror:
+            return self.encoder(inp)
+        raw, mirrored = self.encoder(torch.cat([inp, inp.flip(-1)])).chunk(2)
+        n = self.n_odd
+        return torch.cat([raw[:, :n] - mirrored[:, :n], raw[:, n:] + mirrored[:, n:]], 1) / 2
+
+    @property
+    def n_odd(self) -> int:
+        """How many leading code coordinates are odd under the mirror (0 without `mirror`): x
+        and the pole's side, min(2, code_dim)."""
+        return min(2, self.cfg.code_dim) if self.cfg.mirror else 0
 
     def decode(self, codes: Tensor) -> Tensor:
         """(..., code_dim) standardized codes -> (..., C, H, W) standardized pixels."""
