@@ -7,7 +7,11 @@ Encodes every frame of the train and test splits (`encode_split`, no Kalman filt
 affine probe (`metrics.fit_probe`) and the cubic one (`nonlinear_probe.fit_nonlinear_probe`,
 one group per episode) on the train frames' codes and prints their test R^2 for the position
 targets: x, and cos / sin / abs(sin) of the angle (abs(sin) says whether a code sees how far
-the pole leans but not to which side). `--figure` draws eight test frames at angles from -2.5
+the pole leans but not to which side). It then prints, per number of the code, its squared
+correlation over the test frames with x, sin theta, cos theta, x cos theta and sin theta cos
+theta: which state each number carries (on swing-up's folded mirror codes both odd numbers
+are x, and sin theta cos theta, which vanishes at horizontal, is what is left of the pole's
+side). `--figure` draws eight test frames at angles from -2.5
 to 3.1 rad above the decoder's image of their codes. docs/ae_kf.md holds the numbers (swing-up).
 """
 
@@ -28,6 +32,8 @@ from latentbench.registry import get_class
 from latentbench.training import load_with
 
 NAMES = ("x", "cos", "sin", "abs_sin")
+#: the functions of the state each code number is correlated with
+FEATURES = ("x", "sin", "cos", "x_cos", "sin_cos")
 ANGLES = (-2.5, -1.6, -0.8, 0.0, 0.8, 1.6, 2.5, 3.1)
 
 
@@ -35,6 +41,16 @@ def _targets(states: np.ndarray) -> np.ndarray:
     """(n, 4) states -> (n, 4) x, cos theta, sin theta, |sin theta|."""
     c = circular_targets(states)
     return np.stack([c[:, 0], c[:, COS], c[:, SIN], np.abs(c[:, SIN])], 1)
+
+
+def coordinate_r2(codes: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """(n, p) codes, (n, 4) states -> (p, len(FEATURES)) squared correlation of each code number
+    with each of `FEATURES`."""
+    x, th = states[:, 0], states[:, 2]
+    feats = np.stack([x, np.sin(th), np.cos(th), x * np.cos(th), np.sin(th) * np.cos(th)], 1)
+    zc, fc = codes - codes.mean(0), feats - feats.mean(0)
+    cov = zc.T @ fc
+    return cov**2 / np.outer((zc**2).sum(0), (fc**2).sum(0))
 
 
 def _codes(model: torch.nn.Module, split) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -89,6 +105,10 @@ def main() -> None:
         print(
             f"  {name:6s} " + "  ".join(f"{n} {v:.3f}" for n, v in zip(NAMES, probe, strict=True))
         )
+    corr = coordinate_r2(z_te, ds.split("test").states.numpy())
+    print("  squared correlation of each code number over the test frames:")
+    for j, row in enumerate(corr):
+        print(f"    z{j}: " + "  ".join(f"{n} {v:.2f}" for n, v in zip(FEATURES, row, strict=True)))
     if args.figure is not None:
         _figure(model, ds.split("test"), args.figure)
         print(f"wrote {args.figure}")
