@@ -137,3 +137,22 @@ def test_cnfpf_starts_from_an_nfpf_checkpoint(tmp_path: Path, tiny_dataset: Path
     a, b = pd.read_csv(sweep / "runs.csv"), pd.read_csv(one / "runs.csv")
     assert list(a["proposal"]) == ["flow"] * 4 + ["bootstrap"] * 4 + ["codes"] * 4
     pd.testing.assert_frame_equal(a.drop(columns="ms_per_step"), b.drop(columns="ms_per_step"))
+
+
+def test_an_interrupted_train_says_how_to_resume(
+    tmp_path: Path, tiny_dataset: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C (or SIGTERM, which unwinds as Ctrl-C) in `train` names train's own --resume, not
+    compare's, in one line with status 130."""
+    import latentbench.training
+
+    def interrupt(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(latentbench.training, "train_with", interrupt)
+    out = str(tmp_path / "m.pt")
+    res = run_cli("train", "ae-kf", "--data", str(tiny_dataset), "--out", out)
+    assert res.returncode == 130
+    assert res.stderr.strip().splitlines() == [
+        "interrupted: --out holds the last finished epoch, if any; rerun train with --resume"
+    ]

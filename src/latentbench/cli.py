@@ -868,8 +868,18 @@ def _terminate_as_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
-def _interrupted() -> None:
-    _error_line("interrupted: finished runs are stored; rerun compare with --resume to continue")
+_RESUMABLE = ("compare", "suite", "robustness")  #: commands whose --resume redoes missing runs
+
+
+def _interrupted(command: str) -> None:
+    """One line saying what an interrupted `command` kept and how to continue; status 130."""
+    if command == "train":
+        text = "interrupted: --out holds the last finished epoch, if any; rerun train with --resume"
+    elif command in _RESUMABLE:
+        text = f"interrupted: finished runs are stored; rerun {command} with --resume to continue"
+    else:
+        text = "interrupted"
+    _error_line(text)
     sys.exit(130)
 
 
@@ -890,6 +900,7 @@ def main() -> None:
     debug = len(args) < len(sys.argv) - 1 or bool(os.environ.get("LATENTBENCH_DEBUG"))
     if debug:
         os.environ["LATENTBENCH_DEBUG"] = "1"
+    command = next((a for a in args if not a.startswith("-")), "")
     try:
         rc = app(args=args, standalone_mode=False)  # typer returns an Exit's code, not raising it
     except LatentbenchError as exc:
@@ -908,7 +919,7 @@ def main() -> None:
             _error_line(f"error: {exc.format_message()}{hint}")  # type: ignore[attr-defined]
         sys.exit(int(getattr(exc, "exit_code", 2)))
     except (KeyboardInterrupt, Abort):
-        _interrupted()
+        _interrupted(command)
     except Exception as exc:  # a bug: still one line unless --debug
         if debug:
             raise
@@ -916,5 +927,5 @@ def main() -> None:
         _error_line(f"error: {type(exc).__name__}: {msg} (rerun with --debug for details)")
         sys.exit(1)
     if rc == 130:  # typer turns Ctrl-C into Exit(130)
-        _interrupted()
+        _interrupted(command)
     sys.exit(rc if isinstance(rc, int) else 0)
