@@ -350,24 +350,6 @@ def test_mirror_codes_change_sign_on_the_odd_coordinates_only(dots, frames) -> N
     assert not torch.allclose(plain.encode(x.flip(-1))[..., :2], -raw[..., :2], atol=1e-3)
 
 
-@pytest.mark.parametrize("code_dim, odd", [(4, 3), (4, 1), (2, 3)])
-def test_mirror_odd_sets_how_many_codes_change_sign(dots, code_dim: int, odd: int) -> None:
-    """`mirror_odd` leading codes are odd under the mirror (at most code_dim), the rest even."""
-    from latentbench.methods.ae_kf.model import AEKF
-
-    cfg = replace(DOT_CFG, code_dim=code_dim, mirror=True, mirror_odd=odd)
-    model = AEKF(cfg, (1, 16, 16))
-    x = dots[2].images[:40].float().div(255.0)[None]  # (1, 40, C, H, W)
-    with torch.no_grad():
-        raw, mirrored = model.encode(x), model.encode(x.flip(-1))
-    n = min(odd, code_dim)
-    torch.testing.assert_close(mirrored[..., :n], -raw[..., :n], rtol=0, atol=1e-5)
-    torch.testing.assert_close(mirrored[..., n:], raw[..., n:], rtol=0, atol=1e-5)
-    assert raw.std(1).min() > 1e-4  # every code number varies (zero would be odd and even)
-    with pytest.raises(UsageError, match="--mirror-odd"):
-        replace(cfg, mirror_odd=0).validate()
-
-
 def test_the_renderer_is_mirror_symmetric() -> None:
     """What `mirror` assumes of CartPole's frames: the left-right mirror image of the frame of
     (x, x_dot, theta, theta_dot) is the frame of their negation, in every view, up to one grey

@@ -27,17 +27,10 @@ class AEKFConfig:
     mirror: bool = option(
         False,
         "mirror-equivariant codes: the encoder reads each frame and its left-right mirror "
-        "image; the first min(mirror_odd, code_dim) coordinates change sign under the mirror "
-        "(the cart's x and the pole's side), the others do not (docs/ae_kf.md)",
+        "image; the first min(2, code_dim) coordinates change sign under the mirror (the "
+        "cart's x and the pole's side), the others do not (docs/ae_kf.md)",
         stage="autoencoder",
         backfill=(False,),
-    )
-    mirror_odd: int = option(
-        2,
-        "with mirror: how many leading code numbers are odd under the mirror (3 with "
-        "code_dim=4 leaves the pole's side a number the cart does not take: docs/ae_kf.md)",
-        stage="autoencoder",
-        backfill=(2,),
     )
     enc_width: int = option(
         32, "channels of the encoder's stride-2 convolutions (x1, x1, x2)", stage="autoencoder"
@@ -113,7 +106,5 @@ class AEKFConfig:
                 f"{self.method}: --finetune-epochs must be in [0, epochs), "
                 f"got {self.finetune_epochs}"
             )
-        if self.mirror_odd < 1:
-            raise UsageError(f"{self.method}: --mirror-odd must be positive, got {self.mirror_odd}")
         if self.window < 3:
             raise UsageError(f"{self.method}: --window must be at least 3, got {self.window}")

@@ -103,14 +103,14 @@ class AEKF(nn.Module):
     def raw_codes(self, inp: Tensor) -> Tensor:
         """(N, C * frames, H, W) standardized encoder inputs -> (N, code_dim) unstandardized
         codes. With `mirror` the encoder e also reads the left-right mirror image m(inp), and
-        the codes are (e(inp) - e(m(inp))) / 2 on the first min(mirror_odd, code_dim)
-        coordinates (x and the pole's side) and (e(inp) + e(m(inp))) / 2 on the rest, so
-        mirroring a frame flips the sign of exactly those (`AutoencoderTrainer.initialize` makes
-        the pixel statistics mirror-symmetric)."""
+        the codes are (e(inp) - e(m(inp))) / 2 on the first min(2, code_dim) coordinates (x and
+        the pole's side) and (e(inp) + e(m(inp))) / 2 on the rest, so mirroring a frame flips
+        the sign of exactly those (`AutoencoderTrainer.initialize` makes the pixel statistics
+        mirror-symmetric)."""
         if not self.cfg.mirror:
             return self.encoder(inp)
         raw, mirrored = self.encoder(torch.cat([inp, inp.flip(-1)])).chunk(2)
-        n = min(self.cfg.mirror_odd, self.cfg.code_dim)
+        n = min(2, self.cfg.code_dim)
         return torch.cat([raw[:, :n] - mirrored[:, :n], raw[:, n:] + mirrored[:, n:]], 1) / 2
 
     def decode(self, codes: Tensor) -> Tensor:
