@@ -166,6 +166,15 @@ def test_train_dqn_is_deterministic_and_learns() -> None:
     assert any(not torch.equal(sd0[k], sd1[k]) for k in sd1)
 
 
+def test_train_dqn_leaves_no_logger_folder(tmp_path, monkeypatch) -> None:
+    import tempfile
+
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    train_dqn(seed=0, timesteps=TINY)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_train_then_cache(tmp_path, monkeypatch) -> None:
     first = make_policy("dqn", epsilon=0.1, seed=7, cache_dir=tmp_path, dqn_timesteps=TINY)
     d = first.describe()

@@ -201,6 +201,7 @@ def train_dqn(
     import gymnasium
     import stable_baselines3
     from stable_baselines3 import DQN
+    from stable_baselines3.common.logger import Logger
 
     seed = check_int(seed, "DQN seed", 0)
     timesteps = check_int(timesteps, "DQN timesteps", 1)
@@ -217,6 +218,8 @@ def train_dqn(
             verbose=0,
             **kwargs,
         )
+        # SB3 would otherwise make an empty /tmp/SB3-<time> folder for its default logger
+        model.set_logger(Logger(folder=None, output_formats=[]))
         callback = _progress_callback(timesteps) if progress else None
         model.learn(total_timesteps=timesteps, callback=callback)
         env.close()
