@@ -11,8 +11,12 @@ the pole leans but not to which side). It then prints, per number of the code, i
 correlation over the test frames with x, sin theta, cos theta, x cos theta and sin theta cos
 theta: which state each number carries (on swing-up's folded mirror codes both odd numbers
 are x, and sin theta cos theta, which vanishes at horizontal, is what is left of the pole's
-side). `--figure` draws eight test frames at angles from -2.5
-to 3.1 rad above the decoder's image of their codes. docs/ae_kf.md holds the numbers (swing-up).
+side). Last, label-free, it prints the tail of the val frames' reconstruction error (each
+frame's mean squared error in standardized pixels: mean, 90th, 99th, 99.9th percentile, max),
+which after the joint epochs tells swing-up's folded codes from the separated ones.
+`--figure` draws eight test frames at angles from -2.5 to 3.1 rad above the decoder's image of
+their codes. A checkpoint of an unfinished training (`train` stopped after some epochs) is read
+as it stands. docs/ae_kf.md holds the numbers (swing-up).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from latentbench.checkpoint import load_checkpoint
 from latentbench.circular import COS, SIN, circular_targets, wrap_angle
 from latentbench.data import load_dataset
 from latentbench.methods.ae_kf.model import encode_split
@@ -60,6 +65,29 @@ def _codes(model: torch.nn.Module, split) -> tuple[np.ndarray, np.ndarray, np.nd
     return np.concatenate(codes), _targets(split.states.numpy()), groups
 
 
+def _load(method: str, path: Path) -> tuple[torch.nn.Module, str]:
+    """The model of a checkpoint, finished or not, and a note on how far its training got."""
+    trainer_class = get_class(method).trainer_class
+    ckpt = load_checkpoint(path, kind=trainer_class.kind)
+    if ckpt.state.get("done", False):
+        return load_with(trainer_class, path)[0], "finished"
+    model = trainer_class.model_from_checkpoint(ckpt, path)
+    model.load_state_dict(ckpt.tensors)
+    return model.eval(), f"unfinished, after epoch {ckpt.state.get('epoch', 0)}"
+
+
+@torch.no_grad()
+def frame_errors(model: torch.nn.Module, split) -> np.ndarray:
+    """(n,) each frame's mean squared reconstruction error in standardized pixels (n: the
+    split's frames, every episode from its first frame)."""
+    out = []
+    for i in range(split.n_episodes):
+        x = split.episode(i).float_images("cpu")[0]  # (T, C, H, W)
+        drawn = model.decode(model.encode(x[None])[0])
+        out.append((drawn - model.standardize(x)).pow(2).flatten(1).mean(1).double().numpy())
+    return np.concatenate(out)
+
+
 def _figure(model: torch.nn.Module, split, path: Path) -> None:
     """Eight test frames (top) and the decoder's image of their codes (bottom)."""
     import matplotlib
@@ -95,12 +123,12 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     ds = load_dataset(args.dataset)
-    model, _ = load_with(get_class(args.method).trainer_class, args.checkpoint)
+    model, how_far = _load(args.method, args.checkpoint)
     z_tr, y_tr, g_tr = _codes(model, ds.split("train"))
     z_te, y_te, _ = _codes(model, ds.split("test"))
     affine = r2_per_dim(fit_probe(z_tr, y_tr).apply(z_te), y_te)
     cubic = r2_per_dim(fit_nonlinear_probe(z_tr, y_tr, g_tr).apply(z_te), y_te)
-    print(f"{args.checkpoint.name}: code_dim {z_tr.shape[1]}, test R^2 of the codes")
+    print(f"{args.checkpoint.name} ({how_far}): code_dim {z_tr.shape[1]}, test R^2 of the codes")
     for name, probe in (("affine", affine), ("cubic", cubic)):
         print(
             f"  {name:6s} " + "  ".join(f"{n} {v:.3f}" for n, v in zip(NAMES, probe, strict=True))
@@ -109,6 +137,12 @@ def main() -> None:
     print("  squared correlation of each code number over the test frames:")
     for j, row in enumerate(corr):
         print(f"    z{j}: " + "  ".join(f"{n} {v:.2f}" for n, v in zip(FEATURES, row, strict=True)))
+    err = frame_errors(model, ds.split("val"))
+    q = np.quantile(err, [0.9, 0.99, 0.999])
+    print(
+        f"  val reconstruction error per frame ({len(err)} frames): mean {err.mean():.4f}  "
+        f"p90 {q[0]:.4f}  p99 {q[1]:.4f}  p99.9 {q[2]:.4f}  max {err.max():.4f}"
+    )
     if args.figure is not None:
         _figure(model, ds.split("test"), args.figure)
         print(f"wrote {args.figure}")
