@@ -131,13 +131,15 @@ def test_the_chain_ae_kf_nfpf_cnfpf_trains_each_model_once_without_changing_a_nu
     from latentbench.presets import PRESETS
 
     quick = PRESETS["quick"]
-    tiny = {"ae_epochs": 2, "ae_finetune_epochs": 1, "base_steps": 20, "flow_steps": 10}
+    # the smallest models of the chain (one autoencoder epoch, few particles): the test is about
+    # which run trains what, not about the numbers' quality
+    tiny = {"ae_epochs": 1, "ae_finetune_epochs": 0, "base_steps": 20, "flow_steps": 10}
     params = {
-        "ae-kf": {"epochs": 2, "finetune_epochs": 1},
-        "nfpf": {"particles": 16, **tiny},
+        "ae-kf": {"epochs": 1, "finetune_epochs": 0},
+        "nfpf": {"particles": 8, **tiny},
         "cnfpf": {
-            "particles": 64, **{f"nfpf.{k}": v for k, v in tiny.items()}, "epochs": 1,
-            "train_particles": 8, "window": 8, "batch": 8, "filter_proposal": "codes",
+            "particles": 16, **{f"nfpf.{k}": v for k, v in tiny.items()}, "epochs": 1,
+            "train_particles": 4, "window": 8, "batch": 8, "filter_proposal": "codes",
         },
     }  # fmt: skip
     preset = replace(quick, compare=replace(quick.compare, method_params=params))
