@@ -137,6 +137,11 @@ def test_compare_bad_input(tmp_path: Path, tiny_dataset: Path) -> None:
         ),
         "--threads",
     )
+    # the tiny dataset's episodes are at most 60 frames: the quick preset's 50 fit, 80 do not
+    short = ["compare", "--data", str(tiny_dataset), "--methods", "pca", "--out", out]
+    assert_usage_error(run_cli(*short, "--eval-length", "6"), "--eval-length must exceed")
+    assert_usage_error(run_cli(*short, "--eval-length", "80"), "no episode of at least 80 frames")
+    assert not (tmp_path / "r").exists()
 
 
 def test_list_shows_one_line_per_method_and_the_presets() -> None:

@@ -12,7 +12,7 @@ import pytest
 from latentbench.collect import collect
 from latentbench.compare import run_compare
 from latentbench.errors import UsageError
-from latentbench.presets import PRESETS, CompareConfig, Preset
+from latentbench.presets import PRESETS, CompareConfig, Preset, with_eval_length
 from latentbench.registry import parse_methods
 from latentbench.studies.suite import (
     ROBUSTNESS_VARIANTS,
@@ -117,19 +117,62 @@ def test_name_lists():
 def test_each_robustness_variant_changes_one_setting_of_the_standard_task(tmp_path):
     base = get_task("standard").collect_config("standard")
     for ds in robustness_datasets(list(ROBUSTNESS_VARIANTS), "standard", tmp_path):
-        changed = {k for k, v in vars(ds.config).items() if getattr(base, k) != v}
-        want = set(ROBUSTNESS_VARIANTS[ds.name][0])
+        variant = ROBUSTNESS_VARIANTS[ds.name]
+        changed = {k: v for k, v in vars(ds.config).items() if getattr(base, k) != v}
+        # the DQN's epsilon goes with its policy, the random policy's episodes with its own
+        assert len(set(variant.changes) - {"epsilon"}) <= 1
+        want = dict(variant.changes)
+        if variant.episodes_factor != 1:
+            want["episodes"] = base.episodes * variant.episodes_factor
         assert changed == want, ds.name
-        assert len(want - {"epsilon"}) <= 1  # the DQN's epsilon goes with its policy
+        assert ds.eval_length == variant.eval_length
         ds.config.validate()
-        for key, value in ROBUSTNESS_VARIANTS[ds.name][0].items():
+        for key, value in want.items():
             assert f"--{key.replace('_', '-')} {value}" in ds.collect_command
 
 
-def test_a_variant_too_short_to_score_is_reported_and_the_study_goes_on(tmp_path, tiny):
-    # random actions: episodes of about 22 frames, none as long as the 30-frame segments
+def test_the_random_variant_is_scored_on_its_own_segments(tmp_path, tiny):
+    """Random actions end episodes after about 24 frames: the variant collects 7x the preset's
+    episodes and scores 20-frame segments, as `compare --eval-length 20` does by hand."""
+    (ds,) = robustness_datasets(["random"], "tiny", tmp_path / "data")
+    assert ds.config.episodes == 7 * tiny.collect.episodes and ds.eval_length == 20
     res = run_study(
-        robustness_datasets(["random", "epsilon0.2"], "tiny", tmp_path / "data"),
+        [ds],
+        column="variant",
+        title="robustness",
+        specs=parse_methods("pca[components=4]"),
+        seeds=[0],
+        out=tmp_path / "study",
+        preset=tiny,
+        say=lambda _: None,
+        progress=False,
+    )
+    assert not res.unscored and (res.runs["status"] == "ok").all()
+    info = json.loads((tmp_path / "study" / "run_info.json").read_text())
+    assert "--eval-length 20" in info["datasets"]["random"]["compare"]
+    manifest = json.loads((tmp_path / "study" / "random" / "experiment.json").read_text())
+    assert manifest["eval_length"] == 20
+    run_compare(
+        data=ds.path,
+        specs=parse_methods("pca[components=4]"),
+        seeds=[0],
+        out=tmp_path / "by-hand",
+        preset=with_eval_length(tiny, 20),
+        progress=False,
+    )
+    by_hand = pd.read_csv(tmp_path / "by-hand" / "runs.csv")
+    pd.testing.assert_frame_equal(
+        _stable(res.runs[by_hand.columns]), _stable(by_hand), check_dtype=False
+    )
+
+
+def test_a_variant_too_short_to_score_is_reported_and_the_study_goes_on(tmp_path, tiny):
+    # 9 episodes of random actions scored on the preset's segments: about 24 frames each,
+    # none as long as the 30-frame segments
+    short, other = robustness_datasets(["random", "epsilon0.2"], "tiny", tmp_path / "data")
+    short = replace(short, config=replace(short.config, episodes=9), eval_length=0)
+    res = run_study(
+        [short, other],
         column="variant",
         title="robustness",
         specs=parse_methods("pca[components=4]"),

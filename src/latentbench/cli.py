@@ -399,6 +399,15 @@ def compare(
             "match the dataset's preset."
         ),
     ] = "quick",
+    eval_length: Annotated[
+        int | None,
+        typer.Option(
+            "--eval-length",
+            help="Frames per scored test (and probe) segment, for episodes shorter than the "
+            "preset's.",
+            show_default="the preset's: quick 50, standard 100",
+        ),
+    ] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     jobs: Annotated[int, typer.Option(help="Parallel local jobs.")] = 1,
     threads: Annotated[
@@ -430,10 +439,10 @@ def compare(
     """
     from latentbench.compare import run_compare
     from latentbench.defaults import default_results_dir, ensure_dataset
-    from latentbench.presets import get_preset
+    from latentbench.presets import get_preset, with_eval_length
     from latentbench.registry import load_grid_toml, parse_methods
 
-    p = get_preset(preset)
+    p = with_eval_length(get_preset(preset), eval_length)
     check_device(device)
     if config is not None and methods is not None:
         raise UsageError("give either --methods or --config, not both")

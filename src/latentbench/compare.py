@@ -197,7 +197,8 @@ def run_compare(
         if len(ds.split(split).window_starts(preset.compare.eval_length)) == 0:
             raise DatasetError(
                 f"{data}: the {split} split has no episode of at least "
-                f"{preset.compare.eval_length} frames (the preset's eval_length)"
+                f"{preset.compare.eval_length} frames (the segment length; --eval-length "
+                "scores shorter ones)"
             )
     trained = {m: checkpoint_params(m, Path(p)) for m, p in (checkpoints or {}).items()}
     _warn_checkpoint_params(runs, trained)

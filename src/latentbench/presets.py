@@ -12,7 +12,15 @@ from typing import Any
 
 from latentbench.errors import UsageError
 
-__all__ = ["CollectConfig", "CompareConfig", "Preset", "PRESETS", "get_preset", "preset_of_dataset"]
+__all__ = [
+    "CollectConfig",
+    "CompareConfig",
+    "Preset",
+    "PRESETS",
+    "get_preset",
+    "preset_of_dataset",
+    "with_eval_length",
+]
 
 
 @dataclass(frozen=True)
@@ -133,6 +141,21 @@ def get_preset(name: str) -> Preset:
         return PRESETS[name]
     except KeyError:
         raise UsageError(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}") from None
+
+
+def with_eval_length(preset: Preset, eval_length: int | None) -> Preset:
+    """`preset` scoring test (and probe) segments of `eval_length` frames (None: its own).
+
+    UsageError unless a segment keeps frames after the burn-in to score."""
+    if eval_length is None:
+        return preset
+    burn_in = preset.compare.burn_in
+    if eval_length <= burn_in + 1:
+        raise UsageError(
+            f"--eval-length must exceed the burn-in of {burn_in} frames by at least 2, "
+            f"got {eval_length}"
+        )
+    return replace(preset, compare=replace(preset.compare, eval_length=eval_length))
 
 
 def with_overrides(cfg: CollectConfig, **overrides: Any) -> CollectConfig:

@@ -18,9 +18,10 @@ and the compare's own run info). A local run (`--jobs`) and a cluster (`--backen
 
 The suite's datasets are the tasks at the preset (`data/<task>-<preset>.h5`, `data/<preset>.h5`
 for the standard task). The robustness variants (`ROBUSTNESS_VARIANTS`) are the standard task
-at the preset with one collect setting changed (`data/robustness-<variant>-<preset>.h5`).
-A dataset the compare cannot score (a policy whose episodes are all shorter than the preset's
-segments) is reported as such in `run_info.json` and `summary.md`, and the study goes on.
+at the preset with one collect setting changed (`data/robustness-<variant>-<preset>.h5`); the
+random policy's short episodes come with more of them and shorter scored segments (`Variant`).
+A dataset the compare cannot score (episodes all shorter than its segments) is reported as such
+in `run_info.json` and `summary.md`, and the study goes on.
 """
 
 from __future__ import annotations
@@ -36,46 +37,69 @@ import pandas as pd
 
 from latentbench.errors import DatasetError, UsageError
 from latentbench.io import atomic_write_text
-from latentbench.presets import CollectConfig, Preset
+from latentbench.presets import CollectConfig, Preset, with_eval_length
 from latentbench.registry import MethodSpec
 
 __all__ = [
     "ROBUSTNESS_VARIANTS",
     "StudyDataset",
     "StudyOutcome",
+    "Variant",
     "parse_names",
     "robustness_datasets",
     "run_study",
     "task_datasets",
 ]
 
-#: variant -> (the collect settings it changes from the standard task's, what it tests)
-ROBUSTNESS_VARIANTS: dict[str, tuple[dict[str, Any], str]] = {
-    "standard": ({}, "the standard task itself, the reference column"),
-    "full-view": ({"view": "full"}, "the whole screen: the cart and pole at half the scale"),
-    "size24": ({"image_size": 24}, "24x24 frames"),
-    "size48": ({"image_size": 48}, "48x48 frames"),
-    "size64": ({"image_size": 64}, "64x64 frames"),
-    "rgb": ({"channels": 3}, "RGB frames"),
-    "dqn": (
+
+@dataclass(frozen=True)
+class Variant:
+    """A robustness variant: the collect settings it changes from the standard task's, what it
+    tests, and for a policy whose episodes are short, how many times the preset's episodes it
+    collects (to keep about the standard's frame count) and the segment length it is scored on
+    (`compare --eval-length`; 0: the preset's)."""
+
+    changes: dict[str, Any]
+    description: str
+    episodes_factor: int = 1
+    eval_length: int = 0
+
+
+ROBUSTNESS_VARIANTS: dict[str, Variant] = {
+    "standard": Variant({}, "the standard task itself, the reference column"),
+    "full-view": Variant({"view": "full"}, "the whole screen: the cart and pole at half the scale"),
+    "size24": Variant({"image_size": 24}, "24x24 frames"),
+    "size48": Variant({"image_size": 48}, "48x48 frames"),
+    "size64": Variant({"image_size": 64}, "64x64 frames"),
+    "rgb": Variant({"channels": 3}, "RGB frames"),
+    "dqn": Variant(
         {"policy": "dqn", "epsilon": 0.2},
         "the DQN policy (at epsilon 0.2: above it its episodes collapse)",
     ),
-    "random": ({"policy": "random"}, "uniform random actions (episodes of about 22 steps)"),
-    "epsilon0.2": ({"epsilon": 0.2}, "the LQR policy with fewer random actions"),
+    # the pole falls after about 24 steps (standard: 169): 7x the episodes give about the
+    # standard's frames, and 20-frame segments (15 scored after the burn-in) fit half of them
+    "random": Variant(
+        {"policy": "random"},
+        "uniform random actions: episodes of about 24 frames, 7x as many, 20-frame segments",
+        episodes_factor=7,
+        eval_length=20,
+    ),
+    "epsilon0.2": Variant({"epsilon": 0.2}, "the LQR policy with fewer random actions"),
 }
 
 
 @dataclass(frozen=True)
 class StudyDataset:
     """One dataset of a study: its name (the folder and the study column's value), a line on
-    what it is, its collect config and file, and the command that collects it by hand."""
+    what it is, its collect config and file, the command that collects it by hand, and the
+    length of its scored segments (0: the preset's)."""
 
     name: str
     description: str
     config: CollectConfig
     path: Path
     collect_command: str
+    eval_length: int = 0
 
 
 @dataclass
@@ -129,11 +153,15 @@ def robustness_datasets(variants: Sequence[str], preset: str, data_dir: Path) ->
     base = get_task("standard").collect_config(preset)
     out = []
     for name in variants:
-        changes, description = ROBUSTNESS_VARIANTS[name]
+        v = ROBUSTNESS_VARIANTS[name]
+        changes = dict(v.changes)
+        if v.episodes_factor != 1:
+            changes["episodes"] = base.episodes * v.episodes_factor
         path = Path(data_dir) / f"robustness-{name}-{preset}.h5"
-        flags = "".join(f" --{k.replace('_', '-')} {v}" for k, v in changes.items())
+        flags = "".join(f" --{k.replace('_', '-')} {val}" for k, val in changes.items())
         command = f"latentbench collect --preset {preset}{flags} --out {path}"
-        out.append(StudyDataset(name, description, replace(base, **changes), path, command))
+        config = replace(base, **changes)
+        out.append(StudyDataset(name, v.description, config, path, command, v.eval_length))
     return out
 
 
@@ -200,17 +228,20 @@ def run_study(
             f"  dataset {ds.path} ({'kept' if collected.reused else 'collected'}, "
             f"checksum {collected.checksum[:12]})"
         )
+        # a dataset with its own segment length: the preset's, but scored on those segments
+        ds_preset = with_eval_length(preset, ds.eval_length or None)
+        flags = [*compare_flags, *([f"--eval-length {ds.eval_length}"] if ds.eval_length else [])]
         entry: dict[str, Any] = {
             "description": ds.description,
             "dataset": str(ds.path),
             "dataset_checksum": collected.checksum,
             "collect": ds.collect_command,
-            "compare": _compare_command(ds.path, folder, preset.name, compare_flags),
+            "compare": _compare_command(ds.path, folder, preset.name, flags),
         }
         info["datasets"][ds.name] = entry
         try:
             res = run_compare(
-                data=ds.path, specs=specs, seeds=seeds, out=folder, preset=preset, **compare_kw
+                data=ds.path, specs=specs, seeds=seeds, out=folder, preset=ds_preset, **compare_kw
             )
         except DatasetError as exc:  # a dataset this preset cannot score (segments too long)
             outcome.unscored[ds.name] = entry["unscored"] = str(exc)
