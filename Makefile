@@ -28,8 +28,8 @@ demo: install
 	$(VENV)/bin/latentbench compare --methods all --jobs 2 --force
 
 # two pytest-xdist workers, one torch thread each (tests/conftest.py): the two cores, about
-# 6 min of pytest on a quiet 2-core development machine (5:37 and 6:26 on 2026-12-23; 9-11
-# in earlier sessions)
+# 6 min of pytest on a quiet 2-core development machine (5:37 and 6:26 on 2026-12-23; 9:37 on
+# 2026-12-24, a slow day for the whole machine: `make demo` took 17 min; 9-11 in earlier sessions)
 test: install
 	$(VENV)/bin/pytest -n 2
 
