@@ -13,6 +13,7 @@ from latentbench import kalman
 from latentbench import metrics as M
 from latentbench.datatypes import SplitData
 from latentbench.errors import UsageError
+from latentbench.methods.ae_kf.autoencoder import AutoencoderTrainer, whitening_basis
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.estimator import AEKFEstimator
 from latentbench.methods.ae_kf.model import encode_split
@@ -237,6 +238,29 @@ def test_bad_input_is_a_usage_error(dots) -> None:
         train_with(AEKFTrainer, dots[1], dots[1], replace(DOT_CFG, batch=1000))
     assert AEKFEstimator().skip({"image_size": 4}) is not None
     assert AEKFEstimator().skip({"image_size": 32}) is None
+
+
+def test_the_whitening_basis_weighs_each_principal_component_by_its_inverse_std(
+    trained, dots
+) -> None:
+    """whiten=k: the residual's loss term is along the top-k principal directions of the
+    standardized train frames, component i scaled by 1 / sqrt(s_i) (s_i the frames' std along
+    it), so its square weighs 1 / s_i."""
+    trainer, _ = trained
+    model, train = trainer.model, dots[0]
+    basis = whitening_basis(model, train, 6).double()
+    x = model.standardize(train.images.float().div(255.0)).reshape(len(train.images), -1)
+    flat = x.double() - x.double().mean(0)
+    top = torch.linalg.eigvalsh(flat.T @ flat / len(flat))[-6:].flip(0)  # s_i^2, largest first
+    assert torch.allclose(basis.pow(2).sum(0), top.rsqrt(), rtol=1e-3)  # |v_i|^2 / s_i
+    proj = flat @ basis
+    assert torch.allclose(proj.var(0, unbiased=False), top.sqrt(), rtol=1e-3)  # s_i^2 / s_i
+    cov = proj.T @ proj / len(proj)
+    assert torch.allclose(cov, torch.diag(torch.diagonal(cov)), atol=1e-4)  # uncorrelated
+    with pytest.raises(UsageError, match="--whiten must be"):
+        AEKFConfig(whiten=-1).validate()
+    with pytest.raises(UsageError, match="exceeds"):
+        AutoencoderTrainer(train, dots[1], replace(DOT_CFG, whiten=100_000), "cpu")
 
 
 def test_online_filter_equals_filter(trained, dots) -> None:

@@ -75,13 +75,36 @@ def _window_starts(split: SplitData, window: int) -> Tensor:
     return torch.cat(out) if out else torch.zeros(0, dtype=torch.long)
 
 
-def _recon_loss(model: AEKF, images: Tensor) -> tuple[Tensor, Tensor]:
-    """MSE on standardized pixels of the last frame of each (B, frames, C, H, W) float batch,
-    and the codes (B, code_dim)."""
+def _recon_loss(model: AEKF, images: Tensor, white: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """MSE on standardized pixels of the last frame of each (B, frames, C, H, W) float batch
+    (plus, with `white` (D, k), the mean square of the residual's k half-whitened principal
+    components: `whitening_basis`), and the codes (B, code_dim)."""
     cur = images[:, -1:]
     prev = images[:, 0] if images.shape[1] == 2 else None
     code = model.encode(cur, prev)
-    return (model.decode(code) - model.standardize(cur)).pow(2).mean(), code[:, 0]
+    res = model.decode(code) - model.standardize(cur)
+    loss = res.pow(2).mean()
+    if white is not None:
+        loss = loss + (res.reshape(len(res), -1) @ white).pow(2).mean()
+    return loss, code[:, 0]
+
+
+@torch.no_grad()
+def whitening_basis(model: AEKF, split: SplitData, k: int) -> Tensor:
+    """(D, k) the top-k principal directions v_i of (at most 8192, evenly spaced) observed
+    standardized frames of `split`, each divided by the square root of the frames' standard
+    deviation s_i along it: the residual's component along v_i weighs 1 / s_i in the loss
+    (half whitening; full whitening, 1 / s_i^2, collapsed to the mean frame on the full view:
+    docs/ae_kf.md, "The full view"), so the directions of little variance, where the pole's
+    angle is, count more than in the pixel MSE and the largest ones less."""
+    seen = split.observed_frames()
+    idx = seen[:: max(1, math.ceil(len(seen) / 8192))]
+    dev = model.pix_mean.device
+    x = model.standardize(split.images[idx].to(dev).float().div(255.0)).reshape(len(idx), -1)
+    x = (x - x.mean(0)).double()
+    _, s, vt = torch.linalg.svd(x, full_matrices=False)
+    std = (s[:k] / math.sqrt(len(idx))).clamp(min=1e-6)
+    return (vt[:k].T / std.sqrt()).float()  # half whitening: component i weighs 1 / std_i
 
 
 class AutoencoderTrainer(Trainer):
@@ -119,8 +142,14 @@ class AutoencoderTrainer(Trainer):
         self.em_history: list[float] = []
         self.joint = False
         self._kf: KFTerms | None = None
+        self._white: Tensor | None = None  # the whitening basis (config.whiten), made once
         self.model: AEKF
         self._starts = _window_starts(self.train, cfg.window)
+        if cfg.whiten > min(n_seen, math.prod(self.image_shape)):
+            raise UsageError(
+                f"{cfg.method}: --whiten {cfg.whiten} exceeds the train frames' principal "
+                f"directions ({min(n_seen, math.prod(self.image_shape))})"
+            )
         if cfg.finetune_epochs and len(self._starts) == 0:
             raise UsageError(
                 f"{cfg.method}: the train split has no episode of {cfg.window + 1} frames "
@@ -183,7 +212,9 @@ class AutoencoderTrainer(Trainer):
     def loss(
         self, batch: Observations, *, epoch: int, frac: float, gens: Generators
     ) -> tuple[Tensor, dict[str, float]]:
-        recon, codes = _recon_loss(self.model, batch.float_images(self.device))
+        if self.config.whiten and self._white is None:
+            self._white = whitening_basis(self.model, self.train, self.config.whiten)
+        recon, codes = _recon_loss(self.model, batch.float_images(self.device), self._white)
         if not self.joint:
             return recon, {}
         assert self._kf is not None

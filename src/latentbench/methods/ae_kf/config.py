@@ -67,6 +67,14 @@ class AEKFConfig:
         stage="autoencoder training",
     )
     window: int = option(16, "frames per window in joint fine-tuning", stage="autoencoder training")
+    whiten: int = option(
+        0,
+        "add to the pixel MSE the mean square of the residual along the top WHITEN "
+        "principal directions of the standardized train frames, each weighed by 1 / its std "
+        "(half whitening; docs/ae_kf.md, 'The full view'; 0: off)",
+        stage="autoencoder training",
+        backfill=(0,),
+    )
     seed: int = option(0, "seed of the initialization and batch order")
 
     def unfloored(self) -> AEKFConfig:
@@ -91,6 +99,8 @@ class AEKFConfig:
                 raise UsageError(
                     f"{self.method}: --{flag} must be positive, got {getattr(self, name)}"
                 )
+        if self.whiten < 0:
+            raise UsageError(f"{self.method}: --whiten must be >= 0, got {self.whiten}")
         if self.em_iters < 0:
             raise UsageError(f"{self.method}: --em-iters must be >= 0, got {self.em_iters}")
         if not self.q_floor >= 0:
