@@ -60,6 +60,21 @@ def _suite(tmp_path, preset, **kw):
     )
 
 
+def _robustness(datasets, tmp_path, preset):
+    """A robustness study of pca on `datasets` into tmp_path/study."""
+    return run_study(
+        datasets,
+        column="variant",
+        title="robustness",
+        specs=parse_methods("pca[components=4]"),
+        seeds=[0],
+        out=tmp_path / "study",
+        preset=preset,
+        say=lambda _: None,
+        progress=False,
+    )
+
+
 def test_the_suite_is_each_tasks_collect_then_compare(tmp_path, tiny):
     res = _suite(tmp_path, tiny)
     assert list(res.folders) == TASK_PAIR
@@ -136,17 +151,7 @@ def test_the_random_variant_is_scored_on_its_own_segments(tmp_path, tiny):
     episodes and scores 20-frame segments, as `compare --eval-length 20` does by hand."""
     (ds,) = robustness_datasets(["random"], "tiny", tmp_path / "data")
     assert ds.config.episodes == 7 * tiny.collect.episodes and ds.eval_length == 20
-    res = run_study(
-        [ds],
-        column="variant",
-        title="robustness",
-        specs=parse_methods("pca[components=4]"),
-        seeds=[0],
-        out=tmp_path / "study",
-        preset=tiny,
-        say=lambda _: None,
-        progress=False,
-    )
+    res = _robustness([ds], tmp_path, tiny)
     assert not res.unscored and (res.runs["status"] == "ok").all()
     info = json.loads((tmp_path / "study" / "run_info.json").read_text())
     assert "--eval-length 20" in info["datasets"]["random"]["compare"]
@@ -171,17 +176,7 @@ def test_a_variant_too_short_to_score_is_reported_and_the_study_goes_on(tmp_path
     # none as long as the 30-frame segments
     short, other = robustness_datasets(["random", "epsilon0.2"], "tiny", tmp_path / "data")
     short = replace(short, config=replace(short.config, episodes=9), eval_length=0)
-    res = run_study(
-        [short, other],
-        column="variant",
-        title="robustness",
-        specs=parse_methods("pca[components=4]"),
-        seeds=[0],
-        out=tmp_path / "study",
-        preset=tiny,
-        say=lambda _: None,
-        progress=False,
-    )
+    res = _robustness([short, other], tmp_path, tiny)
     assert "no episode of at least 30 frames" in res.unscored["random"]
     assert list(res.folders) == ["epsilon0.2"]
     assert set(res.runs["variant"]) == {"epsilon0.2"}
