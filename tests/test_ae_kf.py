@@ -349,6 +349,9 @@ def test_a_floored_row_shares_the_unfloored_model_and_is_training_alone(dots, tm
     from latentbench.methods.nfpf.pretrain import ae_config_of
 
     assert ae_config_of(NFPFConfig()).q_floor == 0.0  # NFPF starts from the unfloored model
+    assert ae_config_of(NFPFConfig(ae_whiten=64)).whiten == 64  # and with ae-kf's whitened loss
+    with pytest.raises(UsageError, match="ae_whiten must be"):
+        NFPFConfig(ae_whiten=-1).validate()
 
 
 @pytest.mark.parametrize("frames", [1, 2])

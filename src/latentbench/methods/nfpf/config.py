@@ -121,6 +121,13 @@ class NFPFConfig:
         "likelihood (ae-kf's finetune_epochs; the standard preset sets 2, as for ae-kf)",
         stage="staged pre-training",
     )
+    ae_whiten: int = option(
+        0,
+        "recipe=staged: the autoencoder's whitened reconstruction term (ae-kf's whiten; "
+        "0: off)",
+        stage="staged pre-training",
+        backfill=(0,),
+    )
     ae_checkpoint: str = option(
         "",
         "recipe=staged: start from this trained ae-kf checkpoint instead of training one",
@@ -201,6 +208,8 @@ class NFPFConfig:
                 raise UsageError(
                     f"nfpf: {name} must be at least {least}, got {getattr(self, name)}"
                 )
+        if self.ae_whiten < 0:
+            raise UsageError(f"nfpf: ae_whiten must be >= 0, got {self.ae_whiten}")
         if not 0 <= self.ae_finetune_epochs < max(self.ae_epochs, 1):
             raise UsageError(
                 f"nfpf: ae_finetune_epochs must be in [0, ae_epochs), got {self.ae_finetune_epochs}"

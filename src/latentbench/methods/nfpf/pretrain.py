@@ -73,8 +73,9 @@ STAGE_CHUNK = 500  # steps of a staged fit between two checkpoints
 
 def ae_config_of(cfg: NFPFConfig) -> AEKFConfig:
     """The autoencoder the staged recipe uses: `ae_checkpoint`'s, or ae-kf's defaults with
-    code_dim = latent_dim / 2, `ae_epochs`, `ae_finetune_epochs` and the seed, unfloored (its
-    dynamics start from the codes' model as EM fits it; the ae-kf row shares this model)."""
+    code_dim = latent_dim / 2, `ae_epochs`, `ae_finetune_epochs`, `ae_whiten` and the seed,
+    unfloored (its dynamics start from the codes' model as EM fits it; the ae-kf row shares
+    this model)."""
     if cfg.ae_checkpoint:
         path = Path(cfg.ae_checkpoint)
         ckpt = load_checkpoint(path, kind="ae-kf")
@@ -83,6 +84,7 @@ def ae_config_of(cfg: NFPFConfig) -> AEKFConfig:
         code_dim=cfg.latent_dim // 2,
         epochs=cfg.ae_epochs,
         finetune_epochs=cfg.ae_finetune_epochs,
+        whiten=cfg.ae_whiten,
         seed=cfg.seed,
     ).unfloored()
 
