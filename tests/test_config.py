@@ -13,6 +13,7 @@ from latentbench.checkpoint import config_from_dict
 from latentbench.config import (
     check_choices,
     config_from_params,
+    config_identity,
     config_params,
     nested,
     option,
@@ -59,6 +60,48 @@ def test_a_stored_nested_config_comes_back_field_for_field() -> None:
     del stored["inner"]["mode"]
     with pytest.raises(UsageError, match="lacks mode"):
         config_from_dict(Outer, stored, source=Path("x.pt"))
+
+
+@dataclass
+class Later:
+    """Inner with a field added after its runs were made (`backfill`: what they did)."""
+
+    steps: int = option(10, "steps", stage="fit")
+    mode: str = option("a", "mode", ("a", "b"), stage="fit")
+    seed: int = option(0, "seed")
+    added: int = option(3, "added later", stage="fit", backfill=(0,))
+
+
+@dataclass
+class OuterLater:
+    epochs: int = option(2, "epochs", stage="train")
+    inner: Later = nested(Later, "the inner model")
+    seed: int = option(0, "seed")
+
+
+def test_a_field_added_at_its_old_value_leaves_the_identity_as_it_was() -> None:
+    """Run ids, cache keys and resume checks compare `config_identity`: a backfilled field at
+    its backfill value is left out (nested configs too), at any other value it counts."""
+    old = config_identity(Outer(epochs=5, inner=Inner(steps=3)))
+    assert config_identity(OuterLater(epochs=5, inner=Later(steps=3, added=0))) == old
+    new = config_identity(OuterLater(epochs=5, inner=Later(steps=3)))
+    assert new != old and new["inner"]["added"] == 3
+    assert config_params(Later)["added"].backfill == (0,)
+
+
+def test_an_option_added_at_its_old_value_keeps_every_run_id(monkeypatch) -> None:
+    """A compare made before an option existed resumes after it is added: a backfilled
+    parameter at its backfill value is not part of the run id; at another value it is."""
+    from latentbench.registry import get_class, parse_methods
+    from latentbench.runner import build_grid
+
+    cls = get_class("ae-kf")
+    assert cls.params["whiten"].backfill == (0,)
+    ids = [r.run_id for r in build_grid(parse_methods("ae-kf,ae-kf[whiten=8]"), [0, 1], "abc")]
+    before = {k: v for k, v in cls.params.items() if k != "whiten"}
+    monkeypatch.setattr(cls, "params", before)
+    old = [r.run_id for r in build_grid(parse_methods("ae-kf"), [0, 1], "abc")]
+    assert ids[:2] == old and not set(ids[2:]) & set(old)
 
 
 def test_cnfpf_holds_an_nfpf_config_not_copies_of_its_fields() -> None:

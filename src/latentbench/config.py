@@ -28,6 +28,9 @@ __all__ = [
     "config_from_params",
     "check_choices",
     "field_help",
+    "identity",
+    "config_identity",
+    "at_backfill",
 ]
 
 ParamValue = int | float | str | bool
@@ -38,12 +41,13 @@ C = TypeVar("C")
 class ParamSpec:
     """A declared estimator parameter: its default, a one-line help text, its allowed values
     (None: any of its type) and the stage of training it belongs to ("" for test-time and
-    other settings), by which `latentbench list NAME` groups it."""
+    other settings), by which `latentbench list NAME` groups it. `backfill`: as `option`'s."""
 
     default: ParamValue
     help: str = ""
     choices: tuple[ParamValue, ...] | None = None
     stage: str = ""
+    backfill: tuple[ParamValue] | None = None
 
 
 def option(
@@ -97,8 +101,39 @@ def config_params(cls: type, *, exclude: tuple[str, ...] = ("seed",)) -> dict[st
             field_help(f),
             f.metadata.get("choices"),
             f.metadata.get("stage", ""),
+            f.metadata.get("backfill"),
         )
     return out
+
+
+def at_backfill(backfill: tuple[ParamValue] | None, value: Any) -> bool:
+    """Whether `value` is a backfilled field's `(value,)`: what runs did before it existed."""
+    return backfill is not None and value == backfill[0]
+
+
+def identity(cls: type, data: dict[str, Any]) -> dict[str, Any]:
+    """A config of `cls` as a dict (as `asdict` gives it or a checkpoint stores it) without the
+    fields at their backfill value (nested configs likewise).
+
+    This is what a run id, a shared model's key, a resume check and a stage's parent compare:
+    a field added later at the value that reproduces what came before leaves them as they
+    were, so adding an option does not orphan the runs, models and checkpoints already made.
+    """
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        f = fields.get(key)
+        inner = None if f is None else _nested_class(f)
+        if inner is not None and isinstance(value, dict):
+            out[key] = identity(inner, value)
+        elif f is None or not at_backfill(f.metadata.get("backfill"), value):
+            out[key] = value
+    return out
+
+
+def config_identity(cfg: Any) -> dict[str, Any]:
+    """`identity` of a config dataclass instance."""
+    return identity(type(cfg), dataclasses.asdict(cfg))
 
 
 def config_from_params(cls: type[C], params: dict[str, Any], **fixed: Any) -> C:

@@ -22,12 +22,13 @@ import json
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 
+from latentbench.config import config_identity
 from latentbench.datatypes import SplitData
 from latentbench.io import atomic_write_text
 from latentbench.training import Trainer, load_with, train_with
@@ -164,7 +165,7 @@ def train_shared(
         of that not spent here: see `shared_checkpoint`).
     """
     key = {
-        "config": asdict(cfg),
+        "config": config_identity(cfg),
         "train": split_digest(train),
         "val": split_digest(val),
         "device": device_key(device),

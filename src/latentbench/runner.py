@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from latentbench import __version__
-from latentbench.config import ParamValue
+from latentbench.config import ParamValue, at_backfill
 from latentbench.datatypes import FilterOutput, Observations
 from latentbench.errors import LatentbenchError, UsageError
 from latentbench.estimators.base import Estimator
@@ -169,7 +169,11 @@ def build_grid(
             ident = json.dumps(
                 [
                     spec.label,
-                    {k: format_value(v) for k, v in sorted(params.items())},
+                    {  # a backfilled field at its old value leaves the id as it was
+                        k: format_value(v)
+                        for k, v in sorted(params.items())
+                        if k not in cls.params or not at_backfill(cls.params[k].backfill, v)
+                    },
                     checksum,
                     rep,
                 ],

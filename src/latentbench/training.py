@@ -40,6 +40,7 @@ import torch
 from torch import Tensor, nn
 
 from latentbench.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from latentbench.config import config_identity, identity
 from latentbench.datatypes import Observations
 from latentbench.errors import UsageError, WorkError
 from latentbench.progress import Bar
@@ -328,7 +329,7 @@ def _fit(
     if resume and out is not None and Path(out).exists():
         ckpt = load_checkpoint(out, kind=trainer.kind)
         stored = ckpt.config.get("method", {})
-        if _resumable(stored) != _resumable(asdict(cfg)):
+        if _resumable(identity(type(cfg), stored)) != _resumable(config_identity(cfg)):
             raise UsageError(f"{out}: checkpoint was trained with other settings; cannot resume")
         if ckpt.dataset_checksum != dataset_checksum:
             raise UsageError(f"{out}: checkpoint was trained on another dataset; cannot resume")

@@ -123,8 +123,7 @@ class NFPFConfig:
     )
     ae_whiten: int = option(
         0,
-        "recipe=staged: the autoencoder's whitened reconstruction term (ae-kf's whiten; "
-        "0: off)",
+        "recipe=staged: the autoencoder's whitened reconstruction term (ae-kf's whiten; 0: off)",
         stage="staged pre-training",
         backfill=(0,),
     )

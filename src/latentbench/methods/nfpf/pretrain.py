@@ -46,6 +46,7 @@ from torch import Tensor, nn
 
 from latentbench import kalman
 from latentbench.checkpoint import Checkpoint, config_from_dict, load_checkpoint
+from latentbench.config import config_identity
 from latentbench.datatypes import SplitData
 from latentbench.dequant import dequantize
 from latentbench.errors import UsageError
@@ -498,7 +499,7 @@ def pretrain_from_ae_kf(
             position.bias.copy_(torch.as_tensor(params.c, dtype=torch.float32))
     if cfg.proposal == "codes":  # the proposal encodes frames with this autoencoder
         _set_code_proposal(model, ae, params, v)
-    parent = hashlib.sha256(repr(sorted(asdict(cfg).items())).encode()).hexdigest()[:16]
+    parent = hashlib.sha256(repr(sorted(config_identity(cfg).items())).encode()).hexdigest()[:16]
 
     def stage(steps: int, batch: int, clip: float) -> StageConfig:
         return StageConfig(steps, batch, cfg.pretrain_lr, clip, parent)
