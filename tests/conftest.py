@@ -51,6 +51,16 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
+@pytest.fixture(autouse=True)
+def _no_plots(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> None:
+    """compare and report skip `write_plots` (matplotlib: 3-10 s a compare, about a fifth of
+    the suite) unless the test is marked `plots`, as those that check the figures are; the
+    figures' own functions are tested in tests/test_compare.py and tests/test_studies_suite.py.
+    """
+    if request.node.get_closest_marker("plots") is None:
+        monkeypatch.setattr("latentbench.plots.write_plots", lambda *a, **k: [])
+
+
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     """`latentbench ARGS` through the console script's own `main`, in this process: its exit
     status and both streams, as `subprocess.run` returns them, without a fresh interpreter and

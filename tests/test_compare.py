@@ -48,6 +48,7 @@ def _stable(df: pd.DataFrame) -> pd.DataFrame:
     return df[keep].sort_values("run_id").reset_index(drop=True)
 
 
+@pytest.mark.plots
 def test_failed_runs_become_rows_and_the_grid_goes_on(tmp_path, tiny_dataset, test_estimators):
     res = _compare(tiny_dataset, tmp_path / "r", "slowcentroid,failing[mode=raise|nan]")
     df = res.runs
@@ -353,6 +354,7 @@ def test_out_that_is_a_file_is_refused(tmp_path, tiny_dataset):
     assert target.read_text() == "keep"
 
 
+@pytest.mark.plots
 def test_report_into_another_folder_keeps_the_original(tmp_path, tiny_dataset, test_estimators):
     out = tmp_path / "r"
     _compare(tiny_dataset, out, "slowcentroid", seeds=(0,))
@@ -397,7 +399,28 @@ def test_the_bracket_figure_needs_a_reference_row(tmp_path: Path) -> None:
     assert not (tmp_path / "none.png").exists()
 
 
+def test_the_noise_figure_needs_the_noise_levels(tmp_path: Path) -> None:
+    """plots/by_noise.png: drawn from the noise task's per-level columns (a method without
+    them, such as one that scored no bin, is left out), skipped on other datasets."""
+    from latentbench.plots import plot_by_noise
+    from latentbench.tasks.nuisance import NOISE_BINS
+
+    def row(label: str, r2: float) -> dict[str, object]:
+        cols = [f"{c}_noise{k}_mean" for c in ("r2_theta", "r2_theta_dot", "cov90")
+                for k in range(1, NOISE_BINS + 1)]  # fmt: skip
+        return {"method_label": label, **dict.fromkeys(cols, r2)}
+
+    assert plot_by_noise(
+        pd.DataFrame([row("nfpf", 0.7), row("pca", float("nan"))]), tmp_path / "n.png"
+    )
+    assert (tmp_path / "n.png").read_bytes()[:4] == b"\x89PNG"
+    plain = pd.DataFrame([{"method_label": "pca", "r2_theta_mean": 0.1}])
+    assert not plot_by_noise(plain, tmp_path / "none.png")
+    assert not (tmp_path / "none.png").exists()
+
+
 @pytest.mark.slow
+@pytest.mark.plots
 def test_calibration_columns_and_reliability_plot(tmp_path: Path, tiny_dataset: Path) -> None:
     """A method with a posterior (the EKF's covariances) gets the calibration columns, the
     summary's calibration table and plots/reliability.png; one without (pca) gets NaN there.
