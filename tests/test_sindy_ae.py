@@ -160,3 +160,19 @@ def test_online_filter_equals_filter(trained, dots) -> None:
     want = est.filter(one, seed=5).means[0]
     # a conv encoder rounds a prefix batch differently from the whole trajectory (~1e-6)
     torch.testing.assert_close(step_through(online, one).to(want.dtype), want, rtol=0, atol=1e-5)
+
+
+def test_in_a_compare_it_trains_through_the_model_folder(dots, tmp_path) -> None:
+    """In a compare (`cache_dir` set) SINDy-AE trains through the compare's model folder, which
+    checkpoints it after every epoch (so `--resume` after a killed compare continues it), and
+    the model is bit for bit the one training outside a compare gives."""
+    from dataclasses import asdict
+
+    params = {k: v for k, v in asdict(replace(DOT_CFG, epochs=2)).items() if k != "seed"}
+    alone, cached = SindyAEEstimator(**params), SindyAEEstimator(**params)
+    cached.cache_dir = tmp_path / "cache"
+    for est in (alone, cached):
+        est.fit(dots[0], dots[1], seed=3, device="cpu")
+    assert len(list((tmp_path / "cache").glob("*.json"))) == 1  # the finished model's record
+    a, c = alone.model.state_dict(), cached.model.state_dict()
+    assert a.keys() == c.keys() and all(torch.equal(a[k], c[k]) for k in a)

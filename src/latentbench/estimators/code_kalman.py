@@ -49,18 +49,17 @@ class CodeKalmanEstimator(Estimator):
         size = int(data_attrs.get("image_size", 8))
         return None if size >= 8 else f"image_size {size} is smaller than 8"
 
-    #: in a compare, train through the shared model folder (`latentbench.model_cache`): ae-kf,
-    #: whose model is NFPF's staged start
-    shares_training: ClassVar[bool] = False
-
     def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
-        """Train the autoencoder and fit the state-space model on the train split (in a
-        compare, once for every row that trains the same model: `shares_training`)."""
+        """Train the autoencoder and fit the state-space model on the train split. In a
+        compare the training goes through the compare's model folder (`latentbench.model_cache`):
+        once for every row that trains the same model (ae-kf's is NFPF's staged start), and
+        checkpointed there after every epoch, so that `--resume` after a killed compare
+        continues it from its last finished epoch."""
         self.device = torch.device(device)
         assert self.trainer_class is not None
         # val keeps its states: the per-epoch diagnostic probe
         cfg = self.config(seed)
-        if self.shares_training and self.cache_dir is not None:
+        if self.cache_dir is not None:
             # the shared model is the unfloored one (NFPF's start); the floor is `finish`'s
             # last step and changes Q only, so flooring here gives training alone's model
             model, _, _, self.reused_fit_s = train_shared(

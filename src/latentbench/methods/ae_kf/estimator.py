@@ -24,4 +24,3 @@ class AEKFEstimator(CodeKalmanEstimator):
     params: ClassVar[dict[str, ParamSpec]] = config_params(AEKFConfig)
     config_class: ClassVar[type] = AEKFConfig
     trainer_class = AEKFTrainer
-    shares_training: ClassVar[bool] = True  # NFPF's staged start is this model
