@@ -154,6 +154,8 @@ def test_the_chain_ae_kf_nfpf_cnfpf_trains_each_model_once_without_changing_a_nu
     cache = tmp_path / "both" / "cache"
     ae_records, nfpf_records = sorted(cache.glob("ae-kf-*.json")), sorted(cache.glob("nfpf-*.json"))
     assert len(ae_records) == 1 and len(nfpf_records) == 1  # each trained once
+    # CNFPF's own training goes through the folder too: checkpointed per epoch, resumable
+    assert len(list(cache.glob("cnfpf-*.json"))) == 1
     ae_s = json.loads(ae_records[0].read_text())["fit_s"]
     nfpf_s = json.loads(nfpf_records[0].read_text())["fit_s"]
     # ae-kf's row ran first (the grid's order) and trained it; NFPF's row loaded it

@@ -16,6 +16,7 @@ from latentbench.filtering import PFResult
 from latentbench.methods.cnfpf.config import CNFPFConfig
 from latentbench.methods.cnfpf.train import CNFPFTrainer
 from latentbench.methods.nfpf.model import NFPFModel
+from latentbench.model_cache import train_shared
 from latentbench.training import train_with
 
 __all__ = ["CNFPFEstimator"]
@@ -52,16 +53,22 @@ class CNFPFEstimator(FlowPFEstimator):
         self.nfpf_fit_s = math.nan  # seconds of the NFPF pre-training (here or reused)
 
     def fit(self, train: SplitData, val: SplitData, *, seed: int, device: str) -> None:
-        """Pre-train (or, in a compare, reuse) NFPF's model, then learn the proposal."""
+        """Pre-train (or, in a compare, reuse) NFPF's model, then learn the proposal. In a
+        compare the training goes through the compare's model folder, checkpointed after every
+        epoch, so that `--resume` after a killed compare continues it."""
         self.device = torch.device(device)
-        trainer = train_with(
-            CNFPFTrainer, train.without_states(), val, self.config(seed), device=device,
-            cache_dir=self.cache_dir,
-        )  # fmt: skip
-        assert isinstance(trainer, CNFPFTrainer)
-        self.model, self.history = trainer.model, trainer.history
-        self.nfpf_fit_s = trainer.nfpf_fit_s
-        self.reused_fit_s = trainer.nfpf_reused_s
+        train, cfg = train.without_states(), self.config(seed)
+        if self.cache_dir is None:
+            trainer = train_with(CNFPFTrainer, train, val, cfg, device=device)
+            assert isinstance(trainer, CNFPFTrainer)
+            self.model, self.history = trainer.model, trainer.history
+            self.nfpf_fit_s, self.reused_fit_s = trainer.nfpf_fit_s, trainer.nfpf_reused_s
+            return
+        self.model, ckpt, _, self.reused_fit_s = train_shared(
+            CNFPFTrainer, train, val, cfg, self.cache_dir, device=device
+        )
+        self.history = list(ckpt.state.get("history", []))
+        self.nfpf_fit_s = float(ckpt.state.get("nfpf_fit_s", math.nan))
 
     def extra_columns(self) -> dict[str, Any]:
         """The last epoch's validation numbers and the NFPF pre-training's seconds."""

@@ -202,7 +202,10 @@ class CNFPFTrainer(Trainer):
         }
 
     def extra_state(self) -> dict[str, Any]:
-        return {"flow_active": self.model.nfpf.flow.active}
+        """The flow's state, and the NFPF pre-training's seconds (a resumed or cached run
+        reports them from here)."""
+        return {"flow_active": self.model.nfpf.flow.active, "nfpf_fit_s": self.nfpf_fit_s}
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         self.model.nfpf.flow.active = bool(state["flow_active"])
+        self.nfpf_fit_s = float(state.get("nfpf_fit_s", math.nan))
