@@ -120,7 +120,8 @@ def test_image_flow_and_encoder_run_once_per_frame(monkeypatch: pytest.MonkeyPat
 
 def test_train_writes_a_checkpoint_the_estimator_filters_with(tmp_path: Path) -> None:
     out = tmp_path / "cnfpf.pt"
-    cfg = dataclasses.replace(TINY, defensive=0.1)  # the defensive mixture in training
+    # the defensive mixture in training, and the default objective, which keeps NFPF fixed
+    cfg = dataclasses.replace(TINY, defensive=0.1, objective=CNFPFConfig().objective)
     trainer = train_with(CNFPFTrainer,
         _split(6, 0), _split(2, 1), cfg, dataset_checksum="abc", out=out, resume=False,
         device="cpu", progress=False,
@@ -137,9 +138,14 @@ def test_train_writes_a_checkpoint_the_estimator_filters_with(tmp_path: Path) ->
     assert res.ess is not None and tuple(res.ess.shape) == (2, 24)
     assert res.particles is not None and tuple(res.particles.shape) == (2, 24, 16, 4)
     assert res.predict is not None and tuple(res.predict(5).shape) == (2, 19, 4)
-    # the loaded model is the trained one: same filter output as the in-memory model
+    # the loaded model is the trained one: the same filter output as the in-memory model, to
+    # the bit (its parameters' requires_grad flags too, which choose CPU kernels)
     again = _run(model, obs, proposal=True)
-    torch.testing.assert_close(again.log_evidence, _run(est.model, obs, proposal=True).log_evidence)
+    loaded = _run(est.model, obs, proposal=True)
+    assert torch.equal(again.log_evidence, loaded.log_evidence)
+    assert torch.equal(again.means, loaded.means)
+    flags = {n: p.requires_grad for n, p in model.named_parameters()}
+    assert flags == {n: p.requires_grad for n, p in est.model.named_parameters()}
     assert est.extra_columns()["cnfpf_val_ess"] == rec["val_ess"]
     mats = est.dynamics_matrices()
     assert mats is not None and mats[0].shape == (4, 4) and mats[1].shape == (4, 1)

@@ -53,6 +53,10 @@ class CNFPFModel(nn.Module):
     def __init__(self, cfg: CNFPFConfig, nfpf: NFPFModel) -> None:
         super().__init__()
         self.cfg, self.nfpf = cfg, nfpf
+        # NFPF's parameters stay fixed unless trained jointly; set here, so that a loaded model
+        # has the trained one's flags: CPU convolutions pick their kernel by requires_grad, and
+        # the particle filter's resampling turns those rounding differences into other paths
+        nfpf.requires_grad_(not cfg.freeze_model)
         d = nfpf.cfg.latent_dim
         self.rao_blackwell = uses_rao_blackwell(cfg, nfpf.cfg)
         k = nfpf.position_kalman().W.shape[0] if self.rao_blackwell else None

@@ -152,8 +152,7 @@ class CNFPFTrainer(Trainer):
         groups = [
             {"params": [p for m in model.new_modules() for p in m.parameters()], "lr": cfg.lr}
         ]
-        model.nfpf.requires_grad_(not cfg.freeze_model)
-        if not cfg.freeze_model:
+        if not cfg.freeze_model:  # NFPF's parameters require grad (CNFPFModel sets it)
             used = list(model.nfpf.flow.parameters()) + list(model.nfpf.dynamics.parameters())
             groups.append({"params": [p for p in used if p.requires_grad], "lr": cfg.lr * MODEL_LR})
         self.optimizer = torch.optim.Adam(groups)
