@@ -29,7 +29,8 @@ demo: install
 
 # two pytest-xdist workers, one torch thread each (tests/conftest.py): the two cores, about
 # 6 min of pytest on a quiet 2-core development machine (5:37 and 6:26 on 2026-12-23; 9:37 on
-# 2026-12-24, a slow day for the whole machine: `make demo` took 17 min; 9-11 in earlier sessions)
+# 2026-12-24, a slow day for the whole machine: `make demo` took 17 min; 9-11 in earlier sessions;
+# 8:33 later that day with compare's figures skipped where no test checks them, the demo 18 min)
 test: install
 	$(VENV)/bin/pytest -n 2
 
