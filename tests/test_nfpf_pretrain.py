@@ -353,6 +353,8 @@ def test_cnfpf_on_the_staged_model_filters_rao_blackwellized(rb_cnfpf, dots) -> 
     assert not torch.equal(got["flow"].means, got["bootstrap"].means)
     nfpf = NFPFEstimator(particles=32)
     nfpf.load_checkpoint(init, device="cpu")
+    # with CNFPF's flags on the same model (fixed: CPU kernels are chosen by requires_grad)
+    nfpf.require_model().requires_grad_(False)
     torch.testing.assert_close(nfpf.filter(obs, seed=4).means, got["codes"].means)
     est = CNFPFEstimator(particles=32)
     est.load_checkpoint(out, device="cpu")
