@@ -249,9 +249,8 @@ def run_study(
             continue
         outcome.folders[ds.name], outcome.summaries[ds.name] = folder, res.summary
         outcome.failed += int((res.runs["status"] == "error").sum())
-        df = read_runs_csv(folder / "runs.csv")
-        df.insert(0, column, ds.name)
-        frames.append(df)
+        df = read_runs_csv(folder / "runs.csv")  # one block per column: insert would warn
+        frames.append(pd.concat([pd.DataFrame({column: ds.name}, index=df.index), df], axis=1))
         entry.update(
             wall_s=round(time.perf_counter() - t_one, 1),
             runs_computed=res.n_computed,
