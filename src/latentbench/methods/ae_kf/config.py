@@ -76,7 +76,7 @@ class AEKFConfig:
         backfill=(0,),
     )
     nested_dropout: bool = option(
-        False,
+        True,
         "truncate each training frame's code after a uniform random number of its first "
         "entries in the reconstruction loss (Rippel et al. 2014's nested dropout: the first "
         "number alone must draw the frame as well as it can; docs/ae_kf.md, 'The full view')",
@@ -84,7 +84,7 @@ class AEKFConfig:
         backfill=(False,),
     )
     relative_recon: bool = option(
-        False,
+        True,
         "in the joint epochs, divide the reconstruction error by the val frames' when they "
         "begin, so that the Kalman term's weight means the same whatever share of the frame "
         "the system fills (docs/ae_kf.md, 'The full view')",
