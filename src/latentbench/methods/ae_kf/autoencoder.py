@@ -3,7 +3,10 @@
 
 1. The autoencoder: each step takes `batch` train frames (with their predecessors when
    `frames=2`) in a random order, encodes each to a code a_t and decodes it with the spatial
-   broadcast decoder; the loss is the mean squared error on standardized pixels.
+   broadcast decoder; the loss is the mean squared error on standardized pixels. With
+   `nested_dropout` (the default) each frame's code is first cut after its first k entries,
+   k uniform in 1..code_dim (Rippel et al. 2014), so that the first entry alone draws the frame
+   as well as it can.
 2. `finish`: the codes of every train episode are standardized and a state-space model of them
    is fitted (`fit_code_model`, the method's own: ae-kf's dense linear-Gaussian one,
    `latentbench.methods.ae_kf.ssm`, or SINDy-AE's sparse one).
@@ -13,10 +16,10 @@ the codes is fitted as in `finish` when they begin and then held fixed, and each
 the reconstruction error of its random frames `W_KF` times the negative Kalman log-likelihood
 per code value (`code_nll`) of batch // window random windows of `window` frames (encoded only)
 and `W_NORM` times a penalty keeping the batch's codes standardized (else shrinking them would
-raise their likelihood); with `relative_recon` the reconstruction error is divided by the val
-frames' when the joint epochs begin. Windows are drawn besides the frames, not instead of them:
-batches of a few windows of correlated frames made the reconstruction 3 times worse on the dot
-system. `finish` refits the model of the codes afterwards.
+raise their likelihood); with `relative_recon` (the default) the reconstruction error is
+divided by the val frames' when the joint epochs begin. Windows are drawn besides the frames,
+not instead of them: batches of a few windows of correlated frames made the reconstruction 3
+times worse on the dot system. `finish` refits the model of the codes afterwards.
 
 Missing frames (the dropout task, `SplitData.observed`) are never trained on: the batches, the
 pixel statistics, the code standardization and the validation use the observed frames only;
@@ -231,7 +234,7 @@ class AutoencoderTrainer(Trainer):
         if self.config.whiten and self._white is None:
             self._white = whitening_basis(self.model, self.train, self.config.whiten)
         images = batch.float_images(self.device)
-        keep = None  # (drawn only when on: the default's stream stays the published runs')
+        keep = None  # (drawn only when on: runs with it off keep the stream they had before it)
         if self.config.nested_dropout:
             keep = _nested_mask(len(images), self.config.code_dim, gens.data)
         recon, codes = _recon_loss(self.model, images, self._white, keep)
