@@ -63,9 +63,12 @@ results: install
 suite: install
 	$(VENV)/bin/latentbench suite --preset standard --seeds 0,1,2 --jobs 2 --out results/suite --resume
 
-# the standard task with one appearance setting changed at a time (`latentbench robustness`)
+# the standard task with one appearance setting changed at a time (`latentbench robustness`;
+# resumable), published: 5 control episodes per run, not the preset's 20 (the particle filters'
+# 20 would add about 12 core-minutes a variant to a study of about 40)
 robustness: install
-	$(VENV)/bin/latentbench robustness --preset standard --seeds 0 --jobs 2 --out results/robustness --resume
+	$(VENV)/bin/latentbench robustness --preset standard --seeds 0 --jobs 2 --control 5 \
+		--out results/published/robustness --resume
 
 publish-quick: install
 	$(VENV)/bin/latentbench collect --preset quick --out data/quick.h5
