@@ -24,7 +24,13 @@ from latentbench.results import (
 
 ROOT = Path(__file__).resolve().parents[1]
 PUBLISHED = ROOT / "results" / "published"
-COMMITTED = sorted(p.parent for p in PUBLISHED.glob("*/runs.csv"))
+# every committed compare folder: results/published/<name>/ and a study's per-dataset folders
+# (results/published/robustness/<variant>/); a study's own folder combines them (tested below)
+COMMITTED = sorted(
+    p.parent for p in PUBLISHED.glob("**/experiment.json") if (p.parent / "runs.csv").exists()
+)
+IDS = [str(p.relative_to(PUBLISHED)) for p in COMMITTED]
+STUDIES = sorted(p.parent for p in PUBLISHED.glob("*/runs.csv") if p.parent not in COMMITTED)
 
 
 def test_there_are_committed_results() -> None:
@@ -49,7 +55,7 @@ def test_readme_shows_the_committed_tables(name: str) -> None:
     )
 
 
-@pytest.mark.parametrize("folder", COMMITTED, ids=[p.name for p in COMMITTED])
+@pytest.mark.parametrize("folder", COMMITTED, ids=IDS)
 def test_committed_csv_matches_schema(folder: Path) -> None:
     df = pd.read_csv(folder / "runs.csv")
     cols = list(df.columns)
@@ -68,13 +74,27 @@ def test_committed_csv_matches_schema(folder: Path) -> None:
         assert ok[ok["method"] == method]["bpd"].isna().all()
 
 
-@pytest.mark.parametrize("folder", COMMITTED, ids=[p.name for p in COMMITTED])
+@pytest.mark.parametrize("folder", COMMITTED, ids=IDS)
 def test_report_reproduces_committed_table(folder: Path, tmp_path: Path) -> None:
     shutil.copy(folder / "runs.csv", tmp_path / "runs.csv")
     report(tmp_path / "runs.csv")
     assert (tmp_path / "summary.md").read_text() == (folder / "summary.md").read_text()
     df = pd.read_csv(folder / "runs.csv")
     assert markdown_table(aggregate(df)) == (folder / "summary.md").read_text()
+
+
+@pytest.mark.parametrize("study", STUDIES, ids=[p.name for p in STUDIES])
+def test_a_published_study_is_its_datasets_runs(study: Path) -> None:
+    """A study's runs.csv is its dataset folders' runs.csv, each under its name in the study's
+    first column, and every dataset it names has its folder."""
+    df = pd.read_csv(study / "runs.csv")
+    column = df.columns[0]
+    assert column in ("variant", "task")
+    for name, rows in df.groupby(column, sort=False):
+        own = pd.read_csv(study / str(name) / "runs.csv")
+        pd.testing.assert_frame_equal(
+            rows.drop(columns=column).reset_index(drop=True), own, check_dtype=False
+        )
 
 
 PARTICLES = ROOT / "results" / "particles"
