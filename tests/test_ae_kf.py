@@ -23,8 +23,14 @@ from latentbench.methods.ae_kf.autoencoder import (
 )
 from latentbench.methods.ae_kf.config import AEKFConfig
 from latentbench.methods.ae_kf.estimator import AEKFEstimator
-from latentbench.methods.ae_kf.model import encode_split
-from latentbench.methods.ae_kf.ssm import KFTerms, code_nll, fit_code_ssm, init_code_ssm
+from latentbench.methods.ae_kf.model import AEKF, encode_split
+from latentbench.methods.ae_kf.ssm import (
+    KFTerms,
+    code_nll,
+    fit_code_ssm,
+    init_code_ssm,
+    window_prior,
+)
 from latentbench.methods.ae_kf.train import AEKFTrainer
 from latentbench.models.broadcast import SpatialBroadcastDecoder
 from latentbench.runner import checkpoint_params
@@ -200,6 +206,29 @@ def test_relative_recon_divides_the_joint_reconstruction_by_its_val_error_at_the
     assert stored == (pytest.approx(scale, rel=1e-6) if relative else None)
 
 
+def test_the_filter_starts_from_the_latents_spread_over_the_train_frames(trained, dots) -> None:
+    """EM's (mu0, P0) are the episode starts'; the filter's start is `window_prior` of the
+    train codes under the final model, and a state dict without it loads unset (EM's start)."""
+    trainer, _ = trained
+    model = trainer.model
+    train = dots[0]
+    codes = encode_split(model, train)
+    controls = [train.episode(i).controls[0].double().numpy() for i in range(train.n_episodes)]
+    mean, cov = window_prior(model.lgssm(), codes, controls)
+    start = model.filter_lgssm()
+    np.testing.assert_allclose(start.mu0, mean, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(start.P0, 0.5 * (cov + cov.T), rtol=1e-12, atol=1e-12)
+    em = model.lgssm()
+    assert not np.allclose(start.P0, em.P0, rtol=0.1)  # the train frames' spread, not EM's
+    for name in ("A", "B", "Q", "C", "c", "R_diag", "drift"):
+        np.testing.assert_array_equal(getattr(start, name), getattr(em, name))
+    old = {k: v for k, v in model.state_dict().items() if not k.startswith("start_")}
+    fresh = AEKF(model.cfg, model.image_shape)
+    fresh.load_state_dict(old)
+    assert not fresh.start_cov.any()
+    np.testing.assert_array_equal(fresh.filter_lgssm().P0, em.P0)
+
+
 def test_filter_output_and_predict(trained, dots) -> None:
     trainer, _ = trained
     est = _estimator(trainer)
@@ -212,8 +241,8 @@ def test_filter_output_and_predict(trained, dots) -> None:
     cov = out.covariances.numpy()
     np.testing.assert_allclose(cov, np.swapaxes(cov, -1, -2), atol=1e-12)
     assert np.linalg.eigvalsh(cov).min() > 0
-    # the means are the exact Kalman filter of the model on the codes
-    params = trainer.model.lgssm()
+    # the means are the exact Kalman filter of the model on the codes, from the filter's start
+    params = trainer.model.filter_lgssm()
     ref = kalman.kalman_filter(params, est.encode(obs), obs.controls.double().numpy())
     np.testing.assert_allclose(out.means.numpy(), ref.means, rtol=1e-12, atol=1e-12)
     assert out.predict is not None
@@ -360,7 +389,8 @@ def test_training_never_reads_a_missing_frame(dots, finetune) -> None:
 def test_the_q_floor_changes_the_final_model_only(dots) -> None:
     """`q_floor` floors the trained model's process noise after training: the joint epochs
     train under the model EM fits (floored there, they lose the angle: docs/ae_kf.md), so the
-    weights, codes and every other parameter are those of the run without the floor."""
+    weights, codes and every other parameter are those of the run without the floor (and the
+    filter's start, which follows from Q)."""
     from latentbench import kalman
 
     cfg = replace(DOT_CFG, epochs=4, finetune_epochs=2, window=8, em_iters=5)
@@ -368,7 +398,7 @@ def test_the_q_floor_changes_the_final_model_only(dots) -> None:
     plain = train_with(AEKFTrainer, train, val, cfg).model
     floored = train_with(AEKFTrainer, train, val, replace(cfg, q_floor=1e-2)).model
     a, b = plain.state_dict(), floored.state_dict()
-    assert [k for k in a if not torch.equal(a[k], b[k])] == ["ssm_Q"]
+    assert [k for k in a if not torch.equal(a[k], b[k])] == ["ssm_Q", "start_mean", "start_cov"]
     want = kalman.with_q_floor(plain.lgssm(), 1e-2).Q
     np.testing.assert_allclose(floored.lgssm().Q, want, rtol=0, atol=1e-15)
     assert np.linalg.eigvalsh(floored.lgssm().Q).min() >= 1e-2 - 1e-12
@@ -389,8 +419,8 @@ def test_a_floored_row_shares_the_unfloored_model_and_is_training_alone(dots, tm
     assert all(torch.equal(a[k], b[k]) for k in a)
     (ckpt,) = tmp_path.glob("ae-kf-*.pt")
     cached, _ = load_with(AEKFTrainer, ckpt, "cpu")
-    c = cached.state_dict()
-    assert [k for k in a if not torch.equal(a[k], c[k])] == ["ssm_Q"]
+    c = cached.state_dict()  # the filter's start follows from Q
+    assert [k for k in a if not torch.equal(a[k], c[k])] == ["ssm_Q", "start_mean", "start_cov"]
     want = kalman.with_q_floor(cached.lgssm(), 1e-2).Q
     np.testing.assert_array_equal(shared.model.lgssm().Q, want)
     assert AEKFEstimator().config(0).q_floor == 1e-4  # the default, since docs/ae_kf.md's rerun

@@ -68,6 +68,9 @@ class CodeKalmanEstimator(Estimator):
             )  # fmt: skip
             if cfg.q_floor > 0:
                 model.set_lgssm(kalman.with_q_floor(model.lgssm(), cfg.q_floor))
+            # the filter's start under the final model, as `finish` sets it in training alone
+            # (a model cached before the start existed gets it here too)
+            model.set_segment_start(train.without_states(), device)
             self.model = model
             return
         trainer = train_with(self.trainer_class, train.without_states(), val, cfg, device=device)
@@ -97,7 +100,7 @@ class CodeKalmanEstimator(Estimator):
     def filter(self, obs: Observations, *, seed: int) -> FilterOutput:
         """Exact Kalman filter on the codes: means (N, T, d), covariances (N, T, d, d), float64;
         predict(k) -> (N, T - k, d). No pixel density."""
-        params = self._model().lgssm()
+        params = self._model().filter_lgssm()
         u = obs.controls.double().numpy()
         seen = None if obs.observed is None else obs.observed.numpy()
         res = kalman.kalman_filter(params, self.encode(obs), u, observed=seen)
@@ -127,7 +130,7 @@ class CodeKalmanEstimator(Estimator):
         def observe(image: Tensor) -> np.ndarray:
             return self.encode(Observations(image[None, None], zero))[0, 0]
 
-        return KalmanOnline(self._model().lgssm(), observe)
+        return KalmanOnline(self._model().filter_lgssm(), observe)
 
     def dynamics_matrices(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(A (d, d), B (d, 1)) of the state-space model of the codes; None before fit."""

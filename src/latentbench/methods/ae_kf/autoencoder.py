@@ -290,10 +290,12 @@ class AutoencoderTrainer(Trainer):
     def finish(self, gens: Generators) -> None:
         """Standardize the codes and fit the state-space model on the encoded train episodes;
         the final model's process noise floored at `q_floor` (`kalman.with_q_floor`; the joint
-        epochs train under the model as EM fits it: docs/ae_kf.md)."""
+        epochs train under the model as EM fits it: docs/ae_kf.md); last, the filter's start
+        (`AEKF.set_segment_start`)."""
         self._fit_ssm()
         if self.config.q_floor > 0:
             self.model.set_lgssm(kalman.with_q_floor(self.model.lgssm(), self.config.q_floor))
+        self.model.set_segment_start(self.train, self.device)
 
     @torch.no_grad()
     def _fit_ssm(

@@ -7,10 +7,16 @@ Pixels are standardized by fixed per-pixel statistics of the train frames, (x - 
 standardizing makes those pixels count in the MSE as much as the cart. The codes are
 standardized after training (buffers `code_shift`, `code_scale`, folded into `encode` and
 undone in `decode`), so the state-space model sees codes of mean 0 and variance 1.
+
+The filter starts a trajectory from the latent's spread over the train frames (buffers
+`start_mean`, `start_cov`, `set_segment_start`), not from EM's (mu0, P0): those describe episode
+starts, where CartPole is near rest, and the harness cuts test segments from anywhere in an
+episode (docs/ae_kf.md, "Filter").
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -21,6 +27,7 @@ from latentbench.datatypes import SplitData
 from latentbench.errors import UsageError
 from latentbench.kalman import LGSSMParams
 from latentbench.methods.ae_kf.config import AEKFConfig
+from latentbench.methods.ae_kf.ssm import window_prior
 from latentbench.models.broadcast import SpatialBroadcastDecoder
 from latentbench.models.encoders import FrameEncoder, stack_frames
 
@@ -28,6 +35,8 @@ __all__ = ["AEKF", "SSM_FIELDS", "encode_split"]
 
 #: the LGSSMParams fields stored as buffers `ssm_<name>`
 SSM_FIELDS = ("A", "B", "Q", "C", "c", "R_diag", "mu0", "P0", "drift")
+#: the filter's start (buffers written after the model of the codes; zeros in older checkpoints)
+START_FIELDS = ("start_mean", "start_cov")
 _CHUNK = 512  # frames encoded at a time outside training
 
 
@@ -72,6 +81,15 @@ class AEKF(nn.Module):
         shapes.update({"R_diag": (p,), "mu0": (d,), "P0": (d, d), "drift": (d,)})
         for name in SSM_FIELDS:
             self.register_buffer(f"ssm_{name}", torch.zeros(shapes[name], dtype=torch.float64))
+        self.register_buffer("start_mean", torch.zeros(d, dtype=torch.float64))
+        self.register_buffer("start_cov", torch.zeros(d, d, dtype=torch.float64))
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
+        """A checkpoint written before the filter's start existed loads with it unset (zeros:
+        `filter_lgssm` is then EM's model, as that checkpoint was filtered)."""
+        for name in START_FIELDS:
+            state_dict.setdefault(prefix + name, torch.zeros_like(getattr(self, name)))
+        super()._load_from_state_dict(state_dict, prefix, *args)
 
     @property
     def latent_dim(self) -> int:
@@ -137,6 +155,30 @@ class AEKF(nn.Module):
             value = getattr(params, name) if name != "drift" else params.drift_or_zero()
             buf = getattr(self, f"ssm_{name}")
             buf.copy_(torch.from_numpy(np.asarray(value, dtype=np.float64)).reshape(buf.shape))
+
+    def filter_lgssm(self) -> LGSSMParams:
+        """The model the filter runs: `lgssm()` started from (`start_mean`, `start_cov`) where
+        `set_segment_start` has set them, else from EM's (mu0, P0)."""
+        params = self.lgssm()
+        cov = self.start_cov.detach().cpu().numpy().copy()
+        if not (np.diag(cov) > 0).all():
+            return params
+        return replace(params, mu0=self.start_mean.detach().cpu().numpy().copy(), P0=cov)
+
+    @torch.no_grad()
+    def set_segment_start(self, train: SplitData, device: Any = "cpu") -> None:
+        """Set the filter's start to the mean and covariance of the latent filtered (from EM's
+        start) over every train frame (`ssm.window_prior`): a segment may begin anywhere in an
+        episode. Uses the train split's images, controls and observed masks only."""
+        codes = encode_split(self, train, device)
+        episodes = [train.episode(i) for i in range(train.n_episodes)]
+        controls = [ep.controls[0].double().numpy() for ep in episodes]
+        observed = None
+        if train.observed is not None:
+            observed = [ep.observed[0].numpy() for ep in episodes]  # type: ignore[index]
+        mean, cov = window_prior(self.lgssm(), codes, controls, observed)
+        self.start_mean.copy_(torch.from_numpy(mean))
+        self.start_cov.copy_(torch.from_numpy(0.5 * (cov + cov.T)))
 
     @property
     def ssm_fitted(self) -> bool:
