@@ -47,7 +47,10 @@ class AEKFConfig:
     )
     lr: float = option(1e-3, "Adam learning rate", stage="autoencoder training")
     em_iters: int = option(
-        100, "EM iterations of the state-space model on the codes", stage="model of the codes"
+        400,
+        "EM iterations of the state-space model on the codes (at 100, EM on the epsilon-0.2 "
+        "codes was still on a plateau: docs/ae_kf.md, EM's plateau)",
+        stage="model of the codes",
     )
     r_floor: float = option(
         1e-2,

@@ -24,6 +24,12 @@ class SindyAEConfig(AEKFConfig):
 
     method: ClassVar[str] = "sindy-ae"
 
+    em_iters: int = option(
+        100,
+        "EM iterations of the dense start and of the sparse model (its own default: ae-kf's 400 "
+        "are unmeasured on the sparse model, whose rows hold at 100)",
+        stage="sparse model of the codes",
+    )
     r_floor: float = option(
         1e-6,
         "floor of the code noise variances (the codes have unit variance; ae-kf's 1e-2 held the "
